@@ -1,0 +1,29 @@
+# The two commands of the README: `make demo` and `make test`.
+SHELL := /bin/bash
+ROOT := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
+VENV := $(ROOT)/.venv
+export LIBTORCH_USE_PYTORCH := 1
+export PATH := $(VENV)/bin:$(PATH)
+
+.PHONY: setup demo test test-rust test-python lint bench
+
+setup:
+	@scripts/setup.sh
+
+demo: setup
+	@scripts/demo.sh
+
+test: setup lint test-rust test-python
+
+lint:
+	cargo fmt --all -- --check
+	cargo clippy --workspace --all-targets --quiet -- -D warnings
+
+test-rust:
+	cargo test --workspace
+
+test-python:
+	cd py-env-server && $(VENV)/bin/python -m pytest -q tests
+
+bench: setup
+	@scripts/bench.sh

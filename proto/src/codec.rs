@@ -1,0 +1,206 @@
+//! The one place that knows how bodies become bytes (WIRE.md).
+//!
+//! A frame is `u16 version | u16 kind | bincode body` (fixed-width little-endian
+//! integers). Moving to another bincode-compatible crate touches only this file.
+
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+use crate::error::DecodeError;
+use crate::messages::*;
+
+/// Version written into, and required of, every frame.
+pub const FORMAT_VERSION: u16 = 1;
+/// Frames larger than this are refused unless a caller sets its own limit.
+pub const DEFAULT_MAX_PAYLOAD: usize = 16 << 20;
+const HEADER_LEN: usize = 4;
+
+/// A type that travels as a frame.
+pub trait Message: Serialize + DeserializeOwned {
+    /// Wire kind (WIRE.md table).
+    const KIND: u16;
+    /// Name used in errors and the golden index.
+    const NAME: &'static str;
+}
+
+macro_rules! messages {
+    ($($ty:ty => $kind:literal, $name:literal;)*) => {
+        $(impl Message for $ty {
+            const KIND: u16 = $kind;
+            const NAME: &'static str = $name;
+        })*
+        /// `(kind, name)` of every message type.
+        pub const KINDS: &[(u16, &str)] = &[$(($kind, $name)),*];
+    };
+}
+
+messages! {
+    ErrorReply => 1, "error_reply";
+    AssignRequest => 10, "assign_request";
+    AssignReply => 11, "assign_reply";
+    ActRequest => 12, "act_request";
+    ActReply => 13, "act_reply";
+    SubmitRequest => 14, "submit_request";
+    SubmitAck => 15, "submit_ack";
+    EnvMakeRequest => 20, "env_make_request";
+    EnvMakeReply => 21, "env_make_reply";
+    EnvResetRequest => 22, "env_reset_request";
+    EnvResetReply => 23, "env_reset_reply";
+    EnvStepRequest => 24, "env_step_request";
+    EnvStepReply => 25, "env_step_reply";
+    EnvStepManyRequest => 26, "env_step_many_request";
+    EnvStepManyReply => 27, "env_step_many_reply";
+    EnvCloseRequest => 28, "env_close_request";
+    EnvCloseReply => 29, "env_close_reply";
+    EnvStatusRequest => 30, "env_status_request";
+    EnvStatusReply => 31, "env_status_reply";
+}
+
+fn body_config() -> bincode::config::Configuration<bincode::config::LittleEndian, bincode::config::Fixint> {
+    bincode::config::standard().with_fixed_int_encoding().with_little_endian()
+}
+
+/// Encodes `message` as a frame.
+pub fn encode<M: Message>(message: &M) -> Vec<u8> {
+    let mut frame = Vec::with_capacity(64);
+    frame.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    frame.extend_from_slice(&M::KIND.to_le_bytes());
+    // Writing into a Vec cannot fail for these types: every sequence has a known
+    // length and there are no maps.
+    bincode::serde::encode_into_std_write(message, &mut frame, body_config())
+        .expect("proto messages always serialise");
+    frame
+}
+
+/// Version and kind of a frame, after checking the version.
+pub fn peek_kind(bytes: &[u8]) -> Result<u16, DecodeError> {
+    if bytes.len() < HEADER_LEN {
+        return Err(DecodeError::Truncated { len: bytes.len() });
+    }
+    let version = u16::from_le_bytes([bytes[0], bytes[1]]);
+    if version != FORMAT_VERSION {
+        return Err(DecodeError::VersionMismatch { found: version, expected: FORMAT_VERSION });
+    }
+    Ok(u16::from_le_bytes([bytes[2], bytes[3]]))
+}
+
+/// Decodes a frame of type `M` under [`DEFAULT_MAX_PAYLOAD`].
+pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, DecodeError> {
+    decode_with_limit(bytes, DEFAULT_MAX_PAYLOAD)
+}
+
+/// Decodes a frame of type `M`, refusing frames longer than `limit` bytes.
+pub fn decode_with_limit<M: Message>(bytes: &[u8], limit: usize) -> Result<M, DecodeError> {
+    if bytes.len() > limit {
+        return Err(DecodeError::TooLarge { len: bytes.len(), limit });
+    }
+    let kind = peek_kind(bytes)?;
+    if kind != M::KIND {
+        return Err(DecodeError::WrongKind { expected: M::NAME, found: kind });
+    }
+    decode_body(&bytes[HEADER_LEN..])
+}
+
+/// Decodes a reply that is either `M` or an [`ErrorReply`].
+pub fn decode_reply<M: Message>(bytes: &[u8]) -> Result<Result<M, ErrorReply>, DecodeError> {
+    if bytes.len() > DEFAULT_MAX_PAYLOAD {
+        return Err(DecodeError::TooLarge { len: bytes.len(), limit: DEFAULT_MAX_PAYLOAD });
+    }
+    match peek_kind(bytes)? {
+        kind if kind == M::KIND => decode_body(&bytes[HEADER_LEN..]).map(Ok),
+        kind if kind == ErrorReply::KIND => decode_body(&bytes[HEADER_LEN..]).map(Err),
+        found => Err(DecodeError::WrongKind { expected: M::NAME, found }),
+    }
+}
+
+fn decode_body<M: Message>(body: &[u8]) -> Result<M, DecodeError> {
+    let malformed = |reason: String| DecodeError::Malformed { kind: M::NAME, reason };
+    // bincode allocates what a length prefix claims, bounded only by its limit,
+    // which must be a constant: take the smallest class that fits the input so a
+    // forged length can never claim more than 16× the bytes actually received.
+    macro_rules! decode_limited {
+        ($($limit:literal),*) => {{
+            let len = body.len();
+            $(if len <= $limit / 16 {
+                bincode::serde::decode_from_slice::<M, _>(body, body_config().with_limit::<$limit>())
+            } else)* {
+                bincode::serde::decode_from_slice::<M, _>(body, body_config().with_limit::<{ 1 << 34 }>())
+            }
+        }};
+    }
+    let (message, used) = decode_limited!(65536, 1048576, 16777216, 268435456, 4294967296)
+        .map_err(|e| malformed(e.to_string()))?;
+    if used != body.len() {
+        return Err(malformed(format!("{} trailing bytes", body.len() - used)));
+    }
+    Ok(message)
+}
+
+/// An [`ErrorReply`] frame for a decode failure, for servers to send back.
+pub fn error_for(err: &DecodeError) -> ErrorReply {
+    let code = match err {
+        DecodeError::Truncated { .. } | DecodeError::Malformed { .. } => ErrorCode::Malformed,
+        DecodeError::VersionMismatch { .. } => ErrorCode::VersionMismatch,
+        DecodeError::WrongKind { .. } => ErrorCode::WrongKind,
+        DecodeError::TooLarge { .. } => ErrorCode::TooLarge,
+    };
+    ErrorReply { code, message: err.to_string() }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn arrays_are_contiguous_little_endian() {
+        let frame = encode(&EnvResetReply { handle: 7, obs: F32s(vec![1.0, -2.5]) });
+        assert_eq!(&frame[..4], &[1, 0, 23, 0]);
+        assert_eq!(&frame[4..12], &7u64.to_le_bytes());
+        assert_eq!(&frame[12..20], &8u64.to_le_bytes());
+        assert_eq!(&frame[20..24], &1.0f32.to_le_bytes());
+        assert_eq!(&frame[24..28], &(-2.5f32).to_le_bytes());
+        assert_eq!(frame.len(), 28);
+    }
+
+    #[test]
+    fn wrong_version_and_kind_are_typed() {
+        let mut frame = encode(&EnvCloseRequest { handle: 1 });
+        assert!(matches!(decode::<EnvResetRequest>(&frame), Err(DecodeError::WrongKind { found: 28, .. })));
+        frame[0] = 9;
+        assert!(matches!(decode::<EnvCloseRequest>(&frame), Err(DecodeError::VersionMismatch { found: 9, .. })));
+    }
+
+    #[test]
+    fn trailing_bytes_and_odd_array_lengths_are_malformed() {
+        let mut frame = encode(&EnvCloseRequest { handle: 1 });
+        frame.push(0);
+        assert!(matches!(decode::<EnvCloseRequest>(&frame), Err(DecodeError::Malformed { .. })));
+        let mut frame = encode(&EnvStepRequest { handle: 1, action: F32s(vec![0.5]) });
+        frame[12] = 3;
+        frame.truncate(frame.len() - 1);
+        assert!(matches!(decode::<EnvStepRequest>(&frame), Err(DecodeError::Malformed { .. })));
+    }
+
+    #[test]
+    fn oversized_frames_are_refused_before_decoding() {
+        let frame = encode(&EnvStepRequest { handle: 1, action: F32s(vec![0.0; 64]) });
+        assert!(matches!(
+            decode_with_limit::<EnvStepRequest>(&frame, 100),
+            Err(DecodeError::TooLarge { limit: 100, .. })
+        ));
+    }
+
+    #[test]
+    fn huge_claimed_lengths_do_not_allocate_or_panic() {
+        let mut frame = encode(&EnvStepManyRequest { steps: vec![] });
+        frame[4..12].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(matches!(decode::<EnvStepManyRequest>(&frame), Err(DecodeError::Malformed { .. })));
+    }
+
+    #[test]
+    fn error_replies_decode_as_errors() {
+        let frame = encode(&ErrorReply { code: ErrorCode::Full, message: "no room".into() });
+        let reply = decode_reply::<EnvMakeReply>(&frame).unwrap();
+        assert_eq!(reply.unwrap_err().code, ErrorCode::Full);
+    }
+}

@@ -1,0 +1,732 @@
+//! Run configuration shared by learner and workers (DESIGN.md §4–7).
+//!
+//! One serde struct per component, defaults in one place (the `paper_hopper`
+//! numbers are the defaults), one `preset` constructor per published setting.
+//! The learner resolves preset + TOML file + `key=value` overrides, validates
+//! the result and ships it to workers inside every assignment.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ConfigError, Result};
+
+/// Hyperparameters the hyper-controller can schedule (DESIGN.md §1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Knob {
+    /// Train the dynamics model now or skip (2 actions).
+    Model,
+    /// Real ratio β: ÷1.2, keep, ×1.2 (3 actions).
+    Ratio,
+    /// SAC updates per real step G: −1, keep, +1 (3 actions).
+    Policy,
+    /// Rollout length k: −1, keep, +1, applied once per epoch (3 actions).
+    Rollout,
+}
+
+impl Knob {
+    /// Number of discrete actions of this knob's head.
+    pub fn n_actions(self) -> usize {
+        match self {
+            Knob::Model => 2,
+            Knob::Ratio | Knob::Policy | Knob::Rollout => 3,
+        }
+    }
+}
+
+/// Everything one training run needs; sent to workers in the assignment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Preset this config started from (informational).
+    pub preset: String,
+    pub env: EnvConfig,
+    pub mbpo: MbpoConfig,
+    pub sac: SacConfig,
+    pub model: ModelConfig,
+    pub hyper: HyperConfig,
+    pub learner: LearnerConfig,
+}
+
+/// Which environment the env servers make for this run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvConfig {
+    /// Env-server name: a paper env (`Hopper`, `HopperBullet`, ...) or a gymnasium id.
+    pub name: String,
+    /// Evaluation episodes run (in parallel, through step-many) at the end of each epoch.
+    pub eval_episodes: u32,
+}
+
+/// The MBPO loop around SAC and the model (DESIGN.md §4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MbpoConfig {
+    /// Real steps per epoch.
+    pub epoch_length: u32,
+    /// Epochs in one training run (one hyper-MDP episode).
+    pub n_epochs: u32,
+    /// Epochs of an evaluation run (`eval` mode, DESIGN.md §6).
+    pub eval_epochs: u32,
+    /// Uniform-random exploration steps before the first epoch.
+    pub init_exploration_steps: u32,
+    /// Real replay buffer capacity (preallocated).
+    pub real_buffer_capacity: u32,
+    /// Real steps between model rollouts.
+    pub rollout_every: u32,
+    /// Start states per rollout batch.
+    pub rollout_batch_size: u32,
+    /// Epochs of rollouts the model pool keeps.
+    pub model_pool_epochs: u32,
+    /// Plain MBPO only: real steps between model trainings.
+    pub fixed_model_train_every: u32,
+    /// Plain MBPO schedule (fixed mode).
+    pub fixed: FixedSchedule,
+}
+
+/// Plain MBPO's hand-tuned schedule: constant β and G, k linear in the epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FixedSchedule {
+    pub real_ratio: f32,
+    pub policy_updates: u32,
+    /// k = `rollout_min` before `rollout_epoch_start`, `rollout_max` after
+    /// `rollout_epoch_end`, linear in between (MBPO's `rollout_schedule`).
+    pub rollout_epoch_start: u32,
+    pub rollout_epoch_end: u32,
+    pub rollout_min: u32,
+    pub rollout_max: u32,
+}
+
+impl FixedSchedule {
+    /// Rollout length at `epoch` (integer part of the linear ramp, as MBPO does).
+    pub fn rollout_length(&self, epoch: u32) -> u32 {
+        if epoch <= self.rollout_epoch_start || self.rollout_epoch_end <= self.rollout_epoch_start {
+            return self.rollout_min;
+        }
+        if epoch >= self.rollout_epoch_end {
+            return self.rollout_max;
+        }
+        let progress = (epoch - self.rollout_epoch_start) as f64
+            / (self.rollout_epoch_end - self.rollout_epoch_start) as f64;
+        let span = self.rollout_max as f64 - self.rollout_min as f64;
+        (self.rollout_min as f64 + progress * span).floor() as u32
+    }
+}
+
+/// Soft Actor-Critic (DESIGN.md §4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SacConfig {
+    pub hidden: Vec<u32>,
+    pub lr: f64,
+    pub batch_size: u32,
+    pub gamma: f32,
+    pub tau: f32,
+    /// Target entropy of automatic temperature tuning.
+    pub target_entropy: f32,
+    pub init_alpha: f32,
+}
+
+/// Probabilistic ensemble dynamics model and its trainer (DESIGN.md §4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    pub ensemble_size: u32,
+    pub elites: u32,
+    pub hidden: u32,
+    pub hidden_layers: u32,
+    /// One weight decay per linear layer, output layer last (hidden_layers + 1 values).
+    pub weight_decay: Vec<f64>,
+    pub lr: f64,
+    pub holdout_ratio: f32,
+    pub batch_size: u32,
+    /// Stop after this many epochs without holdout improvement.
+    pub patience: u32,
+    /// Upper bound on training epochs per model training (0 = none).
+    pub max_train_epochs: u32,
+}
+
+/// Hyper-MDP (DESIGN.md §5): state features, their scaling, actions, rewards.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HyperConfig {
+    /// Real steps per hyper-step (τ).
+    pub hyper_step: u32,
+    /// Knobs scheduled by each controller, in head order.
+    pub controllers: Vec<Vec<Knob>>,
+    /// Include training progress N_real in the state (off for AutoMBPO-SA).
+    pub feature_progress: bool,
+    /// Include the model loss in the state (off for AutoMBPO-SA).
+    pub feature_model_loss: bool,
+    /// Min-max scaling ranges [lo, hi] of the state features.
+    pub model_loss_range: [f32; 2],
+    pub value_loss_range: [f32; 2],
+    pub policy_shift_range: [f32; 2],
+    pub return_range: [f32; 2],
+    /// Batch on which the value-loss feature is computed.
+    pub value_loss_batch: u32,
+    /// Recent real transitions over which the policy shift is measured.
+    pub policy_shift_window: u32,
+    /// Per-sample cap of |π_old(a|s) − π_new(a|s)|.
+    pub policy_shift_clip: f32,
+    pub initial_real_ratio: f32,
+    pub initial_policy_updates: u32,
+    pub initial_rollout_length: u32,
+    pub ratio_factor: f32,
+    pub policy_updates_min: u32,
+    pub policy_updates_max: u32,
+    pub rollout_max: u32,
+    /// Per-epoch reward: (eval_return − baseline[epoch]) / reward_scale.
+    pub reward_scale: f32,
+    /// +bonus for skipping model training, −bonus for training.
+    pub model_decision_bonus: f32,
+}
+
+impl HyperConfig {
+    /// Knobs scheduled by any controller.
+    pub fn scheduled(&self, knob: Knob) -> bool {
+        self.controllers.iter().any(|c| c.contains(&knob))
+    }
+
+    /// Length of every controller's state vector (all controllers see the same state).
+    pub fn state_dim(&self) -> usize {
+        // value loss, policy shift, return, β, G/20, k/k_max
+        6 + usize::from(self.feature_progress) + usize::from(self.feature_model_loss)
+    }
+}
+
+/// PPO hyper-controller and run coordinator (DESIGN.md §6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    pub hidden: u32,
+    pub lr: f64,
+    pub clip: f32,
+    /// Hyper-episodes per stage.
+    pub episodes_per_stage: u32,
+    /// Hyper-episodes in the whole run.
+    pub total_episodes: u32,
+    pub minibatch_size: u32,
+    /// PPO minibatch steps per episode of the stage.
+    pub updates_per_episode: u32,
+    /// ε = max(0, 1 − stage / epsilon_stages); 0 disables ε-greedy.
+    pub epsilon_stages: u32,
+    /// Beyond the paper: subtract a learned value baseline from the advantage.
+    pub value_baseline: bool,
+    /// Beyond the paper: normalise advantages per minibatch.
+    pub normalize_advantage: bool,
+    /// Plain-MBPO runs averaged into the reward baseline.
+    pub baseline_runs: u32,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            preset: "paper-hopper".into(),
+            env: EnvConfig::default(),
+            mbpo: MbpoConfig::default(),
+            sac: SacConfig::default(),
+            model: ModelConfig::default(),
+            hyper: HyperConfig::default(),
+            learner: LearnerConfig::default(),
+        }
+    }
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self { name: "Hopper".into(), eval_episodes: 5 }
+    }
+}
+
+impl Default for MbpoConfig {
+    fn default() -> Self {
+        Self {
+            epoch_length: 1000,
+            n_epochs: 50,
+            eval_epochs: 100,
+            init_exploration_steps: 5000,
+            real_buffer_capacity: 1_000_000,
+            rollout_every: 125,
+            rollout_batch_size: 50_000,
+            model_pool_epochs: 1,
+            fixed_model_train_every: 250,
+            fixed: FixedSchedule::default(),
+        }
+    }
+}
+
+impl Default for FixedSchedule {
+    fn default() -> Self {
+        Self {
+            real_ratio: 0.05,
+            policy_updates: 20,
+            rollout_epoch_start: 20,
+            rollout_epoch_end: 150,
+            rollout_min: 1,
+            rollout_max: 15,
+        }
+    }
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![256, 256],
+            lr: 3e-4,
+            batch_size: 256,
+            gamma: 0.99,
+            tau: 5e-3,
+            target_entropy: -1.0,
+            init_alpha: 1.0,
+        }
+    }
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            ensemble_size: 7,
+            elites: 5,
+            hidden: 200,
+            hidden_layers: 4,
+            weight_decay: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
+            lr: 1e-3,
+            holdout_ratio: 0.2,
+            batch_size: 256,
+            patience: 5,
+            max_train_epochs: 0,
+        }
+    }
+}
+
+impl Default for HyperConfig {
+    fn default() -> Self {
+        Self {
+            hyper_step: 125,
+            controllers: vec![vec![Knob::Model, Knob::Ratio], vec![Knob::Policy], vec![Knob::Rollout]],
+            feature_progress: true,
+            feature_model_loss: true,
+            model_loss_range: [0.0, 0.01],
+            value_loss_range: [0.0, 100.0],
+            policy_shift_range: [0.0, 10.0],
+            return_range: [0.0, 3000.0],
+            value_loss_batch: 100_000,
+            policy_shift_window: 5000,
+            policy_shift_clip: 100.0,
+            initial_real_ratio: 0.05,
+            initial_policy_updates: 10,
+            initial_rollout_length: 1,
+            ratio_factor: 1.2,
+            policy_updates_min: 1,
+            policy_updates_max: 20,
+            rollout_max: 15,
+            reward_scale: 300.0,
+            model_decision_bonus: 0.05,
+        }
+    }
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            hidden: 256,
+            lr: 3e-4,
+            clip: 0.2,
+            episodes_per_stage: 10,
+            total_episodes: 100,
+            minibatch_size: 64,
+            updates_per_episode: 30,
+            epsilon_stages: 5,
+            value_baseline: false,
+            normalize_advantage: false,
+            baseline_runs: 3,
+        }
+    }
+}
+
+/// Names accepted by [`RunConfig::preset`].
+pub const PRESETS: &[&str] = &[
+    "paper-hopper",
+    "paper-ant",
+    "paper-humanoid",
+    "paper-hopperbullet",
+    "paper-walker2dbullet",
+    "paper-halfcheetahbullet",
+    "smoke",
+];
+
+impl RunConfig {
+    /// The named preset (DESIGN.md §4–7), or [`ConfigError::UnknownPreset`].
+    pub fn preset(name: &str) -> Result<Self> {
+        let mut c = RunConfig { preset: name.to_string(), ..RunConfig::default() };
+        match name {
+            "paper-hopper" => {}
+            "paper-ant" => {
+                c.env.name = "Ant".into();
+                c.sac.target_entropy = -4.0;
+                c.mbpo.fixed.rollout_epoch_end = 100;
+                c.mbpo.fixed.rollout_max = 25;
+                c.hyper.rollout_max = 25;
+                c.hyper.model_loss_range = [0.0, 1.0];
+                c.hyper.value_loss_range = [0.0, 20.0];
+                c.hyper.policy_shift_range = [0.0, 80.0];
+                c.mbpo.eval_epochs = 150;
+            }
+            "paper-humanoid" => {
+                c.env.name = "Humanoid".into();
+                c.sac.target_entropy = -2.0;
+                c.model.hidden = 400;
+                c.mbpo.rollout_every = 250;
+                c.mbpo.rollout_batch_size = 25_000;
+                c.mbpo.model_pool_epochs = 5;
+                c.mbpo.n_epochs = 100;
+                c.mbpo.eval_epochs = 300;
+                c.mbpo.fixed.rollout_epoch_end = 300;
+                c.mbpo.fixed.rollout_max = 25;
+                c.hyper.hyper_step = 500;
+                c.hyper.rollout_max = 25;
+                c.hyper.model_loss_range = [0.0, 1.0];
+                c.hyper.value_loss_range = [0.0, 100.0];
+                c.hyper.policy_shift_range = [0.0, 10.0];
+                c.learner.total_episodes = 200;
+            }
+            "paper-hopperbullet" => {
+                pybullet(&mut c, "HopperBullet", -1.0, [0.0, 0.03], [0.0, 50.0], [0.0, 10.0]);
+                c.mbpo.n_epochs = 30;
+                c.learner.total_episodes = 200;
+            }
+            "paper-walker2dbullet" => {
+                pybullet(&mut c, "Walker2dBullet", -3.0, [0.0, 0.03], [0.0, 100.0], [0.0, 50.0]);
+                c.mbpo.n_epochs = 50;
+                c.learner.total_episodes = 200;
+            }
+            "paper-halfcheetahbullet" => {
+                pybullet(&mut c, "HalfCheetahBullet", -3.0, [0.0, 0.06], [0.0, 100.0], [0.0, 50.0]);
+                c.mbpo.n_epochs = 20;
+                c.mbpo.eval_epochs = 50;
+                c.mbpo.fixed.policy_updates = 40;
+                c.learner.total_episodes = 100;
+            }
+            "smoke" => smoke(&mut c),
+            other => return Err(ConfigError::UnknownPreset(other.to_string())),
+        }
+        Ok(c)
+    }
+
+    /// Preset, then a TOML document of overrides, then `section.field=value` overrides.
+    pub fn resolve(preset: &str, toml_text: Option<&str>, overrides: &[String]) -> Result<Self> {
+        let base = Self::preset(preset)?;
+        let mut value = toml::Value::try_from(&base).map_err(|e| ConfigError::Toml(e.to_string()))?;
+        if let Some(text) = toml_text {
+            let file: toml::Value = toml::from_str(text).map_err(|e| ConfigError::Toml(e.to_string()))?;
+            merge(&mut value, file);
+        }
+        for item in overrides {
+            apply_override(&mut value, item)?;
+        }
+        let config: RunConfig = value.try_into().map_err(|e: toml::de::Error| ConfigError::Toml(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The config as TOML (written next to every checkpoint).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# config could not be rendered: {e}\n"))
+    }
+
+    /// Rejects out-of-range values, naming the field.
+    pub fn validate(&self) -> Result<()> {
+        let c = self;
+        check(!c.env.name.trim().is_empty(), "env.name", "must not be empty")?;
+        check(c.env.eval_episodes >= 1, "env.eval_episodes", "must be at least 1")?;
+        let m = &c.mbpo;
+        check(m.epoch_length >= 1, "mbpo.epoch_length", "must be at least 1")?;
+        check(m.n_epochs >= 1, "mbpo.n_epochs", "must be at least 1")?;
+        check(m.eval_epochs >= 1, "mbpo.eval_epochs", "must be at least 1")?;
+        check(m.rollout_every >= 1, "mbpo.rollout_every", "must be at least 1")?;
+        check(m.rollout_batch_size >= 1, "mbpo.rollout_batch_size", "must be at least 1")?;
+        check(m.model_pool_epochs >= 1, "mbpo.model_pool_epochs", "must be at least 1")?;
+        check(m.fixed_model_train_every >= 1, "mbpo.fixed_model_train_every", "must be at least 1")?;
+        let needed = m.init_exploration_steps as u64 + m.epoch_length as u64 * m.eval_epochs.max(m.n_epochs) as u64;
+        check(
+            m.real_buffer_capacity as u64 >= m.init_exploration_steps as u64 + m.epoch_length as u64,
+            "mbpo.real_buffer_capacity",
+            &format!("must hold at least the exploration steps and one epoch (a run takes {needed})"),
+        )?;
+        check(in_ratio(m.fixed.real_ratio), "mbpo.fixed.real_ratio", "must be in (0, 1]")?;
+        check(m.fixed.policy_updates >= 1, "mbpo.fixed.policy_updates", "must be at least 1")?;
+        check(m.fixed.rollout_min >= 1, "mbpo.fixed.rollout_min", "must be at least 1")?;
+        check(m.fixed.rollout_max >= m.fixed.rollout_min, "mbpo.fixed.rollout_max", "must be >= rollout_min")?;
+        let s = &c.sac;
+        check(!s.hidden.is_empty() && s.hidden.iter().all(|&h| h >= 1), "sac.hidden", "needs at least one layer, each >= 1")?;
+        check(positive(s.lr), "sac.lr", "must be positive and finite")?;
+        check(s.batch_size >= 1, "sac.batch_size", "must be at least 1")?;
+        check((0.0..=1.0).contains(&s.gamma), "sac.gamma", "must be in [0, 1]")?;
+        check(s.tau > 0.0 && s.tau <= 1.0, "sac.tau", "must be in (0, 1]")?;
+        check(s.target_entropy.is_finite(), "sac.target_entropy", "must be finite")?;
+        check(s.init_alpha > 0.0 && s.init_alpha.is_finite(), "sac.init_alpha", "must be positive")?;
+        let md = &c.model;
+        check(md.ensemble_size >= 1, "model.ensemble_size", "must be at least 1")?;
+        check(md.elites >= 1 && md.elites <= md.ensemble_size, "model.elites", "must be in [1, ensemble_size]")?;
+        check(md.hidden >= 1, "model.hidden", "must be at least 1")?;
+        check(md.hidden_layers >= 1, "model.hidden_layers", "must be at least 1")?;
+        check(
+            md.weight_decay.len() == md.hidden_layers as usize + 1,
+            "model.weight_decay",
+            "needs one value per linear layer (hidden_layers + 1)",
+        )?;
+        check(md.weight_decay.iter().all(|w| *w >= 0.0 && w.is_finite()), "model.weight_decay", "values must be >= 0")?;
+        check(positive(md.lr), "model.lr", "must be positive and finite")?;
+        check(md.holdout_ratio > 0.0 && md.holdout_ratio < 1.0, "model.holdout_ratio", "must be in (0, 1)")?;
+        check(md.batch_size >= 1, "model.batch_size", "must be at least 1")?;
+        check(md.patience >= 1, "model.patience", "must be at least 1")?;
+        let h = &c.hyper;
+        check(h.hyper_step >= 1, "hyper.hyper_step", "must be at least 1")?;
+        check(m.epoch_length % h.hyper_step == 0, "hyper.hyper_step", "must divide mbpo.epoch_length")?;
+        check(!h.controllers.is_empty(), "hyper.controllers", "needs at least one controller")?;
+        check(h.controllers.iter().all(|c| !c.is_empty()), "hyper.controllers", "a controller needs at least one knob")?;
+        let mut seen = Vec::new();
+        for knob in h.controllers.iter().flatten() {
+            check(!seen.contains(knob), "hyper.controllers", &format!("{knob:?} is scheduled twice"))?;
+            seen.push(*knob);
+        }
+        for (name, range) in [
+            ("hyper.model_loss_range", h.model_loss_range),
+            ("hyper.value_loss_range", h.value_loss_range),
+            ("hyper.policy_shift_range", h.policy_shift_range),
+            ("hyper.return_range", h.return_range),
+        ] {
+            check(range[0].is_finite() && range[1].is_finite() && range[1] > range[0], name, "needs finite lo < hi")?;
+        }
+        check(h.value_loss_batch >= 1, "hyper.value_loss_batch", "must be at least 1")?;
+        check(h.policy_shift_window >= 1, "hyper.policy_shift_window", "must be at least 1")?;
+        check(h.policy_shift_clip > 0.0, "hyper.policy_shift_clip", "must be positive")?;
+        check(in_ratio(h.initial_real_ratio), "hyper.initial_real_ratio", "must be in (0, 1]")?;
+        check(h.ratio_factor > 1.0 && h.ratio_factor.is_finite(), "hyper.ratio_factor", "must be > 1")?;
+        check(h.policy_updates_min >= 1, "hyper.policy_updates_min", "must be at least 1")?;
+        check(h.policy_updates_max >= h.policy_updates_min, "hyper.policy_updates_max", "must be >= policy_updates_min")?;
+        check(
+            (h.policy_updates_min..=h.policy_updates_max).contains(&h.initial_policy_updates),
+            "hyper.initial_policy_updates",
+            "must be within [policy_updates_min, policy_updates_max]",
+        )?;
+        check(h.rollout_max >= 1, "hyper.rollout_max", "must be at least 1")?;
+        check(
+            (1..=h.rollout_max).contains(&h.initial_rollout_length),
+            "hyper.initial_rollout_length",
+            "must be within [1, rollout_max]",
+        )?;
+        check(h.reward_scale > 0.0, "hyper.reward_scale", "must be positive")?;
+        check(h.model_decision_bonus.is_finite(), "hyper.model_decision_bonus", "must be finite")?;
+        let l = &c.learner;
+        check(l.hidden >= 1, "learner.hidden", "must be at least 1")?;
+        check(positive(l.lr), "learner.lr", "must be positive and finite")?;
+        check(l.clip > 0.0 && l.clip < 1.0, "learner.clip", "must be in (0, 1)")?;
+        check(l.episodes_per_stage >= 1, "learner.episodes_per_stage", "must be at least 1")?;
+        check(l.total_episodes >= l.episodes_per_stage, "learner.total_episodes", "must be >= episodes_per_stage")?;
+        check(l.minibatch_size >= 1, "learner.minibatch_size", "must be at least 1")?;
+        check(l.baseline_runs >= 1, "learner.baseline_runs", "must be at least 1")?;
+        Ok(())
+    }
+}
+
+fn pybullet(c: &mut RunConfig, env: &str, entropy: f32, model: [f32; 2], value: [f32; 2], shift: [f32; 2]) {
+    c.env.name = env.into();
+    c.sac.target_entropy = entropy;
+    c.hyper.controllers = vec![vec![Knob::Model, Knob::Policy, Knob::Ratio]];
+    c.hyper.model_loss_range = model;
+    c.hyper.value_loss_range = value;
+    c.hyper.policy_shift_range = shift;
+    // The PyBullet runs keep k = 1 and use no ε-greedy exploration.
+    c.hyper.rollout_max = 1;
+    c.mbpo.fixed.rollout_max = 1;
+    c.learner.epsilon_stages = 0;
+}
+
+/// A run of the whole pipeline in minutes on 2 cores.
+fn smoke(c: &mut RunConfig) {
+    c.env.name = "InvertedPendulum-v5".into();
+    c.env.eval_episodes = 2;
+    c.sac.hidden = vec![64, 64];
+    c.sac.batch_size = 64;
+    c.sac.target_entropy = -1.0;
+    c.model.ensemble_size = 3;
+    c.model.elites = 2;
+    c.model.hidden = 32;
+    c.model.hidden_layers = 2;
+    c.model.weight_decay = vec![2.5e-5, 5e-5, 1e-4];
+    c.model.batch_size = 64;
+    c.model.max_train_epochs = 5;
+    c.mbpo.epoch_length = 200;
+    c.mbpo.n_epochs = 2;
+    c.mbpo.eval_epochs = 3;
+    c.mbpo.init_exploration_steps = 200;
+    c.mbpo.real_buffer_capacity = 10_000;
+    c.mbpo.rollout_every = 50;
+    c.mbpo.rollout_batch_size = 256;
+    c.mbpo.fixed_model_train_every = 100;
+    c.mbpo.fixed = FixedSchedule {
+        real_ratio: 0.5,
+        policy_updates: 2,
+        rollout_epoch_start: 0,
+        rollout_epoch_end: 2,
+        rollout_min: 1,
+        rollout_max: 3,
+    };
+    c.hyper.hyper_step = 50;
+    c.hyper.rollout_max = 3;
+    c.hyper.initial_real_ratio = 0.5;
+    c.hyper.initial_policy_updates = 2;
+    c.hyper.policy_updates_max = 4;
+    c.hyper.value_loss_batch = 1000;
+    c.hyper.policy_shift_window = 200;
+    c.hyper.return_range = [0.0, 1000.0];
+    c.hyper.model_loss_range = [0.0, 0.1];
+    c.learner.hidden = 32;
+    c.learner.episodes_per_stage = 2;
+    c.learner.total_episodes = 4;
+    c.learner.minibatch_size = 8;
+    c.learner.updates_per_episode = 5;
+    c.learner.epsilon_stages = 2;
+    c.learner.baseline_runs = 1;
+}
+
+fn check(ok: bool, field: &str, reason: &str) -> Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid { field: field.to_string(), reason: reason.to_string() })
+    }
+}
+
+fn in_ratio(x: f32) -> bool {
+    x > 0.0 && x <= 1.0
+}
+
+fn positive(x: f64) -> bool {
+    x > 0.0 && x.is_finite()
+}
+
+fn merge(base: &mut toml::Value, overlay: toml::Value) {
+    match (base, overlay) {
+        (toml::Value::Table(base), toml::Value::Table(overlay)) => {
+            for (key, value) in overlay {
+                match base.get_mut(&key) {
+                    Some(existing) => merge(existing, value),
+                    None => {
+                        base.insert(key, value);
+                    }
+                }
+            }
+        }
+        (slot, value) => *slot = value,
+    }
+}
+
+/// Applies `a.b.c=value`, where value is TOML (`0.1`, `true`, `"Hopper"`, `[64, 64]`)
+/// or, failing that, a bare string.
+fn apply_override(root: &mut toml::Value, item: &str) -> Result<()> {
+    let (path, raw) = item
+        .split_once('=')
+        .ok_or_else(|| ConfigError::Override(format!("`{item}` is not of the form section.field=value")))?;
+    let path = path.trim();
+    let raw = raw.trim();
+    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let mut node = root;
+    let parts: Vec<&str> = path.split('.').collect();
+    for (i, part) in parts.iter().enumerate() {
+        let table = node
+            .as_table_mut()
+            .ok_or_else(|| ConfigError::Override(format!("`{path}`: `{part}` is not inside a section")))?;
+        if i + 1 == parts.len() {
+            if !table.contains_key(*part) {
+                return Err(ConfigError::Invalid { field: path.to_string(), reason: "no such field".into() });
+            }
+            table.insert(part.to_string(), value);
+            return Ok(());
+        }
+        node = table
+            .get_mut(*part)
+            .ok_or_else(|| ConfigError::Invalid { field: path.to_string(), reason: "no such section".into() })?;
+    }
+    Err(ConfigError::Override(format!("`{item}` names no field")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_preset_is_valid() {
+        for name in PRESETS {
+            RunConfig::preset(name).unwrap().validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+    }
+
+    #[test]
+    fn paper_numbers_are_exact() {
+        let hopper = RunConfig::preset("paper-hopper").unwrap();
+        assert_eq!(hopper.model.ensemble_size, 7);
+        assert_eq!(hopper.model.elites, 5);
+        assert_eq!(hopper.model.hidden, 200);
+        assert_eq!(hopper.model.weight_decay, vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4]);
+        assert_eq!(hopper.hyper.hyper_step, 125);
+        assert_eq!(hopper.hyper.controllers.len(), 3);
+        assert_eq!(hopper.mbpo.fixed.rollout_length(20), 1);
+        assert_eq!(hopper.mbpo.fixed.rollout_length(150), 15);
+        assert_eq!(hopper.mbpo.fixed.rollout_length(85), 8);
+        let humanoid = RunConfig::preset("paper-humanoid").unwrap();
+        assert_eq!((humanoid.hyper.hyper_step, humanoid.model.hidden, humanoid.mbpo.model_pool_epochs), (500, 400, 5));
+        assert_eq!((humanoid.mbpo.rollout_every, humanoid.mbpo.rollout_batch_size), (250, 25_000));
+        let cheetah = RunConfig::preset("paper-halfcheetahbullet").unwrap();
+        assert_eq!(cheetah.hyper.controllers, vec![vec![Knob::Model, Knob::Policy, Knob::Ratio]]);
+        assert_eq!((cheetah.mbpo.fixed.policy_updates, cheetah.learner.epsilon_stages), (40, 0));
+        assert_eq!(cheetah.hyper.model_loss_range, [0.0, 0.06]);
+    }
+
+    #[test]
+    fn overrides_and_toml_apply_in_order() {
+        let toml_text = "[sac]\nbatch_size = 128\n[env]\nname = \"Walker2d-v5\"\n";
+        let c = RunConfig::resolve(
+            "smoke",
+            Some(toml_text),
+            &["sac.batch_size=32".into(), "hyper.controllers=[[\"model\"]]".into(), "env.name=Ant".into()],
+        )
+        .unwrap();
+        assert_eq!(c.sac.batch_size, 32);
+        assert_eq!(c.env.name, "Ant");
+        assert_eq!(c.hyper.controllers, vec![vec![Knob::Model]]);
+    }
+
+    #[test]
+    fn invalid_values_name_the_field() {
+        for (item, field) in [
+            ("hyper.initial_real_ratio=1.5", "hyper.initial_real_ratio"),
+            ("mbpo.fixed.real_ratio=0.0", "mbpo.fixed.real_ratio"),
+            ("model.elites=9", "model.elites"),
+            ("sac.nonexistent=1", "sac.nonexistent"),
+            ("hyper.hyper_step=7", "hyper.hyper_step"),
+        ] {
+            match RunConfig::resolve("paper-hopper", None, &[item.to_string()]) {
+                Err(ConfigError::Invalid { field: f, .. }) => assert_eq!(f, field, "{item}"),
+                other => panic!("{item}: expected an Invalid error, got {other:?}"),
+            }
+        }
+        assert!(matches!(
+            RunConfig::resolve("paper-hopper", None, &["sac.batch_size=-3".into()]),
+            Err(ConfigError::Toml(_))
+        ));
+        assert!(matches!(RunConfig::preset("paper-cartpole"), Err(ConfigError::UnknownPreset(_))));
+    }
+
+    #[test]
+    fn config_round_trips_through_toml() {
+        let c = RunConfig::preset("paper-ant").unwrap();
+        let back = RunConfig::resolve("paper-hopper", Some(&c.to_toml()), &[]).unwrap();
+        assert_eq!(back, c);
+    }
+}

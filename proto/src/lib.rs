@@ -1,0 +1,18 @@
+//! AutoMBPO wire protocol: messages, key expressions, codec and run configuration.
+//!
+//! No Zenoh runtime and no tensors here, so every process (and the Python env
+//! server, through `WIRE.md` and the golden vectors) agrees on one definition.
+
+pub mod codec;
+pub mod connect;
+pub mod config;
+pub mod error;
+pub mod keys;
+pub mod messages;
+pub mod metrics;
+
+pub use codec::{decode, decode_reply, encode, Message, FORMAT_VERSION};
+pub use config::{Knob, RunConfig};
+pub use error::{ConfigError, DecodeError};
+pub use messages::*;
+pub use metrics::MetricsRecord;

@@ -1,0 +1,320 @@
+//! Every message of the data flow in DESIGN.md §2, as serde types.
+//!
+//! The byte layout is specified in `proto/WIRE.md`; [`crate::codec`] frames
+//! these bodies. Numeric arrays are [`F32s`]: contiguous little-endian `f32`.
+
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+use crate::config::RunConfig;
+
+/// A numeric array on the wire: `u64` byte length, then raw little-endian `f32`s.
+///
+/// In human-readable formats (the golden index, metrics) it is a plain number array.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct F32s(pub Vec<f32>);
+
+impl F32s {
+    pub fn as_slice(&self) -> &[f32] {
+        &self.0
+    }
+
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+}
+
+impl From<Vec<f32>> for F32s {
+    fn from(values: Vec<f32>) -> Self {
+        F32s(values)
+    }
+}
+
+impl Serialize for F32s {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        if serializer.is_human_readable() {
+            return self.0.serialize(serializer);
+        }
+        let mut bytes = Vec::with_capacity(self.0.len() * 4);
+        for value in &self.0 {
+            bytes.extend_from_slice(&value.to_le_bytes());
+        }
+        serializer.serialize_bytes(&bytes)
+    }
+}
+
+impl<'de> Deserialize<'de> for F32s {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        if deserializer.is_human_readable() {
+            return Vec::<f32>::deserialize(deserializer).map(F32s);
+        }
+        struct BytesVisitor;
+        impl<'de> serde::de::Visitor<'de> for BytesVisitor {
+            type Value = F32s;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("little-endian f32 bytes")
+            }
+            fn visit_bytes<E: serde::de::Error>(self, bytes: &[u8]) -> Result<F32s, E> {
+                if bytes.len() % 4 != 0 {
+                    return Err(E::custom(format!("f32 array of {} bytes is not a multiple of 4", bytes.len())));
+                }
+                Ok(F32s(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()))
+            }
+            fn visit_byte_buf<E: serde::de::Error>(self, bytes: Vec<u8>) -> Result<F32s, E> {
+                self.visit_bytes(&bytes)
+            }
+        }
+        deserializer.deserialize_bytes(BytesVisitor)
+    }
+}
+
+/// Why a request failed. The index is the wire value (WIRE.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ErrorCode {
+    Malformed,
+    VersionMismatch,
+    WrongKind,
+    TooLarge,
+    UnknownEnv,
+    UnknownHandle,
+    BadAction,
+    Full,
+    Closed,
+    NeedsReset,
+    InvalidArgument,
+    Internal,
+    NotAssigned,
+    Unavailable,
+}
+
+/// The reply to any request that could not be served.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorReply {
+    pub code: ErrorCode,
+    pub message: String,
+}
+
+impl std::fmt::Display for ErrorReply {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:?}: {}", self.code, self.message)
+    }
+}
+
+// ---- learner: assignments -------------------------------------------------
+
+/// What a hyper-episode is run for (DESIGN.md §6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RunMode {
+    /// Controller actions; the trajectory trains the controller.
+    Train,
+    /// Controller actions over the long evaluation run.
+    Eval,
+    /// Plain MBPO schedule of the preset (baseline curves, comparisons).
+    Fixed,
+}
+
+/// A worker slot asking for work.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AssignRequest {
+    pub worker: String,
+    pub slot: u32,
+}
+
+/// One hyper-episode to run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Assignment {
+    pub run: String,
+    pub episode: u64,
+    /// Nonce of this attempt: a re-assigned episode gets a new one.
+    pub attempt: u64,
+    pub mode: RunMode,
+    pub seed: u64,
+    /// ε-greedy exploration rate the learner applies to this episode's actions.
+    pub epsilon: f32,
+    /// Epochs to run (n_epochs for train/fixed, eval_epochs for eval).
+    pub n_epochs: u32,
+    pub config: RunConfig,
+    /// Plain-MBPO mean return per epoch (empty in fixed mode).
+    pub baseline: F32s,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum AssignReply {
+    Assigned(Box<Assignment>),
+    /// Nothing to hand out now (stage full, PPO update running).
+    Wait { retry_after_ms: u32 },
+    /// The run is over: the worker exits.
+    Finished,
+}
+
+// ---- learner: hyper-actions -----------------------------------------------
+
+/// Hyper-state of one hyper-step: one state vector per controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActRequest {
+    pub episode: u64,
+    pub attempt: u64,
+    pub hyper_step: u32,
+    pub states: Vec<F32s>,
+}
+
+/// One controller's decision: an action index per head and their joint log-prob.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControllerAction {
+    pub heads: Vec<u32>,
+    pub logp: f32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActReply {
+    pub actions: Vec<ControllerAction>,
+    pub policy_version: u64,
+}
+
+// ---- learner: trajectories ------------------------------------------------
+
+/// One hyper-step as the worker lived it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HyperStep {
+    pub epoch: u32,
+    /// Real environment steps taken when this hyper-step began.
+    pub env_steps: u64,
+    pub states: Vec<F32s>,
+    pub actions: Vec<ControllerAction>,
+    /// False when the learner did not answer and the previous values were kept.
+    pub answered: bool,
+    pub policy_version: u64,
+    pub reward: f32,
+    /// Hyperparameters in force after the action was applied.
+    pub real_ratio: f32,
+    pub policy_updates: u32,
+    pub rollout_length: u32,
+    pub model_trained: bool,
+}
+
+/// A finished (or, after SIGTERM, incomplete) hyper-episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    pub run: String,
+    pub episode: u64,
+    pub attempt: u64,
+    pub worker: String,
+    pub mode: RunMode,
+    pub env: String,
+    pub seed: u64,
+    /// False when the run was stopped before its last epoch.
+    pub complete: bool,
+    pub steps: Vec<HyperStep>,
+    /// Deterministic evaluation return at the end of each epoch.
+    pub epoch_returns: F32s,
+    /// Env-server failures survived (env re-made on another server).
+    pub env_failovers: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SubmitRequest {
+    pub trajectory: Trajectory,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SubmitStatus {
+    /// Persisted and counted.
+    Accepted,
+    /// Already counted earlier (a retried submit whose ack was lost).
+    Duplicate,
+    /// The attempt was superseded (re-assigned); kept on disk, not counted.
+    Stale,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SubmitAck {
+    pub episode: u64,
+    pub attempt: u64,
+    pub status: SubmitStatus,
+}
+
+// ---- env servers ----------------------------------------------------------
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvMakeRequest {
+    pub client: String,
+    pub env: String,
+    pub seed: Option<u64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvMakeReply {
+    pub handle: u64,
+    pub env: String,
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    pub act_low: F32s,
+    pub act_high: F32s,
+    pub max_episode_steps: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvResetRequest {
+    pub handle: u64,
+    pub seed: Option<u64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvResetReply {
+    pub handle: u64,
+    pub obs: F32s,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvStepRequest {
+    pub handle: u64,
+    pub action: F32s,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvStepReply {
+    pub handle: u64,
+    pub obs: F32s,
+    pub reward: f32,
+    pub terminated: bool,
+    pub truncated: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvStepManyRequest {
+    pub steps: Vec<EnvStepRequest>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum StepResult {
+    Ok(EnvStepReply),
+    Err(ErrorReply),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvStepManyReply {
+    pub results: Vec<StepResult>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvCloseRequest {
+    pub handle: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvCloseReply {
+    pub handle: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvStatusRequest {}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvStatusReply {
+    pub server: String,
+    pub envs_open: u32,
+    pub max_envs: u32,
+}

@@ -1,0 +1,181 @@
+//! `bench-act`: latency of the action server under many concurrent workers.
+//!
+//! Starts a real learner on a loopback endpoint, then `workers` simulated
+//! workers (spread over a few client sessions) each take an assignment and
+//! send hyper-states back to back, timing every query/reply.
+
+use std::time::{Duration, Instant};
+
+use autombpo_proto::connect::{ZenohArgs, ZenohMode};
+use autombpo_proto::keys::RunKeys;
+use autombpo_proto::*;
+use serde::Serialize;
+use tokio_util::sync::CancellationToken;
+
+use crate::coordinator::Plan;
+use crate::error::{Error, Result};
+use crate::server::{open_session, run, LearnerSettings};
+use crate::store::{Baseline, RunDir};
+
+const WARMUP: usize = 3;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ActBenchReport {
+    pub figure: &'static str,
+    pub workers: usize,
+    pub interval_ms: f64,
+    pub requests: usize,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub mean_ms: f64,
+    pub answers_per_sec: f64,
+    pub errors: usize,
+}
+
+/// Runs the benchmark on `preset`'s controller shapes; `port` must be free.
+///
+/// Each simulated worker sends one hyper-state every `interval` (a real worker
+/// sends one every τ real steps, seconds apart); `Duration::ZERO` sends back to
+/// back, which measures saturation throughput rather than latency.
+pub async fn bench_act(
+    preset: &str,
+    workers: usize,
+    requests_per_worker: usize,
+    interval: Duration,
+    port: u16,
+) -> Result<ActBenchReport> {
+    let mut config = RunConfig::preset(preset)?;
+    config.learner.episodes_per_stage = workers as u32;
+    config.learner.total_episodes = workers as u32;
+    let run_dir = std::env::temp_dir().join(format!("autombpo-bench-act-{}", std::process::id()));
+    let dir = RunDir::open(&run_dir)?;
+    dir.write_baseline(&Baseline {
+        preset: preset.into(),
+        env: config.env.name.clone(),
+        curve: vec![0.0; config.mbpo.n_epochs as usize],
+        runs: vec![],
+    })?;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let settings = LearnerSettings {
+        run: "bench".into(),
+        id: "bench-learner".into(),
+        run_dir: run_dir.clone(),
+        config: config.clone(),
+        plan: Plan::Train,
+        zenoh: ZenohArgs::loopback(ZenohMode::Router, &[], std::slice::from_ref(&endpoint)),
+        baseline: None,
+        controller: None,
+        resume: false,
+        seed: 0,
+        max_payload: codec::DEFAULT_MAX_PAYLOAD,
+        linger: Duration::from_secs(1),
+    };
+    let shutdown = CancellationToken::new();
+    let learner = tokio::spawn(run(settings, shutdown.clone()));
+    let keys = RunKeys::new("bench")?;
+    let client_args = ZenohArgs::loopback(ZenohMode::Client, &[endpoint], &[]);
+    let mut sessions = Vec::new();
+    for _ in 0..4 {
+        sessions.push(open_with_retry(&client_args).await?);
+    }
+    let assignments = wait_for_assignments(&sessions[0], &keys, workers).await?;
+    let state_dim = config.hyper.state_dim();
+    let n_controllers = config.hyper.controllers.len();
+    let started = Instant::now();
+    let mut tasks = Vec::new();
+    for (i, assignment) in assignments.into_iter().enumerate() {
+        let session = sessions[i % sessions.len()].clone();
+        let key = keys.act();
+        tasks.push(tokio::spawn(async move {
+            let mut latencies = Vec::with_capacity(requests_per_worker);
+            let mut errors = 0usize;
+            // Spread the workers' phases over one interval, as independent workers are.
+            let phase = interval.mul_f64(i as f64 / workers as f64);
+            let mut next = tokio::time::Instant::now() + phase;
+            for step in 0..requests_per_worker {
+                tokio::time::sleep_until(next).await;
+                next += interval;
+                let states = (0..n_controllers).map(|c| F32s(vec![(c + step) as f32 * 0.01; state_dim])).collect();
+                let request = ActRequest {
+                    episode: assignment.episode,
+                    attempt: assignment.attempt,
+                    hyper_step: step as u32,
+                    states,
+                };
+                let sent = Instant::now();
+                match query_once::<ActReply>(&session, &key, codec::encode(&request)).await {
+                    // The first queries of a worker set up Zenoh routes; they are warm-up.
+                    Ok(_) if step < WARMUP => {}
+                    Ok(_) => latencies.push(sent.elapsed().as_secs_f64() * 1e3),
+                    Err(_) => errors += 1,
+                }
+            }
+            (latencies, errors)
+        }));
+    }
+    let mut latencies = Vec::new();
+    let mut errors = 0;
+    for task in tasks {
+        let (l, e) = task.await.map_err(|e| Error::Usage(e.to_string()))?;
+        latencies.extend(l);
+        errors += e;
+    }
+    let elapsed = started.elapsed().as_secs_f64();
+    shutdown.cancel();
+    let _ = learner.await;
+    for session in sessions {
+        let _ = session.close().await;
+    }
+    let _ = std::fs::remove_dir_all(&run_dir);
+    latencies.sort_by(|a, b| a.total_cmp(b));
+    let pct = |p: f64| latencies.get(((latencies.len() as f64 * p) as usize).min(latencies.len().saturating_sub(1)));
+    Ok(ActBenchReport {
+        figure: "learner_act_latency",
+        workers,
+        interval_ms: interval.as_secs_f64() * 1e3,
+        requests: latencies.len(),
+        p50_ms: pct(0.5).copied().unwrap_or(f64::NAN),
+        p99_ms: pct(0.99).copied().unwrap_or(f64::NAN),
+        mean_ms: latencies.iter().sum::<f64>() / latencies.len().max(1) as f64,
+        answers_per_sec: latencies.len() as f64 / elapsed,
+        errors,
+    })
+}
+
+/// Client sessions fail to open until the learner listens: retry for a while.
+async fn open_with_retry(args: &ZenohArgs) -> Result<zenoh::Session> {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        match open_session(args).await {
+            Ok(session) => return Ok(session),
+            Err(e) if Instant::now() > deadline => return Err(e),
+            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
+    }
+}
+
+async fn wait_for_assignments(session: &zenoh::Session, keys: &RunKeys, n: usize) -> Result<Vec<Assignment>> {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut out = Vec::with_capacity(n);
+    while out.len() < n {
+        if Instant::now() > deadline {
+            return Err(Error::Usage(format!("only {} of {n} assignments within 30 s", out.len())));
+        }
+        let request = AssignRequest { worker: format!("bench{}", out.len()), slot: 0 };
+        match query_once::<AssignReply>(session, &keys.assign(), codec::encode(&request)).await {
+            Ok(AssignReply::Assigned(a)) => out.push(*a),
+            _ => tokio::time::sleep(Duration::from_millis(50)).await,
+        }
+    }
+    Ok(out)
+}
+
+async fn query_once<M: Message>(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Result<M> {
+    let replies = session.get(key).payload(payload).timeout(Duration::from_secs(5)).await.map_err(Error::zenoh)?;
+    let reply = replies.recv_async().await.map_err(|_| Error::Zenoh(format!("no reply on {key}")))?;
+    let sample = reply.result().map_err(|e| Error::Zenoh(format!("error reply on {key}: {e:?}")))?;
+    match decode_reply::<M>(&sample.payload().to_bytes())? {
+        Ok(message) => Ok(message),
+        Err(e) => Err(Error::Usage(e.to_string())),
+    }
+}

@@ -1,0 +1,13 @@
+//! AutoMBPO learner: the PPO hyper-controller ([`controller`]), the run
+//! coordinator ([`coordinator`]), persistence ([`store`]) and the Zenoh
+//! process around them ([`server`]).
+
+pub mod bench;
+pub mod controller;
+pub mod coordinator;
+pub mod error;
+pub mod server;
+pub mod store;
+
+pub use error::{Error, Result};
+pub use server::{run, LearnerSettings};

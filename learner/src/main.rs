@@ -1,0 +1,212 @@
+//! `autombpo-learner`: train, baseline, eval and bench-act.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use autombpo_learner::coordinator::Plan;
+use autombpo_learner::server::resolve_controller;
+use autombpo_learner::store::RunDir;
+use autombpo_learner::LearnerSettings;
+use autombpo_proto::codec::DEFAULT_MAX_PAYLOAD;
+use autombpo_proto::connect::ZenohArgs;
+use autombpo_proto::RunConfig;
+use clap::{Args, Parser, Subcommand};
+use tokio_util::sync::CancellationToken;
+
+#[derive(Parser)]
+#[command(version, about = "AutoMBPO learner: PPO hyper-controller, action server and run coordinator")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train the hyper-controller (needs a baseline curve).
+    Train {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Continue the run in this directory from its last stage.
+        #[arg(long, conflicts_with = "run_dir")]
+        resume: Option<PathBuf>,
+        /// Reward baseline file (default: <run-dir>/baseline.json).
+        #[arg(long)]
+        baseline: Option<PathBuf>,
+        /// Start from this controller checkpoint (transfer).
+        #[arg(long)]
+        controller: Option<PathBuf>,
+    },
+    /// Run K plain-MBPO episodes and store their mean per-epoch curve.
+    Baseline {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Number of plain-MBPO runs to average (default: the preset's).
+        #[arg(long)]
+        runs: Option<u32>,
+    },
+    /// Run MBPO with a trained controller and with the fixed schedule on the same seeds.
+    Eval {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Controller: D/best, D/current, D (its best) or a checkpoint file.
+        #[arg(long)]
+        controller: PathBuf,
+        /// Comma-separated seeds.
+        #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
+        seeds: Vec<u64>,
+        /// Reward baseline file (default: <run-dir>/baseline.json).
+        #[arg(long)]
+        baseline: Option<PathBuf>,
+    },
+    /// Latency of the action server under many concurrent simulated workers.
+    BenchAct {
+        #[arg(long, default_value_t = 256)]
+        workers: usize,
+        #[arg(long, default_value_t = 50)]
+        requests: usize,
+        /// Milliseconds between one worker's requests (0: back to back, saturation).
+        #[arg(long, default_value_t = 100)]
+        interval_ms: u64,
+        #[arg(long, default_value = "paper-hopper")]
+        preset: String,
+        #[arg(long, default_value_t = 17447)]
+        port: u16,
+    },
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Preset: paper-hopper, paper-ant, paper-humanoid, paper-hopperbullet, paper-walker2dbullet,
+    /// paper-halfcheetahbullet or smoke.
+    #[arg(long, default_value = "smoke")]
+    preset: String,
+    /// TOML file of config overrides.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Config override section.field=value (repeatable).
+    #[arg(long = "set")]
+    set: Vec<String>,
+    /// Run directory (default: runs/<run>).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Run name (key expressions).
+    #[arg(long, default_value = "autombpo")]
+    run: String,
+    /// Learner id (liveliness, metrics).
+    #[arg(long, default_value = "learner")]
+    id: String,
+    /// Seed base: episode i runs with seed + i.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Largest accepted request payload in bytes.
+    #[arg(long, default_value_t = DEFAULT_MAX_PAYLOAD)]
+    max_payload: usize,
+    /// Seconds to keep answering "finished" after the run ends.
+    #[arg(long, default_value_t = 5)]
+    linger_secs: u64,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+impl RunArgs {
+    fn settings(&self, plan: Plan) -> anyhow::Result<LearnerSettings> {
+        let toml_text = match &self.config {
+            Some(path) => Some(std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?),
+            None => None,
+        };
+        let config = RunConfig::resolve(&self.preset, toml_text.as_deref(), &self.set)?;
+        Ok(LearnerSettings {
+            run: self.run.clone(),
+            id: self.id.clone(),
+            run_dir: self.run_dir.clone().unwrap_or_else(|| PathBuf::from("runs").join(&self.run)),
+            config,
+            plan,
+            zenoh: self.zenoh.clone(),
+            baseline: None,
+            controller: None,
+            resume: false,
+            seed: self.seed,
+            max_payload: self.max_payload,
+            linger: Duration::from_secs(self.linger_secs),
+        })
+    }
+}
+
+fn resume_settings(run: &RunArgs, dir: PathBuf) -> anyhow::Result<LearnerSettings> {
+    let store = RunDir::open(&dir)?;
+    let text = store.read_config()?;
+    let config = RunConfig::resolve("paper-hopper", Some(&text), &run.set)?;
+    let state = store.read_state()?.with_context(|| format!("{} has no state.json to resume from", dir.display()))?;
+    let mut settings = run.settings(Plan::Train)?;
+    settings.config = config;
+    settings.run_dir = dir;
+    settings.resume = true;
+    if !state.run.is_empty() {
+        settings.run = state.run;
+    }
+    settings.seed = state.seed;
+    Ok(settings)
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn,zenoh_transport=warn".into()),
+        )
+        .init();
+    let cli = Cli::parse();
+    let settings = match cli.command {
+        Command::Train { run, resume, baseline, controller } => {
+            let mut settings = match resume {
+                Some(dir) => resume_settings(&run, dir)?,
+                None => run.settings(Plan::Train)?,
+            };
+            settings.baseline = baseline;
+            settings.controller = controller.map(|p| resolve_controller(&p));
+            settings
+        }
+        Command::Baseline { run, runs } => {
+            let mut settings = run.settings(Plan::Baseline { runs: 1 })?;
+            let runs = runs.unwrap_or(settings.config.learner.baseline_runs);
+            if runs == 0 {
+                bail!("--runs must be at least 1");
+            }
+            settings.plan = Plan::Baseline { runs };
+            settings
+        }
+        Command::Eval { run, controller, seeds, baseline } => {
+            if seeds.is_empty() {
+                bail!("--seeds needs at least one seed");
+            }
+            let mut settings = run.settings(Plan::Eval { seeds })?;
+            let controller = resolve_controller(&controller);
+            if !controller.exists() {
+                bail!("controller checkpoint {} does not exist", controller.display());
+            }
+            settings.controller = Some(controller);
+            settings.baseline = baseline;
+            settings
+        }
+        Command::BenchAct { workers, requests, interval_ms, preset, port } => {
+            let interval = Duration::from_millis(interval_ms);
+            let report = autombpo_learner::bench::bench_act(&preset, workers, requests, interval, port).await?;
+            println!("{}", serde_json::to_string(&report)?);
+            return Ok(());
+        }
+    };
+    let shutdown = CancellationToken::new();
+    let signal = shutdown.clone();
+    tokio::spawn(async move {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
+        }
+        signal.cancel();
+    });
+    autombpo_learner::run(settings, shutdown).await?;
+    Ok(())
+}

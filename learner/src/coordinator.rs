@@ -244,11 +244,8 @@ impl Coordinator {
     pub fn restore(&mut self, trajectories: Vec<Trajectory>) -> usize {
         let mut restored = 0;
         for t in trajectories {
-            if t.run == self.run
-                && self.specs.contains_key(&t.episode)
-                && t.complete
-                && !self.done.contains_key(&t.episode)
-            {
+            let planned = self.specs.get(&t.episode).is_some_and(|spec| spec.mode == t.mode && spec.seed == t.seed);
+            if t.run == self.run && planned && t.complete && !self.done.contains_key(&t.episode) {
                 self.issued.entry(t.episode).or_default().push(t.attempt);
                 self.slots.insert(t.episode, Slot::Done { attempt: t.attempt });
                 self.done.insert(t.episode, t);
@@ -394,8 +391,10 @@ mod tests {
         let a = take(&mut c, "w1/0");
         let mut other_stage = finished(&a, true);
         other_stage.episode = 3;
+        let mut baseline_run = finished(&a, true);
+        baseline_run.mode = RunMode::Fixed;
         let mut fresh = coordinator();
-        assert_eq!(fresh.restore(vec![finished(&a, true), other_stage]), 1);
+        assert_eq!(fresh.restore(vec![finished(&a, true), other_stage, baseline_run]), 1);
         assert_eq!(fresh.counts(), (1, 0, 1));
         assert_eq!(fresh.verdict(&finished(&a, true)), Verdict::Duplicate);
     }

@@ -175,6 +175,9 @@ async fn main() -> anyhow::Result<()> {
                 bail!("--runs must be at least 1");
             }
             settings.plan = Plan::Baseline { runs };
+            // The baseline's own episodes live apart from the training run's.
+            settings.baseline = Some(settings.run_dir.join("baseline.json"));
+            settings.run_dir = settings.run_dir.join("baseline");
             settings
         }
         Command::Eval { run, controller, seeds, baseline } => {
@@ -182,6 +185,9 @@ async fn main() -> anyhow::Result<()> {
                 bail!("--seeds needs at least one seed");
             }
             let mut settings = run.settings(Plan::Eval { seeds })?;
+            if run.run_dir.is_none() {
+                settings.run_dir = PathBuf::from("runs").join(format!("{}-eval", run.run));
+            }
             let controller = resolve_controller(&controller);
             if !controller.exists() {
                 bail!("controller checkpoint {} does not exist", controller.display());

@@ -35,7 +35,8 @@ pub struct LearnerSettings {
     pub config: RunConfig,
     pub plan: Plan,
     pub zenoh: ZenohArgs,
-    /// Reward baseline file (train and eval); `None` for the baseline plan.
+    /// Reward baseline file: read by train and eval, written by the baseline plan
+    /// (default: `<run-dir>/baseline.json`).
     pub baseline: Option<PathBuf>,
     /// Controller to load before serving (eval, or a transfer).
     pub controller: Option<PathBuf>,
@@ -543,8 +544,9 @@ fn write_baseline_curve(ctx: &Ctx, trajectories: &[&Trajectory]) -> Result<()> {
     let curve = (0..epochs).map(|e| runs.iter().map(|r| r[e]).sum::<f32>() / runs.len() as f32).collect();
     let config = &ctx.settings.config;
     let baseline = Baseline { preset: config.preset.clone(), env: config.env.name.clone(), curve, runs };
-    ctx.dir.write_baseline(&baseline)?;
-    info!(path = %ctx.dir.baseline_path().display(), "baseline curve written");
+    let path = ctx.settings.baseline.clone().unwrap_or_else(|| ctx.dir.baseline_path());
+    crate::store::write_baseline(&path, &baseline)?;
+    info!(path = %path.display(), "baseline curve written");
     Ok(())
 }
 

@@ -1,0 +1,373 @@
+//! Remote environments: the MBPO core's [`Env`] and [`EnvSet`] over Zenoh.
+//!
+//! Env servers are found through their liveliness tokens; an env is made on
+//! the least loaded one. A step that times out, or a server that forgot the
+//! handle, marks the env lost ([`Error::EnvLost`]); the next reset re-makes it
+//! on another live server (the old one only if it is the last), so a dead
+//! server costs one truncated episode and nothing already collected.
+
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use autombpo_proto::keys;
+use autombpo_proto::*;
+use tracing::{info, warn};
+use zenoh::Wait;
+
+use crate::mbpo::{Env, EnvSet, EnvSpec, Error, Result, Transition};
+use crate::net::{query, QueryError};
+
+/// Shared by all remote envs of a worker slot.
+pub struct EnvClient {
+    session: zenoh::Session,
+    client_id: String,
+    timeout: Duration,
+    failovers: AtomicU32,
+}
+
+impl EnvClient {
+    pub fn new(session: zenoh::Session, client_id: &str, timeout: Duration) -> Arc<Self> {
+        Arc::new(Self { session, client_id: client_id.into(), timeout, failovers: AtomicU32::new(0) })
+    }
+
+    /// Env servers re-made on another server so far.
+    pub fn failovers(&self) -> u32 {
+        self.failovers.load(Ordering::Relaxed)
+    }
+
+    /// Ids of the env servers whose liveliness token is up.
+    pub fn servers(&self) -> Result<Vec<String>> {
+        let replies = self
+            .session
+            .liveliness()
+            .get(keys::env::alive_all())
+            .timeout(self.timeout)
+            .wait()
+            .map_err(|e| Error::Env(format!("liveliness query: {e}")))?;
+        let mut servers = Vec::new();
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result() {
+                if let Some(id) = keys::env::server_from_alive(sample.key_expr().as_str()) {
+                    servers.push(id.to_string());
+                }
+            }
+        }
+        servers.sort();
+        servers.dedup();
+        Ok(servers)
+    }
+
+    /// The live server with the most free room, preferring any not in `avoid`.
+    pub fn least_loaded(&self, avoid: &[String]) -> Result<String> {
+        let mut best: Option<(bool, f64, String)> = None;
+        for server in self.servers()? {
+            let status: EnvStatusReply =
+                match query(&self.session, &keys::env::status(&server), &EnvStatusRequest {}, self.timeout) {
+                    Ok(status) => status,
+                    Err(e) => {
+                        warn!(server, error = %e, "env server did not answer its status");
+                        continue;
+                    }
+                };
+            if status.envs_open >= status.max_envs {
+                continue;
+            }
+            let load = status.envs_open as f64 / status.max_envs.max(1) as f64;
+            let avoided = avoid.contains(&server);
+            let better = match &best {
+                None => true,
+                Some((best_avoided, best_load, _)) => (avoided, load) < (*best_avoided, *best_load),
+            };
+            if better {
+                best = Some((avoided, load, server));
+            }
+        }
+        best.map(|(_, _, s)| s).ok_or_else(|| Error::EnvLost("no env server with free room is alive".into()))
+    }
+
+    fn make_on(&self, server: &str, env: &str, seed: Option<u64>) -> Result<(u64, EnvSpec, u32)> {
+        let request = EnvMakeRequest { client: self.client_id.clone(), env: env.into(), seed };
+        let reply: EnvMakeReply =
+            query(&self.session, &keys::env::make(server), &request, self.timeout.max(MAKE_TIMEOUT)).map_err(|e| {
+                match e.refusal() {
+                    Some(r) if r.code == ErrorCode::UnknownEnv => Error::Env(r.to_string()),
+                    _ => Error::EnvLost(e.to_string()),
+                }
+            })?;
+        let spec = EnvSpec::new(reply.obs_dim as usize, reply.act_low.0.clone(), reply.act_high.0.clone())?;
+        if spec.act_dim != reply.act_dim as usize {
+            return Err(Error::Env(format!(
+                "{server} sent {} action bounds for act_dim {}",
+                spec.act_dim, reply.act_dim
+            )));
+        }
+        Ok((reply.handle, spec, reply.max_episode_steps))
+    }
+
+    fn close(&self, server: &str, handle: u64) {
+        let _ = query::<_, EnvCloseReply>(
+            &self.session,
+            &keys::env::close(server),
+            &EnvCloseRequest { handle },
+            self.timeout,
+        );
+    }
+}
+
+/// Making an env (PyBullet loads meshes) may take longer than a step.
+const MAKE_TIMEOUT: Duration = Duration::from_secs(30);
+
+fn lost_or_error(e: QueryError) -> Error {
+    match e.refusal() {
+        Some(r) if matches!(r.code, ErrorCode::UnknownHandle | ErrorCode::Closed | ErrorCode::Unavailable) => {
+            Error::EnvLost(r.to_string())
+        }
+        Some(r) => Error::Env(r.to_string()),
+        None => Error::EnvLost(e.to_string()),
+    }
+}
+
+/// One env on some server.
+struct Placement {
+    server: String,
+    handle: u64,
+}
+
+/// A training env on a remote server.
+pub struct RemoteEnv {
+    client: Arc<EnvClient>,
+    name: String,
+    spec: EnvSpec,
+    placement: Option<Placement>,
+    last_server: Option<String>,
+}
+
+impl RemoteEnv {
+    /// Makes `name` on the least loaded server.
+    pub fn make(client: Arc<EnvClient>, name: &str) -> Result<Self> {
+        let server = client.least_loaded(&[])?;
+        let (handle, spec, _) = client.make_on(&server, name, None)?;
+        info!(env = name, server, handle, "env made");
+        Ok(Self {
+            client,
+            name: name.into(),
+            spec,
+            placement: Some(Placement { server: server.clone(), handle }),
+            last_server: Some(server),
+        })
+    }
+
+    /// The server this env currently lives on.
+    pub fn server(&self) -> Option<&str> {
+        self.placement.as_ref().map(|p| p.server.as_str())
+    }
+
+    fn remake(&mut self) -> Result<()> {
+        let avoid: Vec<String> = self.last_server.iter().cloned().collect();
+        let server = self.client.least_loaded(&avoid)?;
+        let (handle, spec, _) = self.client.make_on(&server, &self.name, None)?;
+        if spec != self.spec {
+            return Err(Error::Env(format!("{server} serves {} with another spec", self.name)));
+        }
+        self.client.failovers.fetch_add(1, Ordering::Relaxed);
+        warn!(env = %self.name, server, "env re-made after losing it");
+        self.placement = Some(Placement { server: server.clone(), handle });
+        self.last_server = Some(server);
+        Ok(())
+    }
+}
+
+impl Env for RemoteEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f32>> {
+        if self.placement.is_none() {
+            self.remake()?;
+        }
+        let placement = self.placement.as_ref().ok_or_else(|| Error::EnvLost("no placement".into()))?;
+        let request = EnvResetRequest { handle: placement.handle, seed };
+        match query::<_, EnvResetReply>(
+            &self.client.session,
+            &keys::env::reset(&placement.server),
+            &request,
+            self.client.timeout,
+        ) {
+            Ok(reply) => {
+                self.spec.check_obs(&reply.obs.0)?;
+                Ok(reply.obs.0)
+            }
+            Err(e) => {
+                self.placement = None;
+                Err(lost_or_error(e))
+            }
+        }
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<Transition> {
+        let placement = self.placement.as_ref().ok_or_else(|| Error::EnvLost("env not placed".into()))?;
+        let request = EnvStepRequest { handle: placement.handle, action: F32s(action.to_vec()) };
+        match query::<_, EnvStepReply>(
+            &self.client.session,
+            &keys::env::step(&placement.server),
+            &request,
+            self.client.timeout,
+        ) {
+            Ok(reply) => Ok(Transition {
+                obs: reply.obs.0,
+                reward: reply.reward,
+                terminated: reply.terminated,
+                truncated: reply.truncated,
+            }),
+            Err(e) => {
+                let err = lost_or_error(e);
+                if matches!(err, Error::EnvLost(_)) {
+                    self.placement = None;
+                }
+                Err(err)
+            }
+        }
+    }
+}
+
+impl Drop for RemoteEnv {
+    fn drop(&mut self) {
+        if let Some(p) = self.placement.take() {
+            self.client.close(&p.server, p.handle);
+        }
+    }
+}
+
+/// Evaluation envs, all on one server, stepped with one step-many query.
+pub struct RemoteEnvSet {
+    client: Arc<EnvClient>,
+    name: String,
+    spec: EnvSpec,
+    n: usize,
+    server: Option<String>,
+    handles: Vec<u64>,
+}
+
+impl RemoteEnvSet {
+    pub fn make(client: Arc<EnvClient>, name: &str, n: usize, spec: &EnvSpec) -> Result<Self> {
+        let mut set =
+            Self { client, name: name.into(), spec: spec.clone(), n: n.max(1), server: None, handles: vec![] };
+        set.place(&[])?;
+        Ok(set)
+    }
+
+    fn place(&mut self, avoid: &[String]) -> Result<()> {
+        self.release();
+        let server = self.client.least_loaded(avoid)?;
+        let mut handles = Vec::with_capacity(self.n);
+        for _ in 0..self.n {
+            match self.client.make_on(&server, &self.name, None) {
+                Ok((handle, spec, _)) if spec == self.spec => handles.push(handle),
+                Ok(_) => return Err(Error::Env(format!("{server} serves {} with another spec", self.name))),
+                Err(e) => {
+                    for h in handles {
+                        self.client.close(&server, h);
+                    }
+                    return Err(e);
+                }
+            }
+        }
+        self.server = Some(server);
+        self.handles = handles;
+        Ok(())
+    }
+
+    fn release(&mut self) {
+        if let Some(server) = self.server.take() {
+            for h in self.handles.drain(..) {
+                self.client.close(&server, h);
+            }
+        }
+    }
+
+    fn lose(&mut self, e: QueryError) -> Error {
+        let err = lost_or_error(e);
+        if matches!(err, Error::EnvLost(_)) {
+            // Forget the handles: the server is gone or no longer knows them.
+            self.server = None;
+            self.handles.clear();
+        }
+        err
+    }
+}
+
+impl EnvSet for RemoteEnvSet {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn len(&self) -> usize {
+        self.n
+    }
+
+    fn reset_all(&mut self, seed: Option<u64>) -> Result<Vec<Vec<f32>>> {
+        if self.server.is_none() {
+            let avoid: Vec<String> = Vec::new();
+            self.place(&avoid)?;
+            self.client.failovers.fetch_add(1, Ordering::Relaxed);
+        }
+        let server = self.server.clone().unwrap_or_default();
+        let mut out = Vec::with_capacity(self.n);
+        for (i, handle) in self.handles.clone().into_iter().enumerate() {
+            let request = EnvResetRequest { handle, seed: seed.map(|s| s.wrapping_add(i as u64)) };
+            match query::<_, EnvResetReply>(
+                &self.client.session,
+                &keys::env::reset(&server),
+                &request,
+                self.client.timeout,
+            ) {
+                Ok(reply) => {
+                    self.spec.check_obs(&reply.obs.0)?;
+                    out.push(reply.obs.0);
+                }
+                Err(e) => return Err(self.lose(e)),
+            }
+        }
+        Ok(out)
+    }
+
+    fn step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<Vec<Transition>> {
+        let act_dim = self.spec.act_dim;
+        if ids.len() * act_dim != actions.len() {
+            return Err(Error::Dim { what: "step_many actions", expected: ids.len() * act_dim, got: actions.len() });
+        }
+        let server = self.server.clone().ok_or_else(|| Error::EnvLost("eval envs not placed".into()))?;
+        let mut steps = Vec::with_capacity(ids.len());
+        for (&id, action) in ids.iter().zip(actions.chunks(act_dim)) {
+            let handle = *self.handles.get(id).ok_or(Error::Dim { what: "env id", expected: self.n, got: id })?;
+            steps.push(EnvStepRequest { handle, action: F32s(action.to_vec()) });
+        }
+        let request = EnvStepManyRequest { steps };
+        let reply: EnvStepManyReply =
+            match query(&self.client.session, &keys::env::step_many(&server), &request, self.client.timeout) {
+                Ok(reply) => reply,
+                Err(e) => return Err(self.lose(e)),
+            };
+        if reply.results.len() != ids.len() {
+            return Err(Error::Env(format!("step_many answered {} of {} envs", reply.results.len(), ids.len())));
+        }
+        reply
+            .results
+            .into_iter()
+            .map(|r| match r {
+                StepResult::Ok(s) => {
+                    Ok(Transition { obs: s.obs.0, reward: s.reward, terminated: s.terminated, truncated: s.truncated })
+                }
+                StepResult::Err(e) => Err(Error::Env(e.to_string())),
+            })
+            .collect()
+    }
+}
+
+impl Drop for RemoteEnvSet {
+    fn drop(&mut self) {
+        self.release();
+    }
+}

@@ -1,0 +1,91 @@
+//! `autombpo-worker`: join a run and execute MBPO hyper-episodes.
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use autombpo_proto::connect::ZenohArgs;
+use autombpo_worker::WorkerSettings;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(version, about = "AutoMBPO worker: runs MBPO hyper-episodes handed out by the learner")]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    /// Worker id (liveliness, metrics); default: host-pid.
+    #[arg(long)]
+    id: Option<String>,
+    /// Run name, as the learner's --run.
+    #[arg(long, default_value = "autombpo")]
+    run: String,
+    /// MBPO instances run at once in this process.
+    #[arg(long, default_value_t = 1)]
+    slots: u32,
+    /// libtorch device: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// libtorch threads for the whole process, split between slots (0: libtorch's default).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Timeout of one env-server query, in milliseconds.
+    #[arg(long, default_value_t = 5000)]
+    env_timeout_ms: u64,
+    /// Timeout of one learner query, in milliseconds.
+    #[arg(long, default_value_t = 3000)]
+    act_timeout_ms: u64,
+    /// Hyper-action attempts per hyper-step before going on with the current values.
+    #[arg(long, default_value_t = 3)]
+    act_tries: u32,
+    /// Stop after this many episodes per slot (0: until the run is over).
+    #[arg(long, default_value_t = 0)]
+    max_episodes: u32,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Join a run (the default when no subcommand is given).
+    Run,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn,zenoh_transport=warn".into()),
+        )
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        None | Some(Command::Run) => {}
+    }
+    let id = cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+    let settings = WorkerSettings {
+        id,
+        run: cli.run,
+        zenoh: cli.zenoh,
+        slots: cli.slots,
+        device: cli.device,
+        threads: cli.threads,
+        env_timeout: Duration::from_millis(cli.env_timeout_ms),
+        act_timeout: Duration::from_millis(cli.act_timeout_ms),
+        act_tries: cli.act_tries,
+        max_episodes: cli.max_episodes,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    // SIGTERM / SIGINT: stop at the next real step and hand in what was done.
+    for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(signal, stop.clone())?;
+    }
+    autombpo_worker::run(settings, stop)
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().replace(|c: char| !c.is_ascii_alphanumeric() && c != '-', "-"))
+        .ok()
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "worker".into())
+}

@@ -1,0 +1,347 @@
+//! The worker process (DESIGN.md §2): join a run, take hyper-episodes from the
+//! learner, run each as a whole MBPO instance against remote env servers, and
+//! submit the trajectory until the learner acknowledges it.
+//!
+//! Each slot is a thread with its own MBPO instance. Nothing computed is
+//! dropped because a peer was briefly away: assignment, hyper-action and
+//! submission queries retry with backoff, and a trajectory is resubmitted
+//! until it is acknowledged.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use autombpo_proto::connect::ZenohArgs;
+use autombpo_proto::keys::{Role, RunKeys};
+use autombpo_proto::*;
+use tracing::{error, info, warn};
+use zenoh::Wait;
+
+use crate::env_client::{EnvClient, RemoteEnv, RemoteEnvSet};
+use crate::hyper::{epoch_record, ActClient, ActOutcome, HyperScheduler, MetricsSink, Superseded};
+use crate::mbpo::{self, Agent, Compute, Env, EpochStats, FixedScheduler, Knobs, Scheduler, StepContext, StepDecision};
+use crate::net::{open_session, query, QueryError};
+
+/// Everything the worker process needs.
+#[derive(Debug, Clone)]
+pub struct WorkerSettings {
+    pub id: String,
+    pub run: String,
+    pub zenoh: ZenohArgs,
+    pub slots: u32,
+    pub device: String,
+    /// libtorch threads for the whole process, split between slots (0: libtorch's default).
+    pub threads: usize,
+    pub env_timeout: Duration,
+    pub act_timeout: Duration,
+    /// Act attempts per hyper-step before going on without an answer.
+    pub act_tries: u32,
+    /// Stop after this many episodes per slot (0: until the learner says the run is over).
+    pub max_episodes: u32,
+}
+
+struct Ctx {
+    settings: WorkerSettings,
+    keys: RunKeys,
+    session: zenoh::Session,
+    stop: Arc<AtomicBool>,
+}
+
+/// Runs the worker until the learner reports the run finished or `stop` is set.
+pub fn run(settings: WorkerSettings, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+    keys::validate_chunk("worker id", &settings.id)?;
+    let keys = RunKeys::new(&settings.run)?;
+    let session = open_session(&settings.zenoh)?;
+    let token = session
+        .liveliness()
+        .declare_token(keys.alive(Role::Worker, &settings.id))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
+    let slots = settings.slots.max(1);
+    let ctx = Arc::new(Ctx { settings, keys, session: session.clone(), stop });
+    info!(worker = %ctx.settings.id, run = %ctx.settings.run, slots, "worker joined");
+    let handles: Vec<_> = (0..slots)
+        .map(|slot| {
+            let ctx = ctx.clone();
+            std::thread::Builder::new().name(format!("slot{slot}")).spawn(move || slot_loop(&ctx, slot))
+        })
+        .collect::<Result<_, _>>()?;
+    for handle in handles {
+        if handle.join().is_err() {
+            error!("a slot thread panicked");
+        }
+    }
+    drop(token);
+    session.close().wait().map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+    info!(worker = %ctx.settings.id, "worker done");
+    Ok(())
+}
+
+fn stopped(ctx: &Ctx) -> bool {
+    ctx.stop.load(Ordering::Relaxed)
+}
+
+/// Sleeps `d` in small steps, returning early when stopped.
+fn sleep_unless_stopped(ctx: &Ctx, d: Duration) {
+    let until = Instant::now() + d;
+    while Instant::now() < until && !stopped(ctx) {
+        std::thread::sleep(Duration::from_millis(50).min(until - Instant::now()));
+    }
+}
+
+fn slot_loop(ctx: &Ctx, slot: u32) {
+    let mut episodes = 0;
+    while !stopped(ctx) {
+        let Some(assignment) = next_assignment(ctx, slot) else { break };
+        let episode = assignment.episode;
+        match run_episode(ctx, slot, &assignment) {
+            Ok(Some(trajectory)) => submit_until_acked(ctx, trajectory),
+            Ok(None) => info!(episode, "episode abandoned: another attempt superseded it"),
+            Err(e) => error!(episode, error = %e, "episode failed"),
+        }
+        episodes += 1;
+        if ctx.settings.max_episodes > 0 && episodes >= ctx.settings.max_episodes {
+            break;
+        }
+    }
+}
+
+fn next_assignment(ctx: &Ctx, slot: u32) -> Option<Assignment> {
+    let request = AssignRequest { worker: ctx.settings.id.clone(), slot };
+    let mut backoff = Backoff::new();
+    while !stopped(ctx) {
+        match query::<_, AssignReply>(&ctx.session, &ctx.keys.assign(), &request, ctx.settings.act_timeout) {
+            Ok(AssignReply::Assigned(a)) => {
+                info!(episode = a.episode, mode = ?a.mode, env = %a.config.env.name, seed = a.seed, "assignment");
+                return Some(*a);
+            }
+            Ok(AssignReply::Finished) => {
+                info!("the learner says the run is over");
+                return None;
+            }
+            Ok(AssignReply::Wait { retry_after_ms }) => {
+                sleep_unless_stopped(ctx, Duration::from_millis(retry_after_ms.clamp(50, 10_000) as u64));
+            }
+            Err(e) => {
+                warn!(error = %e, "no assignment yet");
+                sleep_unless_stopped(ctx, backoff.next());
+            }
+        }
+    }
+    None
+}
+
+/// Exponential backoff from 200 ms to 5 s.
+struct Backoff(Duration);
+
+impl Backoff {
+    fn new() -> Self {
+        Backoff(Duration::from_millis(200))
+    }
+
+    fn next(&mut self) -> Duration {
+        let d = self.0;
+        self.0 = (self.0 * 2).min(Duration::from_secs(5));
+        d
+    }
+}
+
+fn metrics_sink(ctx: &Ctx, n_epochs: u32) -> MetricsSink {
+    let session = ctx.session.clone();
+    let key = ctx.keys.metrics(Role::Worker, &ctx.settings.id);
+    let run = ctx.settings.run.clone();
+    let source = ctx.settings.id.clone();
+    Box::new(move |mut record: MetricsRecord| {
+        record.run = run.clone();
+        record.source = source.clone();
+        if record.event == "epoch" {
+            if let (Some(epoch), Some(secs)) =
+                (record.values.get("charts/epoch").copied(), record.values.get("perf/epoch_seconds").copied())
+            {
+                let eta = (n_epochs as f64 - epoch - 1.0).max(0.0) * secs;
+                record.values.insert("perf/eta_seconds".into(), eta);
+            }
+        }
+        if let Err(e) = session.put(&key, record.to_json()).wait() {
+            warn!(error = %e, "metrics put failed");
+        }
+    })
+}
+
+/// Plain MBPO with its epochs reported as metrics.
+struct ReportingFixed {
+    inner: FixedScheduler,
+    sink: MetricsSink,
+    tags: Vec<(String, String)>,
+}
+
+impl Scheduler for ReportingFixed {
+    fn initial_knobs(&self) -> Knobs {
+        self.inner.initial_knobs()
+    }
+
+    fn before_step(&mut self, ctx: &StepContext, agent: &mut Agent, knobs: &mut Knobs) -> mbpo::Result<StepDecision> {
+        self.inner.before_step(ctx, agent, knobs)
+    }
+
+    fn after_epoch(&mut self, epoch: u32, eval_return: f64, stats: &EpochStats) -> mbpo::Result<()> {
+        let mut record = MetricsRecord::new("", "worker", "", "epoch");
+        for (k, v) in &self.tags {
+            record = record.tag(k, v.clone());
+        }
+        (self.sink)(epoch_record(record, stats));
+        self.inner.after_epoch(epoch, eval_return, stats)
+    }
+}
+
+struct ZenohActClient {
+    session: zenoh::Session,
+    key: String,
+    timeout: Duration,
+    tries: u32,
+}
+
+impl ActClient for ZenohActClient {
+    fn act(&mut self, request: &ActRequest) -> ActOutcome {
+        let mut backoff = Backoff::new();
+        for attempt in 0..self.tries.max(1) {
+            match query::<_, ActReply>(&self.session, &self.key, request, self.timeout) {
+                Ok(reply) => return ActOutcome::Answered(reply),
+                Err(QueryError::Refused { reply, .. }) if reply.code == ErrorCode::NotAssigned => {
+                    return ActOutcome::Superseded(reply.message)
+                }
+                Err(e) => {
+                    warn!(attempt, error = %e, "no hyper-action");
+                    if attempt + 1 < self.tries {
+                        std::thread::sleep(backoff.next());
+                    }
+                }
+            }
+        }
+        ActOutcome::Unanswered
+    }
+}
+
+/// Makes the training env, waiting (with backoff) for an env server to appear.
+fn make_env(ctx: &Ctx, client: &Arc<EnvClient>, name: &str) -> anyhow::Result<RemoteEnv> {
+    let mut backoff = Backoff::new();
+    loop {
+        match RemoteEnv::make(client.clone(), name) {
+            Ok(env) => return Ok(env),
+            Err(mbpo::Error::EnvLost(why)) if !stopped(ctx) => {
+                warn!(env = name, why, "no env server yet");
+                sleep_unless_stopped(ctx, backoff.next());
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+}
+
+/// Runs one hyper-episode; `None` when it was superseded.
+fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Trajectory>> {
+    let config = &a.config;
+    config.validate()?;
+    let client_id = format!("{}/{slot}", ctx.settings.id);
+    let client = EnvClient::new(ctx.session.clone(), &client_id, ctx.settings.env_timeout);
+    let mut env = make_env(ctx, &client, &config.env.name)?;
+    let mut eval = RemoteEnvSet::make(client.clone(), &config.env.name, config.env.eval_episodes as usize, env.spec())?;
+    let spec = env.spec().clone();
+    let threads =
+        if ctx.settings.threads == 0 { 0 } else { (ctx.settings.threads / ctx.settings.slots.max(1) as usize).max(1) };
+    let compute = Compute::new(&ctx.settings.device, threads)?;
+    let mut agent = Agent::new(config, spec.obs_dim, spec.act_dim, &config.env.name, compute, a.seed)?;
+    let tags = vec![
+        ("env".to_string(), config.env.name.clone()),
+        ("mode".to_string(), format!("{:?}", a.mode).to_lowercase()),
+        ("slot".to_string(), slot.to_string()),
+        ("episode".to_string(), a.episode.to_string()),
+        ("n_epochs".to_string(), a.n_epochs.to_string()),
+    ];
+    let sink = metrics_sink(ctx, a.n_epochs);
+    let started = Instant::now();
+    let (summary, steps) = match a.mode {
+        RunMode::Fixed => {
+            let mut scheduler = ReportingFixed { inner: FixedScheduler::new(&config.mbpo), sink, tags };
+            (mbpo::run(&mut agent, &mut env, &mut eval, &mut scheduler, a.n_epochs, &ctx.stop), Vec::new())
+        }
+        RunMode::Train | RunMode::Eval => {
+            let act = ZenohActClient {
+                session: ctx.session.clone(),
+                key: ctx.keys.act(),
+                timeout: ctx.settings.act_timeout,
+                tries: ctx.settings.act_tries,
+            };
+            let mut scheduler =
+                HyperScheduler::new(config, a.episode, a.attempt, a.baseline.0.clone(), Box::new(act), sink)
+                    .with_tags(tags);
+            let summary = mbpo::run(&mut agent, &mut env, &mut eval, &mut scheduler, a.n_epochs, &ctx.stop);
+            (summary, scheduler.into_steps())
+        }
+    };
+    let summary = match summary {
+        Ok(summary) => summary,
+        Err(mbpo::Error::Scheduler(e)) if e.downcast_ref::<Superseded>().is_some() => return Ok(None),
+        Err(e) => return Err(e.into()),
+    };
+    info!(
+        episode = a.episode,
+        complete = summary.complete,
+        env_steps = summary.env_steps,
+        secs = started.elapsed().as_secs_f64(),
+        "episode done"
+    );
+    Ok(Some(Trajectory {
+        run: a.run.clone(),
+        episode: a.episode,
+        attempt: a.attempt,
+        worker: client_id,
+        mode: a.mode,
+        env: config.env.name.clone(),
+        seed: a.seed,
+        complete: summary.complete,
+        steps,
+        epoch_returns: F32s(summary.epochs.iter().map(|e| e.eval_return as f32).collect()),
+        env_failovers: summary.failovers.max(client.failovers()),
+    }))
+}
+
+/// How long a stopping worker keeps trying to hand in its trajectory.
+const STOP_SUBMIT_GRACE: Duration = Duration::from_secs(10);
+
+fn submit_until_acked(ctx: &Ctx, trajectory: Trajectory) {
+    let request = SubmitRequest { trajectory };
+    let episode = request.trajectory.episode;
+    let mut backoff = Backoff::new();
+    let mut stop_deadline: Option<Instant> = None;
+    loop {
+        match query::<_, SubmitAck>(
+            &ctx.session,
+            &ctx.keys.submit(),
+            &request,
+            ctx.settings.act_timeout.max(SUBMIT_TIMEOUT),
+        ) {
+            Ok(ack) => {
+                info!(episode, status = ?ack.status, "trajectory acknowledged");
+                return;
+            }
+            Err(QueryError::Refused { reply, .. }) if reply.code == ErrorCode::NotAssigned => {
+                warn!(episode, %reply, "the learner does not know this episode; dropping the trajectory");
+                return;
+            }
+            Err(e) => warn!(episode, error = %e, "submission not acknowledged; retrying"),
+        }
+        if stopped(ctx) {
+            let deadline = *stop_deadline.get_or_insert_with(|| Instant::now() + STOP_SUBMIT_GRACE);
+            if Instant::now() > deadline {
+                warn!(episode, "stopping without an acknowledgement");
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        } else {
+            std::thread::sleep(backoff.next());
+        }
+    }
+}
+
+/// Persisting a long trajectory takes the learner longer than answering an act query.
+const SUBMIT_TIMEOUT: Duration = Duration::from_secs(20);

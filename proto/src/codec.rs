@@ -67,8 +67,7 @@ pub fn encode<M: Message>(message: &M) -> Vec<u8> {
     frame.extend_from_slice(&M::KIND.to_le_bytes());
     // Writing into a Vec cannot fail for these types: every sequence has a known
     // length and there are no maps.
-    bincode::serde::encode_into_std_write(message, &mut frame, body_config())
-        .expect("proto messages always serialise");
+    bincode::serde::encode_into_std_write(message, &mut frame, body_config()).expect("proto messages always serialise");
     frame
 }
 
@@ -128,8 +127,8 @@ fn decode_body<M: Message>(body: &[u8]) -> Result<M, DecodeError> {
             }
         }};
     }
-    let (message, used) = decode_limited!(65536, 1048576, 16777216, 268435456, 4294967296)
-        .map_err(|e| malformed(e.to_string()))?;
+    let (message, used) =
+        decode_limited!(65536, 1048576, 16777216, 268435456, 4294967296).map_err(|e| malformed(e.to_string()))?;
     if used != body.len() {
         return Err(malformed(format!("{} trailing bytes", body.len() - used)));
     }

@@ -106,8 +106,8 @@ impl FixedSchedule {
         if epoch >= self.rollout_epoch_end {
             return self.rollout_max;
         }
-        let progress = (epoch - self.rollout_epoch_start) as f64
-            / (self.rollout_epoch_end - self.rollout_epoch_start) as f64;
+        let progress =
+            (epoch - self.rollout_epoch_start) as f64 / (self.rollout_epoch_end - self.rollout_epoch_start) as f64;
         let span = self.rollout_max as f64 - self.rollout_min as f64;
         (self.rollout_min as f64 + progress * span).floor() as u32
     }
@@ -459,7 +459,11 @@ impl RunConfig {
         check(m.fixed.rollout_min >= 1, "mbpo.fixed.rollout_min", "must be at least 1")?;
         check(m.fixed.rollout_max >= m.fixed.rollout_min, "mbpo.fixed.rollout_max", "must be >= rollout_min")?;
         let s = &c.sac;
-        check(!s.hidden.is_empty() && s.hidden.iter().all(|&h| h >= 1), "sac.hidden", "needs at least one layer, each >= 1")?;
+        check(
+            !s.hidden.is_empty() && s.hidden.iter().all(|&h| h >= 1),
+            "sac.hidden",
+            "needs at least one layer, each >= 1",
+        )?;
         check(positive(s.lr), "sac.lr", "must be positive and finite")?;
         check(s.batch_size >= 1, "sac.batch_size", "must be at least 1")?;
         check((0.0..=1.0).contains(&s.gamma), "sac.gamma", "must be in [0, 1]")?;
@@ -483,9 +487,13 @@ impl RunConfig {
         check(md.patience >= 1, "model.patience", "must be at least 1")?;
         let h = &c.hyper;
         check(h.hyper_step >= 1, "hyper.hyper_step", "must be at least 1")?;
-        check(m.epoch_length % h.hyper_step == 0, "hyper.hyper_step", "must divide mbpo.epoch_length")?;
+        check(m.epoch_length.is_multiple_of(h.hyper_step), "hyper.hyper_step", "must divide mbpo.epoch_length")?;
         check(!h.controllers.is_empty(), "hyper.controllers", "needs at least one controller")?;
-        check(h.controllers.iter().all(|c| !c.is_empty()), "hyper.controllers", "a controller needs at least one knob")?;
+        check(
+            h.controllers.iter().all(|c| !c.is_empty()),
+            "hyper.controllers",
+            "a controller needs at least one knob",
+        )?;
         let mut seen = Vec::new();
         for knob in h.controllers.iter().flatten() {
             check(!seen.contains(knob), "hyper.controllers", &format!("{knob:?} is scheduled twice"))?;
@@ -505,7 +513,11 @@ impl RunConfig {
         check(in_ratio(h.initial_real_ratio), "hyper.initial_real_ratio", "must be in (0, 1]")?;
         check(h.ratio_factor > 1.0 && h.ratio_factor.is_finite(), "hyper.ratio_factor", "must be > 1")?;
         check(h.policy_updates_min >= 1, "hyper.policy_updates_min", "must be at least 1")?;
-        check(h.policy_updates_max >= h.policy_updates_min, "hyper.policy_updates_max", "must be >= policy_updates_min")?;
+        check(
+            h.policy_updates_max >= h.policy_updates_min,
+            "hyper.policy_updates_max",
+            "must be >= policy_updates_min",
+        )?;
         check(
             (h.policy_updates_min..=h.policy_updates_max).contains(&h.initial_policy_updates),
             "hyper.initial_policy_updates",

@@ -4,8 +4,8 @@
 //! server, through `WIRE.md` and the golden vectors) agrees on one definition.
 
 pub mod codec;
-pub mod connect;
 pub mod config;
+pub mod connect;
 pub mod error;
 pub mod keys;
 pub mod messages;

@@ -58,7 +58,7 @@ impl<'de> Deserialize<'de> for F32s {
                 f.write_str("little-endian f32 bytes")
             }
             fn visit_bytes<E: serde::de::Error>(self, bytes: &[u8]) -> Result<F32s, E> {
-                if bytes.len() % 4 != 0 {
+                if !bytes.len().is_multiple_of(4) {
                     return Err(E::custom(format!("f32 array of {} bytes is not a multiple of 4", bytes.len())));
                 }
                 Ok(F32s(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()))
@@ -145,7 +145,9 @@ pub struct Assignment {
 pub enum AssignReply {
     Assigned(Box<Assignment>),
     /// Nothing to hand out now (stage full, PPO update running).
-    Wait { retry_after_ms: u32 },
+    Wait {
+        retry_after_ms: u32,
+    },
     /// The run is over: the worker exits.
     Finished,
 }

@@ -23,7 +23,13 @@ fn error_code() -> impl Strategy<Value = ErrorCode> {
 
 fn step_reply() -> impl Strategy<Value = EnvStepReply> {
     (any::<u64>(), f32s(), any::<f32>().prop_filter("finite", |x| x.is_finite()), any::<bool>(), any::<bool>())
-        .prop_map(|(handle, obs, reward, terminated, truncated)| EnvStepReply { handle, obs, reward, terminated, truncated })
+        .prop_map(|(handle, obs, reward, terminated, truncated)| EnvStepReply {
+            handle,
+            obs,
+            reward,
+            terminated,
+            truncated,
+        })
 }
 
 fn action() -> impl Strategy<Value = ControllerAction> {
@@ -160,10 +166,7 @@ fn every_family_refuses_truncated_oversized_and_garbage_frames() {
         let mut version = s.frame.clone();
         version[0] = 2;
         assert!(matches!((s.reencode)(&version), Err(DecodeError::VersionMismatch { .. })), "{}", s.name);
-        assert!(matches!(
-            decode_with_limit::<ErrorReply>(&s.frame, 3),
-            Err(DecodeError::TooLarge { .. })
-        ));
+        assert!(matches!(decode_with_limit::<ErrorReply>(&s.frame, 3), Err(DecodeError::TooLarge { .. })));
     }
     assert_eq!(KINDS.len(), 19);
 }

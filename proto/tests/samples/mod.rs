@@ -34,7 +34,10 @@ fn hyper_step(answered: bool) -> HyperStep {
         epoch: 1,
         env_steps: 5125,
         states: vec![F32s(vec![0.1, -0.5, 1.0]), F32s(vec![0.0, 0.25, -1.0])],
-        actions: vec![ControllerAction { heads: vec![1, 2], logp: -1.5 }, ControllerAction { heads: vec![0], logp: -0.75 }],
+        actions: vec![
+            ControllerAction { heads: vec![1, 2], logp: -1.5 },
+            ControllerAction { heads: vec![0], logp: -0.75 },
+        ],
         answered,
         policy_version: 4,
         reward: 0.05,
@@ -49,7 +52,10 @@ fn hyper_step(answered: bool) -> HyperStep {
 pub fn all() -> Vec<Sample> {
     let smoke = RunConfig::preset("smoke").expect("smoke preset");
     vec![
-        sample("error_reply", ErrorReply { code: ErrorCode::BadAction, message: "action has 2 values, env wants 3".into() }),
+        sample(
+            "error_reply",
+            ErrorReply { code: ErrorCode::BadAction, message: "action has 2 values, env wants 3".into() },
+        ),
         sample("assign_request", AssignRequest { worker: "node7-w0".into(), slot: 2 }),
         sample(
             "assign_reply_assigned",
@@ -69,7 +75,12 @@ pub fn all() -> Vec<Sample> {
         sample("assign_reply_finished", AssignReply::Finished),
         sample(
             "act_request",
-            ActRequest { episode: 12, attempt: 7, hyper_step: 3, states: vec![F32s(vec![0.5, -0.25]), F32s(vec![1.0])] },
+            ActRequest {
+                episode: 12,
+                attempt: 7,
+                hyper_step: 3,
+                states: vec![F32s(vec![0.5, -0.25]), F32s(vec![1.0])],
+            },
         ),
         sample(
             "act_reply",
@@ -94,7 +105,10 @@ pub fn all() -> Vec<Sample> {
             },
         ),
         sample("submit_ack", SubmitAck { episode: 12, attempt: 7, status: SubmitStatus::Duplicate }),
-        sample("env_make_request", EnvMakeRequest { client: "node7-w0".into(), env: "HopperBullet".into(), seed: Some(7) }),
+        sample(
+            "env_make_request",
+            EnvMakeRequest { client: "node7-w0".into(), env: "HopperBullet".into(), seed: Some(7) },
+        ),
         sample("env_make_request_unseeded", EnvMakeRequest { client: "w".into(), env: "Hopper".into(), seed: None }),
         sample(
             "env_make_reply",

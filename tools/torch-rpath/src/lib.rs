@@ -35,10 +35,7 @@ fn torch_lib_dir(manifest_dir: &Path) -> Option<PathBuf> {
             .unwrap_or_else(|| PathBuf::from("python3"))
     });
     let output = Command::new(python)
-        .args([
-            "-c",
-            "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'lib'))",
-        ])
+        .args(["-c", "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'lib'))"])
         .output()
         .ok()?;
     if !output.status.success() {

@@ -1,0 +1,359 @@
+"""The env server: environments behind Zenoh queryables (proto/WIRE.md, kinds 20-31).
+
+:class:`EnvService` is the request logic without any networking (bytes in, bytes out, never
+raises), so it can be exercised in-process; :func:`serve` puts it on a Zenoh session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import logging
+import os
+import secrets
+import signal
+import socket
+import sys
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+from . import keys
+from .codec import (
+    DEFAULT_MAX_PAYLOAD_BYTES,
+    DecodeError,
+    EnvCloseReply,
+    EnvCloseRequest,
+    EnvMakeReply,
+    EnvMakeRequest,
+    EnvResetReply,
+    EnvResetRequest,
+    EnvStatusReply,
+    EnvStatusRequest,
+    EnvStepManyReply,
+    EnvStepManyRequest,
+    EnvStepReply,
+    EnvStepRequest,
+    ErrorCode,
+    ErrorReply,
+    Message,
+    decode,
+)
+from .envs import EnvError, ServedEnv, make_env
+
+log = logging.getLogger("autombpo_env_server")
+
+_LOG_REPR_CHARS = 400
+
+
+class RequestError(Exception):
+    """A request that gets an ErrorReply instead of its normal reply."""
+
+    def __init__(self, code: ErrorCode, message: str):
+        super().__init__(f"{code.name}: {message}")
+        self.code = code
+        self.message = message
+
+
+def _summary(obj: object) -> str:
+    text = repr(obj)
+    return text if len(text) <= _LOG_REPR_CHARS else text[:_LOG_REPR_CHARS] + "..."
+
+
+class EnvService:
+    """The environments of one server and the handlers of its six operations.
+
+    Locking: ``_table_lock`` guards the handle tables and is never held while an env runs;
+    each env's own ``lock`` (shared by all PyBullet envs) serialises calls on that env, so a
+    step, a reset and a close of the same handle arriving on different Zenoh threads cannot
+    interleave, while different MuJoCo envs can run at the same time.
+    """
+
+    def __init__(self, server_id: str, max_envs: int = 64, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES):
+        if max_envs < 1:
+            raise ValueError("max_envs must be at least 1")
+        self.server_id = server_id
+        self.max_envs = max_envs
+        self.max_payload_bytes = max_payload_bytes
+        self._table_lock = threading.Lock()
+        self._envs: dict[int, ServedEnv] = {}
+        self._clients: dict[int, str] = {}
+        # Handles of closed envs, so that a late step gets Closed rather than UnknownHandle.
+        self._closed: set[int] = set()
+        # Makes in progress hold a place, so that concurrent makes cannot exceed max_envs.
+        self._reserved = 0
+        # A random high half makes handles unique across restarts of a server with the same
+        # id: a worker still holding a handle of the previous process gets UnknownHandle
+        # instead of silently stepping someone else's env.
+        self._handle_base = secrets.randbits(31) << 32
+        self._counter = itertools.count(1)
+        self.ops: dict[str, tuple[type[Message], Callable[[Message], Message]]] = {
+            keys.OP_MAKE: (EnvMakeRequest, self.make),
+            keys.OP_RESET: (EnvResetRequest, self.reset),
+            keys.OP_STEP: (EnvStepRequest, self.step),
+            keys.OP_STEP_MANY: (EnvStepManyRequest, self.step_many),
+            keys.OP_CLOSE: (EnvCloseRequest, self.close),
+            keys.OP_STATUS: (EnvStatusRequest, self.status),
+        }
+
+    # -- bytes in, bytes out -------------------------------------------------------------
+
+    def handle(self, op: str, payload: bytes) -> bytes:
+        """Answer one request frame with a reply frame (the success reply or an ErrorReply)."""
+        req_cls, fn = self.ops[op]
+        try:
+            req = decode(payload, req_cls, self.max_payload_bytes)
+        except DecodeError as e:
+            log.warning("%s: rejected %d-byte request (head %s): %s", op, len(payload), payload[:16].hex(), e)
+            return ErrorReply(e.code, e.message).encode()
+        try:
+            return fn(req).encode()
+        except RequestError as e:
+            log.warning("%s %s: %s", op, _summary(req), e)
+            return ErrorReply(e.code, e.message).encode()
+        except Exception as e:
+            log.exception("%s %s: internal error", op, _summary(req))
+            return ErrorReply(ErrorCode.Internal, f"{type(e).__name__}: {e}").encode()
+
+    # -- operations ----------------------------------------------------------------------
+
+    def _lookup(self, handle: int) -> ServedEnv:
+        with self._table_lock:
+            env = self._envs.get(handle)
+            if env is not None:
+                return env
+            if handle in self._closed:
+                raise RequestError(ErrorCode.Closed, f"env {handle} was closed")
+        raise RequestError(ErrorCode.UnknownHandle, f"no env with handle {handle} on server {self.server_id!r}")
+
+    def make(self, req: EnvMakeRequest) -> EnvMakeReply:
+        with self._table_lock:
+            if len(self._envs) + self._reserved >= self.max_envs:
+                raise RequestError(ErrorCode.Full, f"server {self.server_id!r} already hosts its maximum of {self.max_envs} envs")
+            self._reserved += 1
+        try:
+            try:
+                env = make_env(req.env, req.seed)
+            except EnvError as e:
+                raise RequestError(ErrorCode[e.code], e.message) from e
+            with self._table_lock:
+                handle = self._handle_base | next(self._counter)
+                self._envs[handle] = env
+                self._clients[handle] = req.client
+        finally:
+            with self._table_lock:
+                self._reserved -= 1
+        log.info("make %s for client %r -> handle %d (seed %s, %d open)", req.env, req.client, handle, req.seed, len(self._envs))
+        return EnvMakeReply(
+            handle=handle,
+            env=req.env,
+            obs_dim=env.obs_dim,
+            act_dim=env.act_dim,
+            act_low=env.act_low,
+            act_high=env.act_high,
+            max_episode_steps=env.max_episode_steps,
+        )
+
+    def reset(self, req: EnvResetRequest) -> EnvResetReply:
+        env = self._lookup(req.handle)
+        with env.lock:
+            try:
+                obs = env.reset(req.seed)
+            except EnvError as e:
+                raise RequestError(ErrorCode[e.code], e.message) from e
+        return EnvResetReply(handle=req.handle, obs=obs)
+
+    def _step_one(self, req: EnvStepRequest) -> EnvStepReply:
+        env = self._lookup(req.handle)
+        with env.lock:
+            try:
+                obs, reward, terminated, truncated = env.step(req.action)
+            except EnvError as e:
+                raise RequestError(ErrorCode[e.code], e.message) from e
+        return EnvStepReply(
+            handle=req.handle,
+            obs=obs,
+            reward=float(np.float32(reward)),
+            terminated=terminated,
+            truncated=truncated,
+        )
+
+    def step(self, req: EnvStepRequest) -> EnvStepReply:
+        return self._step_one(req)
+
+    def step_many(self, req: EnvStepManyRequest) -> EnvStepManyReply:
+        results: list[EnvStepReply | ErrorReply] = []
+        for item in req.steps:
+            try:
+                results.append(self._step_one(item))
+            except RequestError as e:
+                log.warning("step_many item %s: %s", _summary(item), e)
+                results.append(ErrorReply(e.code, e.message))
+            except Exception as e:
+                log.exception("step_many item %s: internal error", _summary(item))
+                results.append(ErrorReply(ErrorCode.Internal, f"{type(e).__name__}: {e}"))
+        return EnvStepManyReply(results=results)
+
+    def close(self, req: EnvCloseRequest) -> EnvCloseReply:
+        with self._table_lock:
+            env = self._envs.pop(req.handle, None)
+            if env is None:
+                if req.handle in self._closed:
+                    # Idempotent, so that a worker may retry a close whose reply it lost.
+                    return EnvCloseReply(handle=req.handle)
+                raise RequestError(ErrorCode.UnknownHandle, f"no env with handle {req.handle} on server {self.server_id!r}")
+            self._closed.add(req.handle)
+            client = self._clients.pop(req.handle, "")
+            n_open = len(self._envs)
+        with env.lock:
+            env.close()
+        log.info("close %s handle %d of client %r (%d open)", env.name, req.handle, client, n_open)
+        return EnvCloseReply(handle=req.handle)
+
+    def status(self, req: EnvStatusRequest) -> EnvStatusReply:
+        with self._table_lock:
+            n_open = len(self._envs)
+        return EnvStatusReply(server=self.server_id, envs_open=n_open, max_envs=self.max_envs)
+
+    def close_all(self) -> None:
+        with self._table_lock:
+            handles = list(self._envs)
+        for h in handles:
+            try:
+                self.close(EnvCloseRequest(handle=h))
+            except Exception:
+                log.exception("closing env %d at shutdown", h)
+
+    @property
+    def envs_open(self) -> int:
+        with self._table_lock:
+            return len(self._envs)
+
+
+# -- Zenoh ---------------------------------------------------------------------------------
+
+
+def zenoh_config(mode: str, listen: list[str], connect: list[str], scouting: bool, config_file: str | None = None):
+    """A Zenoh config for the server and for test/bench clients.  Multicast scouting is off
+    unless asked for: on a shared cluster network it would join unrelated sessions."""
+    import zenoh
+
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(scouting)))
+    return conf
+
+
+class ZenohEnvServer:
+    """An :class:`EnvService` declared on a Zenoh session: six queryables and a liveliness token."""
+
+    def __init__(self, session, service: EnvService):
+        self.session = session
+        self.service = service
+        self._queryables = []
+        self._token = None
+
+    def _callback(self, op: str):
+        # Replies go on the queryable's own key, which is concrete and always intersects the
+        # query's; a query's key may be a wildcard (e.g. discovering servers via status).
+        reply_key = keys.env_op_key(self.service.server_id, op)
+        handle = self.service.handle
+
+        def on_query(query) -> None:
+            # `with query` finalises the query even if replying fails, so the caller is never
+            # left waiting for its timeout.
+            with query:
+                payload = query.payload
+                frame = handle(op, payload.to_bytes() if payload is not None else b"")
+                try:
+                    query.reply(reply_key, frame)
+                except Exception as e:  # the querier may have gone away; nothing to answer
+                    log.warning("%s: could not send reply: %s", op, e)
+
+        return on_query
+
+    def start(self) -> None:
+        sid = self.service.server_id
+        for op in keys.ENV_OPS:
+            self._queryables.append(self.session.declare_queryable(keys.env_op_key(sid, op), self._callback(op)))
+        # The token comes last: whoever sees it can already query every operation.
+        self._token = self.session.liveliness().declare_token(keys.env_alive_key(sid))
+        log.info("env server %r serving %s/%s/{%s} (max %d envs)", sid, keys.ENV_PREFIX, sid, ",".join(keys.ENV_OPS), self.service.max_envs)
+
+    def stop(self) -> None:
+        # Token first, so that clients stop choosing this server before it stops answering.
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for q in self._queryables:
+            q.undeclare()
+        self._queryables.clear()
+        self.service.close_all()
+
+
+def default_server_id() -> str:
+    host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="autombpo-env-server",
+        description="Serve gymnasium MuJoCo and PyBullet environments to AutoMBPO workers over Zenoh.",
+    )
+    p.add_argument("--listen", nargs="+", action="extend", default=[], metavar="ENDPOINT", help="Zenoh endpoints to listen on, e.g. tcp/0.0.0.0:7447")
+    p.add_argument("--connect", nargs="+", action="extend", default=[], metavar="ENDPOINT", help="Zenoh endpoints (routers or peers) to connect to")
+    p.add_argument("--mode", choices=["peer", "client", "router"], default="peer", help="Zenoh session mode (default peer)")
+    p.add_argument("--id", dest="server_id", default=None, help="server id in the key expressions (default <host>-<pid>)")
+    p.add_argument("--max-envs", type=int, default=64, help="most envs hosted at once (default 64)")
+    p.add_argument("--scouting", action="store_true", help="enable Zenoh multicast scouting (off by default)")
+    p.add_argument("--max-payload-bytes", type=int, default=DEFAULT_MAX_PAYLOAD_BYTES, help="largest request frame accepted (default 16 MiB)")
+    p.add_argument("--config", default=None, metavar="FILE", help="Zenoh JSON5 config file to start from; the flags above override it")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log level (default INFO)")
+    args = p.parse_args(argv)
+    if args.server_id is None:
+        args.server_id = default_server_id()
+    try:
+        keys.check_server_id(args.server_id)
+    except ValueError as e:
+        p.error(str(e))
+    if args.max_envs < 1:
+        p.error("--max-envs must be at least 1")
+    if args.max_payload_bytes < 4:
+        p.error("--max-payload-bytes must be at least 4")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    import zenoh
+
+    zenoh.init_log_from_env_or("error")
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        log.info("received %s, shutting down", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    service = EnvService(args.server_id, args.max_envs, args.max_payload_bytes)
+    session = zenoh.open(zenoh_config(args.mode, args.listen, args.connect, args.scouting, args.config))
+    server = ZenohEnvServer(session, service)
+    try:
+        server.start()
+        while not stop.wait(1.0):
+            pass
+    finally:
+        server.stop()
+        session.close()
+    log.info("env server %r stopped", args.server_id)
+    return 0

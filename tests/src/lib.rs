@@ -1,0 +1,174 @@
+//! Helpers shared by the cross-process tests: the real binaries, real env
+//! servers, real Zenoh sessions on loopback with multicast scouting off, and a
+//! timeout on every wait.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use autombpo_proto::connect::{ZenohArgs, ZenohMode};
+use autombpo_proto::keys;
+use zenoh::Wait;
+
+/// The workspace root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
+}
+
+/// A workspace binary (`make test` builds them before the tests run).
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(Path::parent).expect("target profile dir");
+    let path = dir.join(name);
+    assert!(path.exists(), "{} is missing: run `cargo build --workspace --bins` first", path.display());
+    path
+}
+
+/// The env server console script in the project's venv.
+pub fn env_server_bin() -> PathBuf {
+    let path = root().join(".venv/bin/autombpo-env-server");
+    assert!(path.exists(), "{} is missing: run scripts/setup.sh first", path.display());
+    path
+}
+
+/// A free TCP port on loopback.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("free port")
+}
+
+pub fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// A scratch directory removed on drop.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(tag: &str) -> Self {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+        let path = std::env::temp_dir().join(format!("autombpo-{tag}-{}-{nanos}", std::process::id()));
+        std::fs::create_dir_all(&path).expect("temp dir");
+        Self(path)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A child process killed on drop; its output goes to a log file.
+pub struct Proc {
+    pub name: String,
+    pub child: Child,
+    pub log: PathBuf,
+}
+
+impl Proc {
+    pub fn spawn(name: &str, program: &Path, args: &[String], log_dir: &Path) -> Self {
+        let log = log_dir.join(format!("{name}.log"));
+        let out = std::fs::File::create(&log).expect("log file");
+        let err = out.try_clone().expect("log file");
+        let child = Command::new(program)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()))
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning {}: {e}", program.display()));
+        Self { name: name.into(), child, log }
+    }
+
+    /// kill -9.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGTERM, then the exit status within `timeout`.
+    pub fn terminate(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let _ = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
+        self.wait(timeout)
+    }
+
+    pub fn wait(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                return Some(status);
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        None
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Starts an env server that connects to `connect`.
+pub fn spawn_env_server(id: &str, connect: &str, log_dir: &Path) -> Proc {
+    let args = vec!["--connect".into(), connect.into(), "--mode".into(), "client".into(), "--id".into(), id.into()];
+    Proc::spawn(id, &env_server_bin(), &args, log_dir)
+}
+
+/// A Zenoh session of the given mode on loopback, scouting off.
+pub fn session(mode: ZenohMode, connect: &[String], listen: &[String]) -> zenoh::Session {
+    let args = ZenohArgs::loopback(mode, connect, listen);
+    let mut config = zenoh::Config::default();
+    for (key, value) in args.config_entries() {
+        config.insert_json5(key, &value).expect("zenoh config");
+    }
+    zenoh::open(config).wait().expect("zenoh session")
+}
+
+/// A router listening on `port`, the hub of a test.
+pub fn router(port: u16) -> zenoh::Session {
+    session(ZenohMode::Router, &[], &[endpoint(port)])
+}
+
+/// Waits until `check` holds, panicking with `what` after `timeout`.
+pub fn wait_until(timeout: Duration, what: &str, mut check: impl FnMut() -> bool) {
+    let deadline = Instant::now() + timeout;
+    while !check() {
+        assert!(Instant::now() < deadline, "timed out after {timeout:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Ids of live env servers seen by `session`.
+pub fn env_servers(session: &zenoh::Session) -> Vec<String> {
+    let Ok(replies) = session.liveliness().get(keys::env::alive_all()).timeout(Duration::from_secs(2)).wait() else {
+        return vec![];
+    };
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            if let Some(id) = keys::env::server_from_alive(sample.key_expr().as_str()) {
+                out.push(id.to_string());
+            }
+        }
+    }
+    out
+}
+
+/// Waits for env server `id` to declare its liveliness token.
+pub fn wait_for_env_server(session: &zenoh::Session, id: &str, timeout: Duration) {
+    wait_until(timeout, &format!("env server {id}"), || env_servers(session).iter().any(|s| s == id));
+}

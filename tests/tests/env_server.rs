@@ -17,12 +17,16 @@ fn call<Q: Message, R: Message>(session: &zenoh::Session, key: &str, request: &Q
 }
 
 fn step_1000(session: &zenoh::Session, server: &str, env: &str, obs_dim: u32, act_dim: u32) {
-    let made: EnvMakeReply =
-        call(session, &env_keys::make(server), &EnvMakeRequest { client: "rust-test".into(), env: env.into(), seed: Some(1) })
-            .unwrap();
+    let made: EnvMakeReply = call(
+        session,
+        &env_keys::make(server),
+        &EnvMakeRequest { client: "rust-test".into(), env: env.into(), seed: Some(1) },
+    )
+    .unwrap();
     assert_eq!((made.obs_dim, made.act_dim), (obs_dim, act_dim), "{env} spaces");
     let handle = made.handle;
-    let reset: EnvResetReply = call(session, &env_keys::reset(server), &EnvResetRequest { handle, seed: Some(3) }).unwrap();
+    let reset: EnvResetReply =
+        call(session, &env_keys::reset(server), &EnvResetRequest { handle, seed: Some(3) }).unwrap();
     assert_eq!(reset.obs.len(), obs_dim as usize);
     let (mut episodes, mut terminated) = (0, 0);
     for t in 0..1000u32 {
@@ -39,14 +43,19 @@ fn step_1000(session: &zenoh::Session, server: &str, env: &str, obs_dim: u32, ac
         if step.terminated || step.truncated {
             episodes += 1;
             terminated += u32::from(step.terminated);
-            let _: EnvResetReply = call(session, &env_keys::reset(server), &EnvResetRequest { handle, seed: None }).unwrap();
+            let _: EnvResetReply =
+                call(session, &env_keys::reset(server), &EnvResetRequest { handle, seed: None }).unwrap();
         }
     }
     assert!(episodes >= 1 && terminated >= 1, "{env}: a fixed action pattern makes the walker fall within 1000 steps");
     let closed: EnvCloseReply = call(session, &env_keys::close(server), &EnvCloseRequest { handle }).unwrap();
     assert_eq!(closed.handle, handle);
-    let err = call::<_, EnvStepReply>(session, &env_keys::step(server), &EnvStepRequest { handle, action: F32s(vec![0.0; act_dim as usize]) })
-        .unwrap_err();
+    let err = call::<_, EnvStepReply>(
+        session,
+        &env_keys::step(server),
+        &EnvStepRequest { handle, action: F32s(vec![0.0; act_dim as usize]) },
+    )
+    .unwrap_err();
     assert_eq!(err.code, ErrorCode::Closed);
 }
 

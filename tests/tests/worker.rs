@@ -1,0 +1,300 @@
+//! The real worker binary against real env servers on loopback, with a small
+//! learner stand-in in the test answering assign / act / submit.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use autombpo_proto::codec::{self, decode};
+use autombpo_proto::connect::ZenohMode;
+use autombpo_proto::keys::RunKeys;
+use autombpo_proto::*;
+use autombpo_tests::*;
+use zenoh::query::{Query, Queryable};
+use zenoh::Wait;
+
+const BASELINE: [f32; 2] = [10.0, 20.0];
+
+#[derive(Default)]
+struct State {
+    handed_out: bool,
+    acts: u32,
+    submissions: Vec<Trajectory>,
+}
+
+/// A learner stand-in on its own session, so it can go away and come back.
+struct StandIn {
+    session: zenoh::Session,
+    _queryables: Vec<Queryable<()>>,
+}
+
+fn reply(query: &Query, frame: Vec<u8>) {
+    query.reply(query.key_expr().clone(), frame).wait().expect("reply");
+}
+
+fn assignment(run: &str) -> Assignment {
+    Assignment {
+        run: run.into(),
+        episode: 0,
+        attempt: 77,
+        mode: RunMode::Train,
+        seed: 5,
+        epsilon: 0.0,
+        n_epochs: 2,
+        config: RunConfig::preset("smoke").unwrap(),
+        baseline: F32s(BASELINE.to_vec()),
+    }
+}
+
+/// Scripted hyper-actions: the model is trained at odd hyper-steps, every other knob goes up.
+fn scripted_action(config: &RunConfig, hyper_step: u32) -> Vec<ControllerAction> {
+    config
+        .hyper
+        .controllers
+        .iter()
+        .map(|knobs| ControllerAction {
+            heads: knobs.iter().map(|k| if *k == Knob::Model { hyper_step % 2 } else { 2 }).collect(),
+            logp: -1.0,
+        })
+        .collect()
+}
+
+impl StandIn {
+    fn start(hub: &str, run: &str, state: Arc<Mutex<State>>) -> Self {
+        let session = session(ZenohMode::Client, &[hub.to_string()], &[]);
+        let keys = RunKeys::new(run).unwrap();
+        let (s1, s2, s3) = (state.clone(), state.clone(), state);
+        let run1 = run.to_string();
+        let assign = session
+            .declare_queryable(keys.assign())
+            .callback(move |query| {
+                let mut st = s1.lock().unwrap();
+                let answer = if st.handed_out {
+                    AssignReply::Finished
+                } else {
+                    st.handed_out = true;
+                    AssignReply::Assigned(Box::new(assignment(&run1)))
+                };
+                reply(&query, codec::encode(&answer));
+            })
+            .wait()
+            .unwrap();
+        let config = RunConfig::preset("smoke").unwrap();
+        let act = session
+            .declare_queryable(keys.act())
+            .callback(move |query| {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let request: ActRequest = decode(&bytes).expect("worker sends valid act requests");
+                assert_eq!(request.states.len(), config.hyper.controllers.len());
+                assert!(request.states.iter().all(|s| s.len() == config.hyper.state_dim()));
+                s2.lock().unwrap().acts += 1;
+                let answer = ActReply { actions: scripted_action(&config, request.hyper_step), policy_version: 5 };
+                reply(&query, codec::encode(&answer));
+            })
+            .wait()
+            .unwrap();
+        let submit = session
+            .declare_queryable(keys.submit())
+            .callback(move |query| {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let request: SubmitRequest = decode(&bytes).expect("worker sends valid submissions");
+                let t = request.trajectory;
+                let ack = SubmitAck { episode: t.episode, attempt: t.attempt, status: SubmitStatus::Accepted };
+                s3.lock().unwrap().submissions.push(t);
+                reply(&query, codec::encode(&ack));
+            })
+            .wait()
+            .unwrap();
+        Self { session, _queryables: vec![assign, act, submit] }
+    }
+
+    fn stop(self) {
+        drop(self._queryables);
+        self.session.close().wait().unwrap();
+    }
+}
+
+struct Rig {
+    logs: TempDir,
+    hub_endpoint: String,
+    _hub: zenoh::Session,
+    metrics: Arc<Mutex<Vec<MetricsRecord>>>,
+    _metrics_sub: zenoh::pubsub::Subscriber<()>,
+}
+
+fn rig(tag: &str, run: &str, env_servers: &[&str]) -> (Rig, Vec<Proc>) {
+    let logs = TempDir::new(tag);
+    let port = free_port();
+    let hub = router(port);
+    let hub_endpoint = endpoint(port);
+    let servers: Vec<Proc> = env_servers.iter().map(|id| spawn_env_server(id, &hub_endpoint, logs.path())).collect();
+    for id in env_servers {
+        wait_for_env_server(&hub, id, Duration::from_secs(60));
+    }
+    let metrics = Arc::new(Mutex::new(Vec::new()));
+    let sink = metrics.clone();
+    let sub = hub
+        .declare_subscriber(RunKeys::new(run).unwrap().metrics_all())
+        .callback(move |sample| {
+            if let Ok(record) = MetricsRecord::from_json(&sample.payload().to_bytes()) {
+                sink.lock().unwrap().push(record);
+            }
+        })
+        .wait()
+        .unwrap();
+    (Rig { logs, hub_endpoint, _hub: hub, metrics, _metrics_sub: sub }, servers)
+}
+
+fn spawn_worker(rig: &Rig, run: &str) -> Proc {
+    let args: Vec<String> = [
+        "--run",
+        run,
+        "--id",
+        "wtest",
+        "--connect",
+        &rig.hub_endpoint,
+        "--zenoh-mode",
+        "client",
+        "--act-timeout-ms",
+        "1000",
+        "--env-timeout-ms",
+        "3000",
+        "--threads",
+        "1",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    Proc::spawn("worker", &bin("autombpo-worker"), &args, rig.logs.path())
+}
+
+fn hyper_step_records(rig: &Rig) -> usize {
+    rig.metrics.lock().unwrap().iter().filter(|r| r.event == "hyper_step").count()
+}
+
+fn expected_steps(config: &RunConfig) -> usize {
+    (config.mbpo.n_epochs * config.mbpo.epoch_length / config.hyper.hyper_step) as usize
+}
+
+#[test]
+fn worker_runs_a_hyper_episode_and_applies_the_actions() {
+    let run = "wk1";
+    let (rig, _servers) = rig("worker-run", run, &["envA"]);
+    let state = Arc::new(Mutex::new(State::default()));
+    let standin = StandIn::start(&rig.hub_endpoint, run, state.clone());
+    let mut worker = spawn_worker(&rig, run);
+    let status = worker.wait(Duration::from_secs(300)).unwrap_or_else(|| panic!("worker hung:\n{}", worker.log_text()));
+    assert!(status.success(), "worker failed:\n{}", worker.log_text());
+    standin.stop();
+
+    let st = state.lock().unwrap();
+    assert_eq!(st.submissions.len(), 1, "submitted once");
+    let t = &st.submissions[0];
+    let config = RunConfig::preset("smoke").unwrap();
+    let per_epoch = (config.mbpo.epoch_length / config.hyper.hyper_step) as usize;
+    assert!(t.complete);
+    assert_eq!((t.episode, t.attempt, t.mode), (0, 77, RunMode::Train));
+    assert_eq!(t.steps.len(), expected_steps(&config), "n_epochs × epoch_length / τ hyper-steps");
+    assert_eq!(t.epoch_returns.len(), config.mbpo.n_epochs as usize);
+    assert_eq!(st.acts as usize, t.steps.len());
+
+    let hyper = &config.hyper;
+    let mut beta = hyper.initial_real_ratio;
+    let mut g = hyper.initial_policy_updates;
+    let mut k = hyper.initial_rollout_length;
+    for (i, step) in t.steps.iter().enumerate() {
+        assert!(step.answered && step.policy_version == 5, "step {i}");
+        assert_eq!(step.epoch as usize, i / per_epoch);
+        beta = (beta * hyper.ratio_factor).min(1.0);
+        g = (g + 1).min(hyper.policy_updates_max);
+        if i % per_epoch == 0 {
+            k = (k + 1).min(hyper.rollout_max);
+        }
+        assert!((step.real_ratio - beta).abs() < 1e-6, "β at step {i}: {} vs {beta}", step.real_ratio);
+        assert_eq!((step.policy_updates, step.rollout_length), (g, k), "G, k at step {i}");
+        let train = i % 2 == 1;
+        assert_eq!(step.model_trained, train, "model decision at step {i}");
+        let mut reward = if train { -hyper.model_decision_bonus } else { hyper.model_decision_bonus };
+        if i % per_epoch == per_epoch - 1 {
+            let epoch = step.epoch as usize;
+            reward += (t.epoch_returns.0[epoch] - BASELINE[epoch]) / hyper.reward_scale;
+        }
+        assert!((step.reward - reward).abs() < 1e-5, "reward at step {i}: {} vs {reward}", step.reward);
+        // The rollout-only controller acts once per epoch; its other actions are recorded as none.
+        assert_eq!(step.actions[2].heads.is_empty(), i % per_epoch != 0);
+    }
+
+    let records = rig.metrics.lock().unwrap();
+    let applied: Vec<f64> = records
+        .iter()
+        .filter(|r| r.event == "hyper_step")
+        .filter_map(|r| r.values.get("charts/real_ratio").copied())
+        .collect();
+    let recorded: Vec<f64> = t.steps.iter().map(|s| s.real_ratio as f64).collect();
+    assert_eq!(applied.len(), recorded.len(), "one metrics record per hyper-step");
+    for (a, r) in applied.iter().zip(&recorded) {
+        assert!((a - r).abs() < 1e-6, "metrics show the applied β");
+    }
+    let epochs: Vec<&MetricsRecord> = records.iter().filter(|r| r.event == "epoch").collect();
+    assert_eq!(epochs.len(), 2);
+    assert!(epochs
+        .iter()
+        .all(|r| r.values.contains_key("charts/eval_return") && r.values.contains_key("perf/eta_seconds")));
+}
+
+#[test]
+fn worker_survives_an_env_server_killed_mid_run() {
+    let run = "wk2";
+    let (rig, mut servers) = rig("worker-failover", run, &["envA", "envB"]);
+    let state = Arc::new(Mutex::new(State::default()));
+    let _standin = StandIn::start(&rig.hub_endpoint, run, state.clone());
+    let mut worker = spawn_worker(&rig, run);
+    wait_until(Duration::from_secs(120), "the first hyper-step", || hyper_step_records(&rig) >= 1);
+    // Kill the server hosting the training env (the evaluation envs sit on the other one).
+    let client = session(ZenohMode::Client, &[rig.hub_endpoint.clone()], &[]);
+    let open = |id: &str| -> u32 {
+        let replies = client
+            .get(keys::env::status(id))
+            .payload(codec::encode(&EnvStatusRequest {}))
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .unwrap();
+        let sample = replies.recv().unwrap().into_result().unwrap();
+        decode::<EnvStatusReply>(&sample.payload().to_bytes()).unwrap().envs_open
+    };
+    let victim = if open("envA") == 1 { 0 } else { 1 };
+    servers[victim].kill();
+    let status = worker.wait(Duration::from_secs(300)).unwrap_or_else(|| panic!("worker hung:\n{}", worker.log_text()));
+    assert!(status.success(), "worker failed:\n{}", worker.log_text());
+    let st = state.lock().unwrap();
+    assert_eq!(st.submissions.len(), 1);
+    let t = &st.submissions[0];
+    assert!(t.complete, "the run finished on the other server");
+    assert!(t.env_failovers >= 1, "the failover is counted");
+    assert_eq!(t.steps.len(), expected_steps(&RunConfig::preset("smoke").unwrap()));
+}
+
+#[test]
+fn worker_waits_out_an_absent_learner_and_submits_once() {
+    let run = "wk3";
+    let (rig, _servers) = rig("worker-absent", run, &["envA"]);
+    let state = Arc::new(Mutex::new(State::default()));
+    let standin = StandIn::start(&rig.hub_endpoint, run, state.clone());
+    let mut worker = spawn_worker(&rig, run);
+    wait_until(Duration::from_secs(120), "the first hyper-step", || hyper_step_records(&rig) >= 1);
+    standin.stop();
+    // Stay away until the worker has finished the run and is retrying its submission.
+    wait_until(Duration::from_secs(300), "a retried submission", || {
+        worker.log_text().contains("submission not acknowledged")
+    });
+    let _back = StandIn::start(&rig.hub_endpoint, run, state.clone());
+    let status = worker.wait(Duration::from_secs(120)).unwrap_or_else(|| panic!("worker hung:\n{}", worker.log_text()));
+    assert!(status.success(), "worker failed:\n{}", worker.log_text());
+    let st = state.lock().unwrap();
+    assert_eq!(st.submissions.len(), 1, "acknowledged exactly once");
+    let t = &st.submissions[0];
+    assert!(t.complete);
+    assert_eq!(t.steps.len(), expected_steps(&RunConfig::preset("smoke").unwrap()));
+    let unanswered = t.steps.iter().filter(|s| !s.answered).count();
+    assert!(unanswered >= 1, "hyper-steps without the learner are marked");
+    assert!(t.steps.iter().filter(|s| !s.answered).all(|s| s.actions.iter().all(|a| a.heads.is_empty())));
+}

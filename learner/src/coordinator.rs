@@ -255,6 +255,16 @@ impl Coordinator {
         restored
     }
 
+    /// Re-learns attempts handed out before a restart: their submissions still count,
+    /// while the episodes themselves stay pending (their workers are unknown now).
+    pub fn restore_issued(&mut self, issued: &[(u64, u64)]) {
+        for (episode, attempt) in issued {
+            if self.specs.contains_key(episode) && !self.was_issued(*episode, *attempt) {
+                self.issued.entry(*episode).or_default().push(*attempt);
+            }
+        }
+    }
+
     /// Hands the episodes of a vanished worker to others.
     pub fn worker_lost(&mut self, worker: &str) -> Vec<u64> {
         let lost: Vec<u64> = self
@@ -397,6 +407,16 @@ mod tests {
         assert_eq!(fresh.restore(vec![finished(&a, true), other_stage, baseline_run]), 1);
         assert_eq!(fresh.counts(), (1, 0, 1));
         assert_eq!(fresh.verdict(&finished(&a, true)), Verdict::Duplicate);
+    }
+
+    #[test]
+    fn attempts_from_before_a_restart_still_count() {
+        let mut before = coordinator();
+        let a = take(&mut before, "w1/0");
+        let mut after = coordinator();
+        after.restore_issued(&[(a.episode, a.attempt)]);
+        assert!(after.is_live(a.episode, a.attempt));
+        assert_eq!(after.verdict(&finished(&a, true)), Verdict::Count);
     }
 
     #[test]

@@ -117,6 +117,7 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
         run_state.stage,
     );
     if settings.resume {
+        coordinator.restore_issued(&dir.read_assignments()?);
         let restored = coordinator.restore(dir.load_trajectories()?);
         info!(stage = run_state.stage, restored, "resumed run");
     }
@@ -311,6 +312,9 @@ async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
         shared.coordinator.assign(&format!("{}/{}", worker_process(&request.worker), request.slot))
     };
     if let AssignReply::Assigned(a) = &reply {
+        if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt) {
+            warn!(error = %e, "could not record the assignment; a resumed learner would not know it");
+        }
         info!(episode = a.episode, worker = %request.worker, mode = ?a.mode, seed = a.seed, "assigned");
     }
     reply_frame(&query, codec::encode(&reply));

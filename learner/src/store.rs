@@ -185,6 +185,31 @@ impl RunDir {
         write_atomic(&path, text.as_bytes())
     }
 
+    /// Records a handed-out attempt, so a resumed learner still accepts its submission.
+    pub fn append_assignment(&self, episode: u64, attempt: u64) -> Result<()> {
+        let path = self.root.join("assignments.jsonl");
+        let line = format!("{{\"episode\":{episode},\"attempt\":{attempt}}}\n");
+        let mut file =
+            std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| Error::io(&path, e))?;
+        file.write_all(line.as_bytes()).and_then(|_| file.sync_data()).map_err(|e| Error::io(&path, e))
+    }
+
+    /// Every `(episode, attempt)` handed out so far.
+    pub fn read_assignments(&self) -> Result<Vec<(u64, u64)>> {
+        let path = self.root.join("assignments.jsonl");
+        let text = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(Error::io(&path, e)),
+        };
+        // A torn last line (crash mid-append) is skipped.
+        Ok(text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter_map(|v| Some((v["episode"].as_u64()?, v["attempt"].as_u64()?)))
+            .collect())
+    }
+
     pub fn read_stages(&self) -> Result<Vec<StageRecord>> {
         let path = self.root.join("stages.jsonl");
         let text = match std::fs::read_to_string(&path) {

@@ -1,0 +1,130 @@
+//! The 2-core pipeline: a real env server, the real learner and one real
+//! worker on loopback, smoke preset with its baseline.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Duration;
+
+use autombpo_proto::codec::decode_with_limit;
+use autombpo_proto::{SubmitRequest, Trajectory};
+use autombpo_tests::*;
+
+fn args(items: &[&str]) -> Vec<String> {
+    items.iter().map(|s| s.to_string()).collect()
+}
+
+fn learner(logs: &Path, name: &str, command: &[&str], hub: &str, run: &str) -> Proc {
+    let mut a = args(command);
+    a.extend(args(&["--run", run, "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "2"]));
+    Proc::spawn(name, &bin("autombpo-learner"), &a, logs)
+}
+
+fn worker(logs: &Path, name: &str, hub: &str, run: &str) -> Proc {
+    let a = args(&["--run", run, "--id", name, "--connect", hub, "--zenoh-mode", "client", "--threads", "1"]);
+    Proc::spawn(name, &bin("autombpo-worker"), &a, logs)
+}
+
+fn finish(proc: &mut Proc, timeout: Duration) {
+    let status = proc.wait(timeout).unwrap_or_else(|| panic!("{} hung:\n{}", proc.name, proc.log_text()));
+    assert!(status.success(), "{} failed:\n{}", proc.name, proc.log_text());
+}
+
+fn trajectories(dir: &Path) -> Vec<(String, Trajectory)> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir.join("trajectories")).unwrap() {
+        let path = entry.unwrap().path();
+        let bytes = std::fs::read(&path).unwrap();
+        let request: SubmitRequest = decode_with_limit(&bytes, 1 << 30).unwrap();
+        out.push((path.file_name().unwrap().to_string_lossy().into_owned(), request.trajectory));
+    }
+    out
+}
+
+fn stage_episodes(dir: &Path) -> Vec<Vec<u64>> {
+    std::fs::read_to_string(dir.join("stages.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v["episodes"].as_array().unwrap().iter().map(|e| e.as_u64().unwrap()).collect()
+        })
+        .collect()
+}
+
+/// Every episode of the run is counted exactly once, in its own stage.
+fn assert_counted_once(dir: &Path) {
+    assert_eq!(stage_episodes(dir), vec![vec![0, 1], vec![2, 3]], "two stages of two episodes");
+    let mut complete: BTreeMap<u64, usize> = BTreeMap::new();
+    for (name, t) in trajectories(dir) {
+        if t.complete {
+            *complete.entry(t.episode).or_default() += 1;
+        } else {
+            assert!(name.contains("incomplete"));
+        }
+    }
+    assert_eq!(complete, (0..4).map(|e| (e, 1)).collect(), "one persisted trajectory per episode");
+}
+
+#[test]
+fn baseline_then_two_training_stages_leave_checkpoints_logs_and_trajectories() {
+    let logs = TempDir::new("pipeline");
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envP", &hub, logs.path());
+    let run_dir = logs.path().join("run");
+    let dir = run_dir.to_string_lossy().into_owned();
+
+    let mut train_without =
+        learner(logs.path(), "refused", &["train", "--preset", "smoke", "--run-dir", &dir], &hub, "p1");
+    let status = train_without.wait(Duration::from_secs(60)).expect("train without a baseline exits");
+    assert!(!status.success());
+    assert!(train_without.log_text().contains("autombpo-learner baseline"), "{}", train_without.log_text());
+
+    let mut base = learner(logs.path(), "baseline", &["baseline", "--preset", "smoke", "--run-dir", &dir], &hub, "p1");
+    let mut w = worker(logs.path(), "w-base", &hub, "p1");
+    finish(&mut w, Duration::from_secs(300));
+    finish(&mut base, Duration::from_secs(60));
+    let baseline: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("baseline.json")).unwrap()).unwrap();
+    assert_eq!(baseline["curve"].as_array().unwrap().len(), 2, "one value per epoch");
+
+    let mut train = learner(logs.path(), "train", &["train", "--preset", "smoke", "--run-dir", &dir], &hub, "p1");
+    let mut w = worker(logs.path(), "w-train", &hub, "p1");
+    finish(&mut w, Duration::from_secs(600));
+    finish(&mut train, Duration::from_secs(60));
+
+    for file in
+        ["config.toml", "state.json", "checkpoints/best.ot", "checkpoints/current.ot", "checkpoints/config.toml"]
+    {
+        assert!(run_dir.join(file).is_file(), "{file} missing");
+    }
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("state.json")).unwrap()).unwrap();
+    assert_eq!((state["stage"].as_u64(), state["finished"].as_bool()), (Some(2), Some(true)));
+    assert_counted_once(&run_dir);
+}
+
+#[test]
+fn a_killed_learner_resumes_and_counts_every_episode_once() {
+    let logs = TempDir::new("resume");
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envR", &hub, logs.path());
+    let run_dir = logs.path().join("run");
+    std::fs::create_dir_all(&run_dir).unwrap();
+    let baseline = r#"{"preset": "smoke", "env": "InvertedPendulum-v5", "curve": [20.0, 30.0], "runs": []}"#;
+    std::fs::write(run_dir.join("baseline.json"), baseline).unwrap();
+    let dir = run_dir.to_string_lossy().into_owned();
+
+    let mut first = learner(logs.path(), "learner1", &["train", "--preset", "smoke", "--run-dir", &dir], &hub, "p2");
+    let mut w = worker(logs.path(), "w-resume", &hub, "p2");
+    wait_until(Duration::from_secs(300), "the first stage", || stage_episodes(&run_dir).len() == 1);
+    first.kill();
+    let mut second = learner(logs.path(), "learner2", &["train", "--resume", &dir], &hub, "p2");
+    finish(&mut w, Duration::from_secs(600));
+    finish(&mut second, Duration::from_secs(60));
+    assert!(second.log_text().contains("resumed run"), "{}", second.log_text());
+    assert_counted_once(&run_dir);
+}

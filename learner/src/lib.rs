@@ -6,6 +6,7 @@ pub mod bench;
 pub mod controller;
 pub mod coordinator;
 pub mod error;
+pub mod monitor;
 pub mod server;
 pub mod store;
 

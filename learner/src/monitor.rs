@@ -1,0 +1,176 @@
+//! Live view of a run from any machine: subscribes to the run's metrics and
+//! liveliness tokens over Zenoh (DESIGN.md §2) and shows the learner's stage
+//! and one line per worker.
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use autombpo_proto::keys::{Role, RunKeys};
+use autombpo_proto::MetricsRecord;
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use tokio_util::sync::CancellationToken;
+use zenoh::sample::SampleKind;
+
+use crate::error::{Error, Result};
+use crate::server::open_session;
+
+#[derive(Debug, Clone)]
+pub struct MonitorSettings {
+    pub run: String,
+    pub zenoh: autombpo_proto::connect::ZenohArgs,
+    /// Print raw JSON records (and liveliness events) instead of the live view.
+    pub json: bool,
+    /// Return once a learner has been seen and its liveliness token is gone.
+    pub until_learner_exits: bool,
+}
+
+struct WorkerLine {
+    bar: ProgressBar,
+    alive: bool,
+    epoch: f64,
+    eval_return: Option<f64>,
+    beta: f64,
+    g: f64,
+    k: f64,
+    steps_per_sec: f64,
+    eta: Option<f64>,
+    episode: String,
+    mode: String,
+}
+
+impl WorkerLine {
+    fn render(&self, id: &str) {
+        let state = if self.alive { "alive" } else { "gone" };
+        let ret = self.eval_return.map(|r| format!("{r:8.1}")).unwrap_or_else(|| "       -".into());
+        let eta = self.eta.map(|s| format!("{:.0}s", s)).unwrap_or_else(|| "-".into());
+        self.bar.set_position(self.epoch as u64);
+        self.bar.set_message(format!(
+            "{id:<14} {state:<5} ep {:<4} {:<5} return {ret} β {:.3} G {:>2} k {:>2} {:>6.0} steps/s ETA {eta}",
+            self.episode, self.mode, self.beta, self.g, self.k, self.steps_per_sec
+        ));
+    }
+}
+
+fn json_line(kind: &str, key: &str) -> String {
+    serde_json::json!({"event": kind, "key": key}).to_string()
+}
+
+/// Runs the monitor until `shutdown` (or, with `until_learner_exits`, the learner leaves).
+pub async fn run(settings: MonitorSettings, shutdown: CancellationToken) -> Result<()> {
+    let keys = RunKeys::new(&settings.run)?;
+    let session = open_session(&settings.zenoh).await?;
+    let metrics = session.declare_subscriber(keys.metrics_all()).await.map_err(Error::zenoh)?;
+    let alive_key = format!("autombpo/{}/alive/**", keys.run());
+    let alive = session.liveliness().declare_subscriber(alive_key).history(true).await.map_err(Error::zenoh)?;
+
+    let multi = MultiProgress::new();
+    let learner_bar = multi.add(ProgressBar::new(1));
+    learner_bar.set_style(
+        ProgressStyle::with_template("{prefix:.bold} [{bar:30}] stage {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    learner_bar.set_prefix("learner");
+    learner_bar.set_message("waiting for the learner");
+    let worker_style =
+        ProgressStyle::with_template("[{bar:20}] {pos}/{len} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar());
+    let mut workers: BTreeMap<String, WorkerLine> = BTreeMap::new();
+    let mut learner_seen = false;
+    let mut tick = tokio::time::interval(Duration::from_secs(1));
+
+    loop {
+        tokio::select! {
+            _ = shutdown.cancelled() => break,
+            _ = tick.tick() => {
+                if settings.json {
+                    continue;
+                }
+                learner_bar.tick();
+            }
+            sample = alive.recv_async() => {
+                let Ok(sample) = sample else { break };
+                let key = sample.key_expr().as_str().to_string();
+                let gone = sample.kind() == SampleKind::Delete;
+                if settings.json {
+                    println!("{}", json_line(if gone { "gone" } else { "alive" }, &key));
+                }
+                if let Some(id) = keys.id_from_alive(Role::Worker, &key) {
+                    let line = workers.entry(id.to_string()).or_insert_with(|| new_line(&multi, &worker_style));
+                    line.alive = !gone;
+                    if !settings.json { line.render(id); }
+                } else if keys.id_from_alive(Role::Learner, &key).is_some() {
+                    if gone && learner_seen && settings.until_learner_exits {
+                        break;
+                    }
+                    learner_seen |= !gone;
+                    if !settings.json {
+                        learner_bar.set_message(if gone { "learner gone".to_string() } else { "learner up".to_string() });
+                    }
+                }
+            }
+            sample = metrics.recv_async() => {
+                let Ok(sample) = sample else { break };
+                let bytes = sample.payload().to_bytes();
+                if settings.json {
+                    println!("{}", String::from_utf8_lossy(&bytes));
+                    continue;
+                }
+                let Ok(record) = MetricsRecord::from_json(&bytes) else { continue };
+                let v = |name: &str| record.values.get(name).copied();
+                if record.role == Role::Learner.as_str() {
+                    if let (Some(stage), Some(total)) = (v("charts/stage"), v("charts/stages_total")) {
+                        learner_bar.set_length(total.max(1.0) as u64);
+                        learner_bar.set_position(stage as u64);
+                    }
+                    let best = v("charts/best_return").map(|b| format!("{b:.1}")).unwrap_or_else(|| "-".into());
+                    let eps = v("charts/epsilon").unwrap_or(0.0);
+                    let done = v("charts/episodes_done").unwrap_or(0.0);
+                    let running = v("charts/episodes_running").unwrap_or(0.0);
+                    let alive = v("charts/workers_alive").unwrap_or(0.0);
+                    learner_bar.set_message(format!("ε {eps:.2} best {best} episodes done {done:.0} running {running:.0} workers {alive:.0}"));
+                } else if record.role == Role::Worker.as_str() {
+                    let line = workers.entry(record.source.clone()).or_insert_with(|| new_line(&multi, &worker_style));
+                    line.alive = true;
+                    if let Some(n) = record.tags.get("n_epochs").and_then(|n| n.parse::<u64>().ok()) {
+                        line.bar.set_length(n);
+                    }
+                    line.episode = record.tags.get("episode").cloned().unwrap_or_default();
+                    line.mode = record.tags.get("mode").cloned().unwrap_or_default();
+                    line.beta = v("charts/real_ratio").unwrap_or(line.beta);
+                    line.g = v("charts/policy_updates").unwrap_or(line.g);
+                    line.k = v("charts/rollout_length").unwrap_or(line.k);
+                    if record.event == "epoch" {
+                        line.epoch = v("charts/epoch").map(|e| e + 1.0).unwrap_or(line.epoch);
+                        line.eval_return = v("charts/eval_return").or(line.eval_return);
+                        line.steps_per_sec = v("perf/env_steps_per_sec").unwrap_or(line.steps_per_sec);
+                        line.eta = v("perf/eta_seconds");
+                    }
+                    line.render(&record.source);
+                }
+            }
+        }
+    }
+    for line in workers.values() {
+        line.bar.abandon();
+    }
+    learner_bar.abandon();
+    session.close().await.map_err(Error::zenoh)?;
+    Ok(())
+}
+
+fn new_line(multi: &MultiProgress, style: &ProgressStyle) -> WorkerLine {
+    let bar = multi.add(ProgressBar::new(1));
+    bar.set_style(style.clone());
+    WorkerLine {
+        bar,
+        alive: true,
+        epoch: 0.0,
+        eval_return: None,
+        beta: 0.0,
+        g: 0.0,
+        k: 0.0,
+        steps_per_sec: 0.0,
+        eta: None,
+        episode: String::new(),
+        mode: String::new(),
+    }
+}

@@ -1,0 +1,94 @@
+#!/usr/bin/env bash
+# The main job on one machine: the learner (as the Zenoh router, on loopback),
+# one env server and one worker on the `smoke` preset, with a live view.
+# Makes the reward baseline first when there is none; an interrupted run
+# (Ctrl-C) is resumed by running this again. Set RUN_DIR, PORT or PRESET to change them.
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+PRESET="${PRESET:-smoke}"
+RUN="${RUN:-demo}"
+RUN_DIR="${RUN_DIR:-$ROOT/runs/demo}"
+PORT="${PORT:-7447}"
+ENDPOINT="tcp/127.0.0.1:$PORT"
+BIN="$ROOT/target/debug"
+LOGS="$RUN_DIR/logs"
+mkdir -p "$LOGS"
+
+pids=()
+stop_all() {
+    for pid in "${pids[@]}"; do kill -TERM "$pid" 2>/dev/null || true; done
+    for pid in "${pids[@]}"; do wait "$pid" 2>/dev/null || true; done
+    pids=()
+}
+interrupted() {
+    echo
+    echo "demo: stopping all processes; run 'make demo' again to resume from the last stage"
+    stop_all
+    exit 130
+}
+trap interrupted INT TERM
+trap stop_all EXIT
+
+wait_for_port() {
+    for _ in $(seq 1 100); do
+        (exec 3<>"/dev/tcp/127.0.0.1/$PORT") 2>/dev/null && return 0
+        sleep 0.1
+    done
+    echo "demo: the learner did not open $ENDPOINT (see $LOGS)" >&2
+    exit 1
+}
+
+# One phase: the learner with the given arguments, plus an env server and a worker.
+phase() {
+    local name="$1"; shift
+    "$BIN/autombpo-learner" "$@" --run "$RUN" --zenoh-mode router --listen "$ENDPOINT" >"$LOGS/learner-$name.log" 2>&1 &
+    local learner=$!
+    pids+=("$learner")
+    wait_for_port
+    "$ROOT/.venv/bin/autombpo-env-server" --connect "$ENDPOINT" --mode client --id "demo-env" >"$LOGS/env-$name.log" 2>&1 &
+    pids+=($!)
+    "$BIN/autombpo-worker" --run "$RUN" --id demo-worker --connect "$ENDPOINT" --zenoh-mode client >"$LOGS/worker-$name.log" 2>&1 &
+    pids+=($!)
+    "$BIN/autombpo-monitor" --run "$RUN" --connect "$ENDPOINT" --zenoh-mode client --until-learner-exits || true
+    if ! wait "$learner"; then
+        echo "demo: the learner failed; its log:" >&2
+        tail -n 20 "$LOGS/learner-$name.log" >&2
+        exit 1
+    fi
+    stop_all
+}
+
+start=$(date +%s)
+if [ ! -f "$RUN_DIR/baseline.json" ]; then
+    echo "demo: no baseline yet: plain MBPO on $PRESET first"
+    phase baseline baseline --preset "$PRESET" --run-dir "$RUN_DIR"
+fi
+if [ -f "$RUN_DIR/state.json" ] && grep -q '"finished": false' "$RUN_DIR/state.json"; then
+    echo "demo: resuming the run in $RUN_DIR"
+    phase train train --resume "$RUN_DIR"
+elif [ -f "$RUN_DIR/state.json" ]; then
+    fresh="$RUN_DIR-$(date +%Y%m%d-%H%M%S)"
+    echo "demo: $RUN_DIR holds a finished run; a new one goes to $fresh (same baseline)"
+    mkdir -p "$fresh/logs"
+    cp "$RUN_DIR/baseline.json" "$fresh/baseline.json"
+    RUN_DIR="$fresh"
+    LOGS="$fresh/logs"
+    phase train train --preset "$PRESET" --run-dir "$RUN_DIR"
+else
+    phase train train --preset "$PRESET" --run-dir "$RUN_DIR"
+fi
+
+echo
+echo "demo: done in $(( $(date +%s) - start )) s. Stages ($RUN_DIR/stages.jsonl):"
+"$ROOT/.venv/bin/python" - "$RUN_DIR" <<'PY'
+import json, pathlib, sys
+run = pathlib.Path(sys.argv[1])
+for line in (run / "stages.jsonl").read_text().splitlines():
+    s = json.loads(line)
+    print(f"  stage {s['stage']}: episodes {s['episodes']} ε {s['epsilon']:.2f} "
+          f"mean return {s['mean_return']:.1f} best {s['best_return']:.1f} PPO loss {s['ppo_loss']:.4f}")
+base = json.loads((run / "baseline.json").read_text())
+print(f"  baseline (plain MBPO) per epoch: {[round(x, 1) for x in base['curve']]}")
+print(f"  checkpoints: {sorted(p.name for p in (run / 'checkpoints').iterdir())}")
+PY

@@ -92,3 +92,5 @@ base = json.loads((run / "baseline.json").read_text())
 print(f"  baseline (plain MBPO) per epoch: {[round(x, 1) for x in base['curve']]}")
 print(f"  checkpoints: {sorted(p.name for p in (run / 'checkpoints').iterdir())}")
 PY
+"$BIN/autombpo-learner" report "$RUN_DIR"
+echo "demo: open $RUN_DIR/report/summary.md for the plots"

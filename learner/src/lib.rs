@@ -7,6 +7,7 @@ pub mod controller;
 pub mod coordinator;
 pub mod error;
 pub mod monitor;
+pub mod report;
 pub mod server;
 pub mod store;
 

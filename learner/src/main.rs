@@ -59,6 +59,14 @@ enum Command {
         #[arg(long)]
         baseline: Option<PathBuf>,
     },
+    /// Plots and a markdown summary from a run dir.
+    Report {
+        /// The run directory.
+        run_dir: PathBuf,
+        /// Output directory (default: <run-dir>/report).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Latency of the action server under many concurrent simulated workers.
     BenchAct {
         #[arg(long, default_value_t = 256)]
@@ -195,6 +203,14 @@ async fn main() -> anyhow::Result<()> {
             settings.controller = Some(controller);
             settings.baseline = baseline;
             settings
+        }
+        Command::Report { run_dir, out } => {
+            let report = autombpo_learner::report::render(&run_dir, out.as_deref())?;
+            println!("report: {}", report.summary.display());
+            for plot in report.plots {
+                println!("  {}", plot.display());
+            }
+            return Ok(());
         }
         Command::BenchAct { workers, requests, interval_ms, preset, port } => {
             let interval = Duration::from_millis(interval_ms);

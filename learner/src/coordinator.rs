@@ -5,7 +5,8 @@
 //!
 //! Pure state: no I/O, no Zenoh. The server persists before it acknowledges.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::time::{Duration, Instant};
 
 use autombpo_proto::{AssignReply, Assignment, F32s, RunConfig, RunMode, Trajectory};
 use rand::rngs::StdRng;
@@ -32,7 +33,7 @@ struct Spec {
 #[derive(Debug, Clone, PartialEq)]
 enum Slot {
     Pending,
-    Running { worker: String, attempt: u64 },
+    Running { worker: String, attempt: u64, since: Instant },
     Done { attempt: u64 },
 }
 
@@ -171,7 +172,7 @@ impl Coordinator {
         let spec = self.specs[&episode].clone();
         let attempt = self.rng.random::<u64>();
         self.issued.entry(episode).or_default().push(attempt);
-        self.slots.insert(episode, Slot::Running { worker: worker.to_string(), attempt });
+        self.slots.insert(episode, Slot::Running { worker: worker.to_string(), attempt, since: Instant::now() });
         let baseline = if spec.mode == RunMode::Fixed { F32s::default() } else { F32s(self.baseline.clone()) };
         AssignReply::Assigned(Box::new(Assignment {
             run: self.run.clone(),
@@ -279,6 +280,23 @@ impl Coordinator {
         lost
     }
 
+    /// Re-queues episodes running for longer than `grace` on workers not in `alive`.
+    pub fn requeue_unseen(&mut self, alive: &BTreeSet<String>, grace: Duration) -> Vec<u64> {
+        let ghosts: Vec<u64> = self
+            .slots
+            .iter()
+            .filter(|(_, s)| {
+                matches!(s, Slot::Running { worker, since, .. }
+                    if !alive.contains(worker_process(worker)) && since.elapsed() > grace)
+            })
+            .map(|(e, _)| *e)
+            .collect();
+        for episode in &ghosts {
+            self.slots.insert(*episode, Slot::Pending);
+        }
+        ghosts
+    }
+
     /// Episodes (pending, running, done) of the stage.
     pub fn counts(&self) -> (usize, usize, usize) {
         let mut counts = (0, 0, 0);
@@ -383,6 +401,18 @@ mod tests {
         let mut forged = finished(&second, true);
         forged.attempt = 12345;
         assert_eq!(c.verdict(&forged), Verdict::Unknown);
+    }
+
+    #[test]
+    fn episodes_of_workers_never_seen_alive_are_requeued() {
+        let mut c = coordinator();
+        let a = take(&mut c, "ghost/0");
+        let b = take(&mut c, "real/0");
+        let alive: BTreeSet<String> = ["real".to_string()].into();
+        assert!(c.requeue_unseen(&alive, Duration::from_secs(60)).is_empty(), "within the grace period");
+        assert_eq!(c.requeue_unseen(&alive, Duration::ZERO), vec![a.episode]);
+        assert_ne!(a.episode, b.episode);
+        assert_eq!(c.counts(), (1, 1, 0));
     }
 
     #[test]

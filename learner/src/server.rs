@@ -176,7 +176,10 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
                 Ok(sample) => handle_liveliness(&ctx, sample.key_expr().as_str(), sample.kind()),
                 Err(e) => break Err(Error::zenoh(e)),
             },
-            _ = status.tick() => publish_status(&ctx).await,
+            _ = status.tick() => {
+                requeue_ghosts(&ctx);
+                publish_status(&ctx).await;
+            }
         }
     };
     publish_status(&ctx).await;
@@ -304,12 +307,12 @@ fn decode_query<M: Message>(ctx: &Ctx, query: &Query) -> Option<M> {
 
 async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
     let Some(request) = decode_query::<AssignRequest>(ctx, &query) else { return };
-    if keys::validate_chunk("worker id", worker_process(&request.worker)).is_err() {
-        return reply_error(&query, ErrorCode::InvalidArgument, format!("bad worker id {:?}", request.worker));
+    if let Err(e) = keys::validate_chunk("worker id", &request.worker) {
+        return reply_error(&query, ErrorCode::InvalidArgument, e.to_string());
     }
     let reply = {
         let mut shared = lock(ctx);
-        shared.coordinator.assign(&format!("{}/{}", worker_process(&request.worker), request.slot))
+        shared.coordinator.assign(&format!("{}/{}", request.worker, request.slot))
     };
     if let AssignReply::Assigned(a) = &reply {
         if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt) {
@@ -390,6 +393,19 @@ fn handle_liveliness(ctx: &Arc<Ctx>, key: &str, kind: SampleKind) {
             let lost = shared.coordinator.worker_lost(id);
             warn!(worker = id, ?lost, "worker left; its episodes go back to the queue");
         }
+    }
+}
+
+/// An episode handed to a worker whose liveliness token never showed up (or
+/// vanished unseen) goes back to the queue after this long.
+const GHOST_GRACE: Duration = Duration::from_secs(30);
+
+fn requeue_ghosts(ctx: &Ctx) {
+    let mut shared = lock(ctx);
+    let alive = shared.workers.clone();
+    let lost = shared.coordinator.requeue_unseen(&alive, GHOST_GRACE);
+    if !lost.is_empty() {
+        warn!(?lost, "episodes of workers without a liveliness token go back to the queue");
     }
 }
 

@@ -345,6 +345,27 @@ impl Default for LearnerConfig {
     }
 }
 
+/// Env names a run may use: those with a Rust termination function for model
+/// rollouts (the worker checks that each one has one).
+pub const MODEL_ENVS: &[&str] = &[
+    "Hopper",
+    "Ant",
+    "Humanoid",
+    "HopperBullet",
+    "Walker2dBullet",
+    "HalfCheetahBullet",
+    "Hopper-v5",
+    "Ant-v5",
+    "Humanoid-v5",
+    "Walker2d-v5",
+    "HalfCheetah-v5",
+    "InvertedPendulum-v5",
+    "Pendulum-v1",
+    "HopperBulletEnv-v0",
+    "Walker2DBulletEnv-v0",
+    "HalfCheetahBulletEnv-v0",
+];
+
 /// Names accepted by [`RunConfig::preset`].
 pub const PRESETS: &[&str] = &[
     "paper-hopper",
@@ -438,7 +459,15 @@ impl RunConfig {
     /// Rejects out-of-range values, naming the field.
     pub fn validate(&self) -> Result<()> {
         let c = self;
-        check(!c.env.name.trim().is_empty(), "env.name", "must not be empty")?;
+        check(
+            MODEL_ENVS.contains(&c.env.name.as_str()),
+            "env.name",
+            &format!(
+                "`{}` has no termination function for model rollouts (known: {})",
+                c.env.name,
+                MODEL_ENVS.join(", ")
+            ),
+        )?;
         check(c.env.eval_episodes >= 1, "env.eval_episodes", "must be at least 1")?;
         let m = &c.mbpo;
         check(m.epoch_length >= 1, "mbpo.epoch_length", "must be at least 1")?;
@@ -722,6 +751,7 @@ mod tests {
             ("model.elites=9", "model.elites"),
             ("sac.nonexistent=1", "sac.nonexistent"),
             ("hyper.hyper_step=7", "hyper.hyper_step"),
+            ("env.name=CartPole-v1", "env.name"),
         ] {
             match RunConfig::resolve("paper-hopper", None, &[item.to_string()]) {
                 Err(ConfigError::Invalid { field: f, .. }) => assert_eq!(f, field, "{item}"),

@@ -23,12 +23,14 @@ pub struct EnvClient {
     session: zenoh::Session,
     client_id: String,
     timeout: Duration,
+    reconnect_window: Duration,
     failovers: AtomicU32,
 }
 
 impl EnvClient {
-    pub fn new(session: zenoh::Session, client_id: &str, timeout: Duration) -> Arc<Self> {
-        Arc::new(Self { session, client_id: client_id.into(), timeout, failovers: AtomicU32::new(0) })
+    /// `timeout` bounds one query; `reconnect_window` how long a lost env waits for a server.
+    pub fn new(session: zenoh::Session, client_id: &str, timeout: Duration, reconnect_window: Duration) -> Arc<Self> {
+        Arc::new(Self { session, client_id: client_id.into(), timeout, reconnect_window, failovers: AtomicU32::new(0) })
     }
 
     /// Env servers re-made on another server so far.
@@ -84,6 +86,24 @@ impl EnvClient {
             }
         }
         best.map(|(_, _, s)| s).ok_or_else(|| Error::EnvLost("no env server with free room is alive".into()))
+    }
+
+    /// [`least_loaded`](Self::least_loaded), retried with backoff for up to the
+    /// reconnect window, so a network cut or a restarting fleet costs time, not the run.
+    pub fn wait_for_server(&self, avoid: &[String]) -> Result<String> {
+        let deadline = std::time::Instant::now() + self.reconnect_window;
+        let mut pause = Duration::from_millis(200);
+        loop {
+            match self.least_loaded(avoid) {
+                Ok(server) => return Ok(server),
+                Err(e) if std::time::Instant::now() + pause > deadline => return Err(e),
+                Err(e) => {
+                    warn!(error = %e, "waiting for an env server");
+                    std::thread::sleep(pause);
+                    pause = (pause * 2).min(Duration::from_secs(5));
+                }
+            }
+        }
     }
 
     fn make_on(&self, server: &str, env: &str, seed: Option<u64>) -> Result<(u64, EnvSpec, u32)> {
@@ -165,7 +185,7 @@ impl RemoteEnv {
 
     fn remake(&mut self) -> Result<()> {
         let avoid: Vec<String> = self.last_server.iter().cloned().collect();
-        let server = self.client.least_loaded(&avoid)?;
+        let server = self.client.wait_for_server(&avoid)?;
         let (handle, spec, _) = self.client.make_on(&server, &self.name, None)?;
         if spec != self.spec {
             return Err(Error::Env(format!("{server} serves {} with another spec", self.name)));
@@ -260,7 +280,7 @@ impl RemoteEnvSet {
 
     fn place(&mut self, avoid: &[String]) -> Result<()> {
         self.release();
-        let server = self.client.least_loaded(avoid)?;
+        let server = self.client.wait_for_server(avoid)?;
         let mut handles = Vec::with_capacity(self.n);
         for _ in 0..self.n {
             match self.client.make_on(&server, &self.name, None) {

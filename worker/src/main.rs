@@ -31,6 +31,9 @@ struct Cli {
     /// Timeout of one env-server query, in milliseconds.
     #[arg(long, default_value_t = 5000)]
     env_timeout_ms: u64,
+    /// Seconds a lost env waits for a reachable env server before the episode fails.
+    #[arg(long, default_value_t = 300)]
+    reconnect_secs: u64,
     /// Timeout of one learner query, in milliseconds.
     #[arg(long, default_value_t = 3000)]
     act_timeout_ms: u64,
@@ -70,6 +73,7 @@ fn main() -> anyhow::Result<()> {
         device: cli.device,
         threads: cli.threads,
         env_timeout: Duration::from_millis(cli.env_timeout_ms),
+        reconnect_window: Duration::from_secs(cli.reconnect_secs),
         act_timeout: Duration::from_millis(cli.act_timeout_ms),
         act_tries: cli.act_tries,
         max_episodes: cli.max_episodes,

@@ -33,6 +33,8 @@ pub struct WorkerSettings {
     /// libtorch threads for the whole process, split between slots (0: libtorch's default).
     pub threads: usize,
     pub env_timeout: Duration,
+    /// How long a lost env waits for an env server to be reachable again.
+    pub reconnect_window: Duration,
     pub act_timeout: Duration,
     /// Act attempts per hyper-step before going on without an answer.
     pub act_tries: u32,
@@ -242,7 +244,8 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
     let config = &a.config;
     config.validate()?;
     let client_id = format!("{}/{slot}", ctx.settings.id);
-    let client = EnvClient::new(ctx.session.clone(), &client_id, ctx.settings.env_timeout);
+    let client =
+        EnvClient::new(ctx.session.clone(), &client_id, ctx.settings.env_timeout, ctx.settings.reconnect_window);
     let mut env = make_env(ctx, &client, &config.env.name)?;
     let mut eval = RemoteEnvSet::make(client.clone(), &config.env.name, config.env.eval_episodes as usize, env.spec())?;
     let spec = env.spec().clone();

@@ -1,0 +1,201 @@
+//! Faults during smoke runs, each checked at the end: a worker killed with -9,
+//! the run dir's disk full, and the network between a worker and the router
+//! cut for longer than the Zenoh lease.
+
+use std::collections::BTreeMap;
+use std::io::{Read, Write};
+use std::net::{Shutdown, TcpListener, TcpStream};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use autombpo_proto::codec::decode_with_limit;
+use autombpo_proto::SubmitRequest;
+use autombpo_tests::*;
+
+const BASELINE: &str = r#"{"preset": "smoke", "env": "InvertedPendulum-v5", "curve": [20.0, 30.0], "runs": []}"#;
+
+fn strings(items: &[&str]) -> Vec<String> {
+    items.iter().map(|s| s.to_string()).collect()
+}
+
+fn learner(logs: &Path, run_dir: &Path, hub: &str, run: &str, extra: &[&str]) -> Proc {
+    std::fs::create_dir_all(run_dir).unwrap();
+    if !run_dir.join("baseline.json").exists() {
+        std::fs::write(run_dir.join("baseline.json"), BASELINE).unwrap();
+    }
+    let dir = run_dir.to_string_lossy().into_owned();
+    let mut args = strings(&["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir]);
+    args.extend(strings(&["--run", run, "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "2"]));
+    args.extend(strings(extra));
+    Proc::spawn("learner", &bin("autombpo-learner"), &args, logs)
+}
+
+fn worker(logs: &Path, id: &str, connect: &str, run: &str, slots: &str) -> Proc {
+    let args = strings(&["--run", run, "--id", id, "--connect", connect, "--zenoh-mode", "client", "--slots", slots]);
+    Proc::spawn(id, &bin("autombpo-worker"), &args, logs)
+}
+
+fn finish(proc: &mut Proc, timeout: Duration) {
+    let status = proc.wait(timeout).unwrap_or_else(|| panic!("{} hung:\n{}", proc.name, proc.log_text()));
+    assert!(status.success(), "{} failed:\n{}", proc.name, proc.log_text());
+}
+
+/// Complete persisted trajectories per episode.
+fn complete_per_episode(run_dir: &Path) -> BTreeMap<u64, usize> {
+    let mut out = BTreeMap::new();
+    for entry in std::fs::read_dir(run_dir.join("trajectories")).unwrap() {
+        let bytes = std::fs::read(entry.unwrap().path()).unwrap();
+        let t = decode_with_limit::<SubmitRequest>(&bytes, 1 << 30).unwrap().trajectory;
+        if t.complete {
+            *out.entry(t.episode).or_default() += 1;
+        }
+    }
+    out
+}
+
+fn assert_one_stage_counted_once(run_dir: &Path) {
+    let stages = std::fs::read_to_string(run_dir.join("stages.jsonl")).unwrap();
+    assert_eq!(stages.lines().count(), 1, "{stages}");
+    assert!(stages.contains("\"episodes\":[0,1]"), "{stages}");
+    assert_eq!(complete_per_episode(run_dir), [(0, 1), (1, 1)].into(), "each episode persisted once");
+}
+
+#[test]
+fn a_killed_worker_s_episode_is_reassigned_and_the_stage_completes() {
+    let logs = TempDir::new("kill-worker");
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envK", &hub, logs.path());
+    let run_dir = logs.path().join("run");
+    let mut l = learner(logs.path(), &run_dir, &hub, "kw", &[]);
+    let mut victim = worker(logs.path(), "victim", &hub, "kw", "1");
+    wait_until(Duration::from_secs(120), "the victim's first epoch", || victim.log_text().contains("epoch done"));
+    victim.kill();
+    let mut rescuer = worker(logs.path(), "rescuer", &hub, "kw", "2");
+    finish(&mut rescuer, Duration::from_secs(300));
+    finish(&mut l, Duration::from_secs(60));
+    assert!(l.log_text().contains("worker left; its episodes go back to the queue"));
+    assert_one_stage_counted_once(&run_dir);
+}
+
+struct Mount(std::path::PathBuf);
+
+impl Drop for Mount {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_is_reported_and_nothing_unpersisted_is_acknowledged() {
+    let logs = TempDir::new("disk-full");
+    let mount_point = logs.path().join("small");
+    std::fs::create_dir_all(&mount_point).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=2m", "tmpfs"])
+        .arg(&mount_point)
+        .status()
+        .is_ok_and(|s| s.success());
+    if !mounted {
+        eprintln!("SKIPPED: cannot mount a tmpfs here (needs root)");
+        return;
+    }
+    let _mount = Mount(mount_point.clone());
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envD", &hub, logs.path());
+    let run_dir = mount_point.join("run");
+    let mut l = learner(logs.path(), &run_dir, &hub, "df", &[]);
+    let mut w = worker(logs.path(), "wdisk", &hub, "df", "1");
+    wait_until(Duration::from_secs(60), "the learner's files", || run_dir.join("state.json").exists());
+    // Fill what is left of the disk.
+    let filler = mount_point.join("filler");
+    let mut file = std::fs::File::create(&filler).unwrap();
+    let chunk = vec![0u8; 4096];
+    while file.write_all(&chunk).is_ok() {}
+    drop(file);
+    wait_until(Duration::from_secs(300), "a refused submission", || w.log_text().contains("could not persist"));
+    assert!(l.log_text().contains("could not persist the trajectory"), "the learner reports the write error");
+    assert!(complete_per_episode(&run_dir).is_empty(), "nothing was acknowledged without being on disk");
+    std::fs::remove_file(&filler).unwrap();
+    finish(&mut w, Duration::from_secs(300));
+    finish(&mut l, Duration::from_secs(60));
+    assert_one_stage_counted_once(&run_dir);
+}
+
+/// A TCP relay that can cut every connection through it.
+struct Relay {
+    cut: Arc<AtomicBool>,
+    conns: Arc<Mutex<Vec<TcpStream>>>,
+    port: u16,
+}
+
+impl Relay {
+    fn start(target: u16) -> Self {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let cut = Arc::new(AtomicBool::new(false));
+        let conns: Arc<Mutex<Vec<TcpStream>>> = Arc::new(Mutex::new(Vec::new()));
+        let (c, k) = (cut.clone(), conns.clone());
+        std::thread::spawn(move || {
+            for inbound in listener.incoming().map_while(Result::ok) {
+                if c.load(Ordering::SeqCst) {
+                    let _ = inbound.shutdown(Shutdown::Both);
+                    continue;
+                }
+                let Ok(outbound) = TcpStream::connect(("127.0.0.1", target)) else { continue };
+                for (from, to) in [(&inbound, &outbound), (&outbound, &inbound)] {
+                    let (mut from, mut to) = (from.try_clone().unwrap(), to.try_clone().unwrap());
+                    std::thread::spawn(move || {
+                        let mut buf = [0u8; 16384];
+                        while let Ok(n) = from.read(&mut buf) {
+                            if n == 0 || to.write_all(&buf[..n]).is_err() {
+                                break;
+                            }
+                        }
+                        let _ = to.shutdown(Shutdown::Both);
+                    });
+                }
+                k.lock().unwrap().extend([inbound, outbound]);
+            }
+        });
+        Self { cut, conns, port }
+    }
+
+    fn cut(&self) {
+        self.cut.store(true, Ordering::SeqCst);
+        for c in self.conns.lock().unwrap().drain(..) {
+            let _ = c.shutdown(Shutdown::Both);
+        }
+    }
+
+    fn restore(&self) {
+        self.cut.store(false, Ordering::SeqCst);
+    }
+}
+
+#[test]
+fn a_worker_cut_off_past_the_lease_reconnects_and_nothing_is_counted_twice() {
+    let logs = TempDir::new("net-cut");
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envN", &hub, logs.path());
+    let run_dir = logs.path().join("run");
+    let mut l = learner(logs.path(), &run_dir, &hub, "nc", &[]);
+    let relay = Relay::start(port);
+    let mut w = worker(logs.path(), "wcut", &endpoint(relay.port), "nc", "1");
+    wait_until(Duration::from_secs(120), "the worker's first epoch", || w.log_text().contains("epoch done"));
+    relay.cut();
+    // Longer than the default Zenoh lease (10 s): the learner sees the worker leave.
+    wait_until(Duration::from_secs(60), "the learner noticing", || l.log_text().contains("worker left"));
+    std::thread::sleep(Duration::from_secs(3));
+    relay.restore();
+    finish(&mut w, Duration::from_secs(300));
+    finish(&mut l, Duration::from_secs(60));
+    assert_one_stage_counted_once(&run_dir);
+}

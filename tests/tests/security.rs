@@ -1,0 +1,113 @@
+//! The deploy router config (TLS, user/password, access control) on loopback:
+//! a session without credentials cannot reach the learner's or env servers'
+//! queryables, one with them can, and a worker's credentials cannot serve
+//! learner keys.
+
+use std::collections::HashMap;
+use std::process::Command;
+use std::time::Duration;
+
+use autombpo_proto::keys::{env as env_keys, RunKeys};
+use autombpo_tests::*;
+use zenoh::Wait;
+
+struct Cluster {
+    dir: TempDir,
+    port: u16,
+    creds: HashMap<String, String>,
+    _router: zenoh::Session,
+}
+
+fn cluster() -> Cluster {
+    let dir = TempDir::new("security");
+    let status = Command::new(root().join("deploy/zenohd/make-test-certs.sh")).arg(dir.path()).status().unwrap();
+    assert!(status.success(), "make-test-certs.sh failed");
+    let creds = std::fs::read_to_string(dir.path().join("credentials.txt"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| l.split_once(':').map(|(u, p)| (u.to_string(), p.to_string())))
+        .collect();
+    let port = free_port();
+    let text = std::fs::read_to_string(root().join("deploy/zenohd/router.json5"))
+        .unwrap()
+        .replace("/etc/autombpo/", &format!("{}/", dir.path().display()))
+        .replace("tls/0.0.0.0:7447", &format!("tls/127.0.0.1:{port}"));
+    let config = zenoh::Config::from_json5(&text).expect("router.json5 parses");
+    let router = zenoh::open(config).wait().expect("the deploy router starts");
+    Cluster { dir, port, creds, _router: router }
+}
+
+impl Cluster {
+    /// A client session; `user` None means no credentials at all.
+    fn client(&self, user: Option<&str>) -> zenoh::Result<zenoh::Session> {
+        self.client_with(user.map(|u| (u, self.creds[u].as_str())))
+    }
+
+    fn client_with(&self, login: Option<(&str, &str)>) -> zenoh::Result<zenoh::Session> {
+        let mut config = zenoh::Config::default();
+        config.insert_json5("mode", "\"client\"").unwrap();
+        config.insert_json5("connect/endpoints", &format!("[\"tls/127.0.0.1:{}\"]", self.port)).unwrap();
+        config.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        let ca = self.dir.path().join("tls/ca.crt");
+        config.insert_json5("transport/link/tls/root_ca_certificate", &format!("\"{}\"", ca.display())).unwrap();
+        if let Some((user, password)) = login {
+            config.insert_json5("transport/auth/usrpwd/user", &format!("\"{user}\"")).unwrap();
+            config.insert_json5("transport/auth/usrpwd/password", &format!("\"{password}\"")).unwrap();
+        }
+        zenoh::open(config).wait()
+    }
+}
+
+/// Whether a query on `key` from `session` gets the queryable's answer.
+fn answered(session: &zenoh::Session, key: &str) -> bool {
+    let Ok(replies) = session.get(key).payload(vec![1u8, 0, 0, 0]).timeout(Duration::from_secs(3)).wait() else {
+        return false;
+    };
+    matches!(replies.recv(), Ok(reply) if reply.result().is_ok_and(|s| s.payload().to_bytes().as_ref() == b"pong"))
+}
+
+fn serve(session: &zenoh::Session, key: &str) -> zenoh::query::Queryable<()> {
+    session
+        .declare_queryable(key)
+        .callback(|query| {
+            let _ = query.reply(query.key_expr().clone(), b"pong".to_vec()).wait();
+        })
+        .wait()
+        .expect("declare queryable")
+}
+
+#[test]
+fn credentials_gate_every_queryable_and_roles_are_kept_apart() {
+    let c = cluster();
+    let keys = RunKeys::new("sec").unwrap();
+    let learner = c.client(Some("learner")).expect("the learner's credentials are accepted");
+    let env = c.client(Some("envserver")).expect("the env server's credentials are accepted");
+    let worker = c.client(Some("worker")).expect("a worker's credentials are accepted");
+    let _act = serve(&learner, &keys.act());
+    let _step = serve(&env, &env_keys::step("e1"));
+    std::thread::sleep(Duration::from_millis(500));
+
+    assert!(answered(&worker, &keys.act()), "a worker with credentials reaches the learner");
+    assert!(answered(&worker, &env_keys::step("e1")), "a worker with credentials reaches env servers");
+
+    match c.client(None) {
+        Err(_) => {}
+        Ok(anonymous) => {
+            assert!(!answered(&anonymous, &keys.act()), "no credentials: the learner is out of reach");
+            assert!(!answered(&anonymous, &env_keys::step("e1")), "no credentials: env servers are out of reach");
+        }
+    }
+    match c.client_with(Some(("worker", "not-the-password"))) {
+        Err(_) => {}
+        Ok(s) => assert!(!answered(&s, &keys.act()), "a wrong password is refused"),
+    }
+
+    // A worker's credentials cannot serve learner keys: its queryable is never reached.
+    let rogue_keys = RunKeys::new("rogue").unwrap();
+    let _rogue = serve(&worker, &rogue_keys.act());
+    std::thread::sleep(Duration::from_millis(500));
+    let other_worker = c.client(Some("worker")).unwrap();
+    assert!(!answered(&other_worker, &rogue_keys.act()), "a worker must not serve learner keys");
+    // And an env server's credentials cannot reach the learner.
+    assert!(!answered(&env, &keys.act()), "env servers have no business with the learner");
+}

@@ -1,6 +1,7 @@
 //! AutoMBPO worker library: the MBPO core ([`mbpo`]) and the distributed worker around it.
 
 pub mod bench;
+pub mod bench_env;
 pub mod env_client;
 pub mod hyper;
 pub mod mbpo;

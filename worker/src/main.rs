@@ -51,6 +51,10 @@ struct Cli {
 enum Command {
     /// Join a run (the default when no subcommand is given).
     Run,
+    /// Time the MBPO hot loops (SAC update, ensemble training step, rollouts); one JSON line per figure.
+    Bench(autombpo_worker::bench::BenchArgs),
+    /// Env steps per second through an env server against an in-process Python loop.
+    BenchEnv(autombpo_worker::bench_env::BenchEnvArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -63,6 +67,8 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         None | Some(Command::Run) => {}
+        Some(Command::Bench(args)) => return autombpo_worker::bench::run(&args),
+        Some(Command::BenchEnv(args)) => return autombpo_worker::bench_env::run(&args),
     }
     let id = cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
     let settings = WorkerSettings {

@@ -1,0 +1,147 @@
+//! `autombpo-worker bench-env`: env steps per second through an env server
+//! over Zenoh (the worker's own client), against the same env stepped by a
+//! plain in-process Python loop, interleaved round by round on one machine.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::Serialize;
+
+use crate::env_client::{EnvClient, RemoteEnv, RemoteEnvSet};
+use crate::mbpo::{Env, EnvSet};
+use crate::net::open_session;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchEnvArgs {
+    /// Envs to measure.
+    #[arg(long, value_delimiter = ',', default_value = "Hopper,HopperBullet")]
+    pub envs: Vec<String>,
+    /// Steps per figure per round.
+    #[arg(long, default_value_t = 2000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
+    /// Envs stepped together by one step-many query.
+    #[arg(long, default_value_t = 10)]
+    pub many: usize,
+    /// Python with the env server package, for the in-process reference loop.
+    #[arg(long, default_value = ".venv/bin/python")]
+    pub python: PathBuf,
+    #[command(flatten)]
+    pub zenoh: autombpo_proto::connect::ZenohArgs,
+}
+
+#[derive(Debug, Serialize)]
+struct Figure {
+    figure: String,
+    env: String,
+    steps_per_sec: f64,
+    ratio_to_in_process: f64,
+    rounds: usize,
+}
+
+const IN_PROCESS: &str = r#"
+import sys, time, numpy as np
+from autombpo_env_server.envs import make_env
+env = make_env(sys.argv[1], 0).env
+steps = int(sys.argv[2])
+rng = np.random.default_rng(0)
+low, high = env.action_space.low, env.action_space.high
+env.reset(seed=0)
+for _ in range(50):
+    env.step(rng.uniform(low, high).astype(np.float32))
+env.reset(seed=0)
+t = time.perf_counter()
+for _ in range(steps):
+    _, _, terminated, truncated, _ = env.step(rng.uniform(low, high).astype(np.float32))
+    if terminated or truncated:
+        env.reset()
+print(steps / (time.perf_counter() - t))
+"#;
+
+fn in_process(python: &PathBuf, env: &str, steps: usize) -> anyhow::Result<f64> {
+    let out =
+        Command::new(python).args(["-c", IN_PROCESS, env, &steps.to_string()]).output().context("running python")?;
+    anyhow::ensure!(out.status.success(), "in-process loop failed: {}", String::from_utf8_lossy(&out.stderr));
+    // PyBullet prints its own lines to stdout; the rate is the last one.
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last = text.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or_default();
+    last.trim().parse().with_context(|| format!("in-process loop printed {last:?}"))
+}
+
+fn uniform(spec: &crate::mbpo::EnvSpec, t: usize, i: usize) -> f32 {
+    let u = ((t * 7919 + i * 104_729) % 1000) as f32 / 999.0;
+    spec.action_low[i % spec.act_dim] + u * (spec.action_high[i % spec.act_dim] - spec.action_low[i % spec.act_dim])
+}
+
+fn single(env: &mut RemoteEnv, steps: usize) -> anyhow::Result<f64> {
+    let spec = env.spec().clone();
+    env.reset(Some(0))?;
+    let started = Instant::now();
+    for t in 0..steps {
+        let action: Vec<f32> = (0..spec.act_dim).map(|i| uniform(&spec, t, i)).collect();
+        let step = env.step(&action)?;
+        if step.terminated || step.truncated {
+            env.reset(None)?;
+        }
+    }
+    Ok(steps as f64 / started.elapsed().as_secs_f64())
+}
+
+fn many(set: &mut RemoteEnvSet, steps: usize) -> anyhow::Result<f64> {
+    let spec = set.spec().clone();
+    let n = set.len();
+    set.reset_all(Some(0))?;
+    let ids: Vec<usize> = (0..n).collect();
+    let calls = steps.div_ceil(n);
+    let started = Instant::now();
+    for t in 0..calls {
+        let actions: Vec<f32> = (0..n * spec.act_dim).map(|i| uniform(&spec, t, i)).collect();
+        let steps = set.step_many(&ids, &actions)?;
+        if steps.iter().any(|s| s.terminated || s.truncated) {
+            set.reset_all(None)?;
+        }
+    }
+    Ok((calls * n) as f64 / started.elapsed().as_secs_f64())
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs.get(xs.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
+    let session = open_session(&args.zenoh)?;
+    let client = EnvClient::new(session.clone(), "bench-env", Duration::from_secs(10), Duration::from_secs(30));
+    std::thread::sleep(Duration::from_millis(500));
+    for name in &args.envs {
+        let mut env = RemoteEnv::make(Arc::clone(&client), name)?;
+        let mut set = RemoteEnvSet::make(Arc::clone(&client), name, args.many, &env.spec().clone())?;
+        let (mut local, mut one, mut batch) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..args.rounds {
+            local.push(in_process(&args.python, name, args.steps)?);
+            one.push(single(&mut env, args.steps)?);
+            batch.push(many(&mut set, args.steps)?);
+        }
+        let reference = median(local);
+        for (figure, rate) in [
+            ("in_process_python", reference),
+            ("server_step", median(one)),
+            (&*format!("server_step_many_{}", args.many), median(batch)),
+        ] {
+            let figure = Figure {
+                figure: figure.to_string(),
+                env: name.clone(),
+                steps_per_sec: rate,
+                ratio_to_in_process: rate / reference,
+                rounds: args.rounds,
+            };
+            println!("{}", serde_json::to_string(&figure)?);
+        }
+    }
+    let _ = session.close();
+    Ok(())
+}

@@ -141,9 +141,12 @@ fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, s
     Ok(())
 }
 
+/// One scheduled value of a hyper-step.
+type StepValue = fn(&autombpo_proto::HyperStep) -> f64;
+
 fn draw_schedules<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, runs: &[&Trajectory]) -> Result<()> {
     let panels = root.split_evenly((3, 1));
-    let series: [(&str, fn(&autombpo_proto::HyperStep) -> f64); 3] = [
+    let series: [(&str, StepValue); 3] = [
         ("real ratio β", |s| s.real_ratio as f64),
         ("policy updates G", |s| s.policy_updates as f64),
         ("rollout length k", |s| s.rollout_length as f64),

@@ -22,7 +22,7 @@ use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
 use crate::controller::{HyperController, PpoStats, Sample};
-use crate::coordinator::{worker_process, Coordinator, Plan, Verdict};
+use crate::coordinator::{Coordinator, Plan, Verdict};
 use crate::error::{Error, Result};
 use crate::store::{read_baseline, Baseline, RunDir, RunState, StageRecord};
 

@@ -85,7 +85,7 @@ fn every_queryable_refuses_bad_input_and_a_run_beside_it_finishes() {
         .map(String::from)
         .to_vec();
     let mut env_server = Proc::spawn("envF", &env_server_bin(), &env_args, logs.path());
-    let fuzzer = session(ZenohMode::Client, &[hub.clone()], &[]);
+    let fuzzer = session(ZenohMode::Client, std::slice::from_ref(&hub), &[]);
     wait_for_env_server(&fuzzer, "envF", Duration::from_secs(60));
     let run_dir = logs.path().join("run");
     std::fs::create_dir_all(&run_dir).unwrap();

@@ -250,7 +250,7 @@ fn worker_survives_an_env_server_killed_mid_run() {
     let mut worker = spawn_worker(&rig, run);
     wait_until(Duration::from_secs(120), "the first hyper-step", || hyper_step_records(&rig) >= 1);
     // Kill the server hosting the training env (the evaluation envs sit on the other one).
-    let client = session(ZenohMode::Client, &[rig.hub_endpoint.clone()], &[]);
+    let client = session(ZenohMode::Client, std::slice::from_ref(&rig.hub_endpoint), &[]);
     let open = |id: &str| -> u32 {
         let replies = client
             .get(keys::env::status(id))

@@ -208,7 +208,7 @@ impl Scheduler for HyperScheduler {
             knobs.rollout_length = self.mbpo.fixed.rollout_length(ctx.epoch);
         }
         let step = ctx.epoch as u64 * ctx.epoch_length as u64 + ctx.step_in_epoch as u64;
-        let fixed_train = step % self.mbpo.fixed_model_train_every.max(1) as u64 == 0;
+        let fixed_train = step.is_multiple_of(self.mbpo.fixed_model_train_every.max(1) as u64);
         if !ctx.step_in_epoch.is_multiple_of(self.hyper.hyper_step) {
             let train = !self.hyper.scheduled(Knob::Model) && fixed_train;
             return Ok(StepDecision { train_model: train });

@@ -1,0 +1,245 @@
+//! Timings of the MBPO core's hot loops (DESIGN.md §8): one SAC update, one ensemble training
+//! step, one model rollout. Each figure warms up, then times `iters` operations and prints one
+//! JSON line `{"figure", "ms_per_op", "ops_per_sec", <shapes>, "threads", "device"}`.
+//! Defaults are the Hopper shapes; `worker/tests/bench_peer/mbrl_peer.py` times mbrl-lib at the
+//! same shapes.
+
+use std::time::Instant;
+
+use anyhow::Context;
+use autombpo_proto::config::{ModelConfig, SacConfig};
+use clap::{Args, ValueEnum};
+use serde_json::{json, Value};
+use tch::{Device, Tensor};
+
+use crate::mbpo::buffer::{sample_mixed, Layout, ReplayBuffer};
+use crate::mbpo::model::TransitionModel;
+use crate::mbpo::rng::Rng;
+use crate::mbpo::sac::Sac;
+use crate::mbpo::{model_env, termination, Compute};
+
+/// A timed hot loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Figure {
+    /// One SAC update (batch drawn at β = 0.05 from real buffer and model pool).
+    SacUpdate,
+    /// One ensemble training step (bootstrap minibatch per member, forward, NLL, Adam).
+    EnsembleTrain,
+    /// One model rollout of `rollout_states` start states, `rollout_length` steps, into the pool.
+    Rollout,
+}
+
+impl Figure {
+    fn name(self) -> &'static str {
+        match self {
+            Figure::SacUpdate => "sac-update",
+            Figure::EnsembleTrain => "ensemble-train",
+            Figure::Rollout => "rollout",
+        }
+    }
+}
+
+/// `bench` arguments.
+#[derive(Debug, Clone, Args)]
+pub struct BenchArgs {
+    /// Figures to time, comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "sac-update,ensemble-train,rollout")]
+    pub figures: Vec<Figure>,
+    #[arg(long, default_value_t = 11)]
+    pub obs_dim: usize,
+    #[arg(long, default_value_t = 3)]
+    pub act_dim: usize,
+    /// SAC batch size.
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// SAC hidden width (two hidden layers).
+    #[arg(long, default_value_t = 256)]
+    pub hidden: usize,
+    #[arg(long, default_value_t = 7)]
+    pub ensemble: usize,
+    #[arg(long, default_value_t = 5)]
+    pub elites: usize,
+    #[arg(long, default_value_t = 200)]
+    pub model_hidden: usize,
+    #[arg(long, default_value_t = 4)]
+    pub model_layers: usize,
+    /// Ensemble training minibatch per member.
+    #[arg(long, default_value_t = 256)]
+    pub model_batch: usize,
+    /// Rollout start states N.
+    #[arg(long, default_value_t = 100_000)]
+    pub rollout_states: usize,
+    /// Rollout length k.
+    #[arg(long, default_value_t = 1)]
+    pub rollout_length: u32,
+    /// Timed operations per SAC / ensemble figure.
+    #[arg(long, default_value_t = 200)]
+    pub iters: usize,
+    /// Timed rollouts.
+    #[arg(long, default_value_t = 5)]
+    pub rollout_iters: usize,
+    /// Untimed operations before timing (rollouts: one).
+    #[arg(long, default_value_t = 20)]
+    pub warmup: usize,
+    /// libtorch intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Environment whose termination function the rollout applies.
+    #[arg(long, default_value = "Hopper")]
+    pub env: String,
+    /// Transitions in the real buffer and the model pool the SAC batches are drawn from.
+    #[arg(long, default_value_t = 100_000)]
+    pub buffer: usize,
+}
+
+/// Runs the requested figures, printing one JSON line each.
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let compute = Compute::new(&args.device, args.threads)?;
+    compute.apply();
+    let mut rng = Rng::new(0);
+    for &figure in &args.figures {
+        let (secs, ops, shapes) = match figure {
+            Figure::SacUpdate => sac_update(args, compute.device, &mut rng)?,
+            Figure::EnsembleTrain => ensemble_train(args, compute.device, &mut rng)?,
+            Figure::Rollout => rollout(args, compute.device, &mut rng)?,
+        };
+        let mut line = json!({
+            "figure": figure.name(),
+            "ms_per_op": secs * 1e3 / ops as f64,
+            "ops_per_sec": ops as f64 / secs,
+            "iters": ops,
+            "threads": args.threads,
+            "device": args.device,
+        });
+        if let (Value::Object(line), Value::Object(shapes)) = (&mut line, shapes) {
+            line.extend(shapes);
+        }
+        println!("{line}");
+    }
+    Ok(())
+}
+
+/// Times `iters` calls of `op` after `warmup` untimed ones; synchronises CUDA around the timing.
+fn time(
+    device: Device,
+    warmup: usize,
+    iters: usize,
+    mut op: impl FnMut() -> anyhow::Result<()>,
+) -> anyhow::Result<f64> {
+    for _ in 0..warmup {
+        op()?;
+    }
+    sync(device);
+    let start = Instant::now();
+    for _ in 0..iters {
+        op()?;
+    }
+    sync(device);
+    Ok(start.elapsed().as_secs_f64())
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// A buffer of `n` random transitions.
+fn random_buffer(
+    n: usize,
+    layout: Layout,
+    with_logp: bool,
+    rng: &mut Rng,
+    device: Device,
+) -> anyhow::Result<ReplayBuffer> {
+    let mut buf = ReplayBuffer::new(n, layout, with_logp, device)?;
+    let width = layout.width() as usize + usize::from(with_logp);
+    let rows = Tensor::from_slice(&rng.normal(n * width)).view([n as i64, width as i64]).to_device(device);
+    let act = rows.narrow(1, layout.obs_dim as i64, layout.act_dim as i64).tanh();
+    let rows = rows.copy();
+    rows.narrow(1, layout.obs_dim as i64, layout.act_dim as i64).copy_(&act);
+    let _ = rows.narrow(1, layout.width() - 1, 1).fill_(0.0);
+    buf.push_rows(&rows)?;
+    Ok(buf)
+}
+
+fn sac_update(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result<(f64, usize, Value)> {
+    let config =
+        SacConfig { hidden: vec![args.hidden as u32; 2], batch_size: args.batch as u32, ..SacConfig::default() };
+    let mut sac = Sac::new(&config, args.obs_dim, args.act_dim, rng, device)?;
+    let layout = Layout { obs_dim: args.obs_dim, act_dim: args.act_dim };
+    let real = random_buffer(args.buffer, layout, true, rng, device)?;
+    let pool = random_buffer(args.buffer, layout, false, rng, device)?;
+    let secs = time(device, args.warmup, args.iters, || {
+        let batch = sample_mixed(&real, &pool, args.batch, 0.05, rng)?;
+        sac.update(&batch, rng)?;
+        Ok(())
+    })?;
+    let shapes = json!({"obs_dim": args.obs_dim, "act_dim": args.act_dim, "batch": args.batch, "hidden": [args.hidden, args.hidden]});
+    Ok((secs, args.iters, shapes))
+}
+
+fn model(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result<TransitionModel> {
+    let mut decay = vec![5e-5; args.model_layers + 1];
+    decay[0] = 2.5e-5;
+    decay[args.model_layers] = 1e-4;
+    let config = ModelConfig {
+        ensemble_size: args.ensemble as u32,
+        elites: args.elites as u32,
+        hidden: args.model_hidden as u32,
+        hidden_layers: args.model_layers as u32,
+        weight_decay: decay,
+        batch_size: args.model_batch as u32,
+        ..ModelConfig::default()
+    };
+    Ok(TransitionModel::new(args.obs_dim, args.act_dim, &config, rng, device)?)
+}
+
+fn ensemble_train(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result<(f64, usize, Value)> {
+    let mut model = model(args, device, rng)?;
+    let (in_dim, out_dim) = (args.obs_dim + args.act_dim, args.obs_dim + 1);
+    let n = args.buffer;
+    let x = Tensor::from_slice(&rng.normal(n * in_dim)).view([n as i64, in_dim as i64]).to_device(device);
+    let y = Tensor::from_slice(&rng.normal(n * out_dim)).view([n as i64, out_dim as i64]).to_device(device);
+    model.fit_normalizer(&x);
+    let e = args.ensemble as i64;
+    let b = args.model_batch as i64;
+    let secs = time(device, args.warmup, args.iters, || {
+        let idx = rng.index_tensor(args.ensemble * args.model_batch, n, device);
+        let xb = model.normalize(&x.index_select(0, &idx)).view([e, b, in_dim as i64]);
+        let yb = y.index_select(0, &idx).view([e, b, out_dim as i64]);
+        model.ensemble_mut().train_step(&xb, &yb)?;
+        Ok(())
+    })?;
+    let shapes = json!({
+        "obs_dim": args.obs_dim, "act_dim": args.act_dim, "ensemble": args.ensemble,
+        "hidden_layers": args.model_layers, "hidden": args.model_hidden, "batch": args.model_batch,
+    });
+    Ok((secs, args.iters, shapes))
+}
+
+fn rollout(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result<(f64, usize, Value)> {
+    let terminal = termination::for_env(&args.env).with_context(|| format!("termination for {}", args.env))?;
+    let mut model = model(args, device, rng)?;
+    model.set_elites((0..args.elites).collect());
+    let config = SacConfig { hidden: vec![args.hidden as u32; 2], ..SacConfig::default() };
+    let sac = Sac::new(&config, args.obs_dim, args.act_dim, rng, device)?;
+    let layout = Layout { obs_dim: args.obs_dim, act_dim: args.act_dim };
+    let real = random_buffer(args.buffer, layout, true, rng, device)?;
+    let mut pool = ReplayBuffer::new(args.rollout_states * args.rollout_length as usize, layout, false, device)?;
+    let warmup = args.warmup.min(1);
+    let secs = time(device, warmup, args.rollout_iters, || {
+        let starts = real.sample(args.rollout_states, rng)?;
+        model_env::rollout(&model, &sac, terminal, &starts.obs(), args.rollout_length, rng, &mut pool)?;
+        Ok(())
+    })?;
+    let shapes = json!({
+        "obs_dim": args.obs_dim, "act_dim": args.act_dim, "states": args.rollout_states, "k": args.rollout_length,
+        "ensemble": args.ensemble, "elites": args.elites, "hidden_layers": args.model_layers, "hidden": args.model_hidden,
+        "policy_hidden": [args.hidden, args.hidden], "env": args.env,
+    });
+    Ok((secs, args.rollout_iters, shapes))
+}

@@ -1,0 +1,284 @@
+//! The step-level MBPO API (Janner et al. 2019, algorithm 2) with the measurements AutoMBPO's
+//! hyper-state reads (Lai et al. 2021, §4.2 and appendix: model loss, value loss, policy shift).
+//!
+//! An [`Agent`] owns everything of one MBPO instance — SAC, dynamics model, trainer, the real
+//! buffer and the model pool, and its seeded RNG — and exposes each MBPO operation (act, store,
+//! train the model, roll out, update the policy) so that a driver, or a hyper-controller
+//! between steps, decides when each runs. Actions are in [-1, 1]^act_dim; the driver maps them
+//! to the env's bounds.
+
+use autombpo_proto::config::RunConfig;
+use tch::{Device, Tensor};
+
+use super::buffer::{sample_mixed, Layout, ReplayBuffer};
+use super::compute::Compute;
+use super::error::{Error, Result};
+use super::model::TransitionModel;
+use super::model_env::{self, RolloutStats};
+use super::params::to_host;
+use super::rng::Rng;
+use super::sac::{Sac, SacStats};
+use super::termination::{self, TerminationFn};
+use super::trainer::{TrainStats, Trainer, TrainingData};
+
+/// Rows per chunk of the value-loss and policy-shift evaluations.
+const EVAL_CHUNK: usize = 8192;
+
+/// One MBPO instance.
+#[derive(Debug)]
+pub struct Agent {
+    config: RunConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    device: Device,
+    seed: u64,
+    rng: Rng,
+    sac: Sac,
+    model: TransitionModel,
+    trainer: Trainer,
+    termination: TerminationFn,
+    real: ReplayBuffer,
+    pool: ReplayBuffer,
+    rollout_length: u32,
+    last_training: Option<TrainStats>,
+    model_trainings: u64,
+    sac_updates: u64,
+}
+
+impl Agent {
+    /// An agent for `env_name` (which selects the termination function) with the settings of
+    /// `config`; applies `compute`'s thread count to the process. Seeds everything from `seed`.
+    pub fn new(
+        config: &RunConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        env_name: &str,
+        compute: Compute,
+        seed: u64,
+    ) -> Result<Self> {
+        if obs_dim == 0 || act_dim == 0 {
+            return Err(Error::invalid("agent", "obs_dim and act_dim must be at least 1"));
+        }
+        let termination = termination::for_env(env_name)?;
+        compute.apply();
+        let device = compute.device;
+        let mut rng = Rng::new(seed);
+        let sac = Sac::new(&config.sac, obs_dim, act_dim, &mut rng, device)?;
+        let model = TransitionModel::new(obs_dim, act_dim, &config.model, &mut rng, device)?;
+        let layout = Layout { obs_dim, act_dim };
+        let real = ReplayBuffer::new(config.mbpo.real_buffer_capacity as usize, layout, true, device)?;
+        let rollout_length = 1;
+        let pool = ReplayBuffer::new(pool_capacity(config, rollout_length), layout, false, device)?;
+        tracing::info!(env = env_name, obs_dim, act_dim, %compute, seed, "mbpo agent created");
+        Ok(Agent {
+            config: config.clone(),
+            obs_dim,
+            act_dim,
+            device,
+            seed,
+            rng,
+            sac,
+            model,
+            trainer: Trainer::from_config(&config.model),
+            termination,
+            real,
+            pool,
+            rollout_length,
+            last_training: None,
+            model_trainings: 0,
+            sac_updates: 0,
+        })
+    }
+
+    pub fn config(&self) -> &RunConfig {
+        &self.config
+    }
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+    pub fn device(&self) -> Device {
+        self.device
+    }
+    pub fn sac(&self) -> &Sac {
+        &self.sac
+    }
+    pub fn model(&self) -> &TransitionModel {
+        &self.model
+    }
+    pub fn real_buffer(&self) -> &ReplayBuffer {
+        &self.real
+    }
+    pub fn model_pool(&self) -> &ReplayBuffer {
+        &self.pool
+    }
+    /// Model trainings so far.
+    pub fn model_trainings(&self) -> u64 {
+        self.model_trainings
+    }
+    /// SAC updates so far.
+    pub fn sac_updates(&self) -> u64 {
+        self.sac_updates
+    }
+    /// Whether the model has been trained at least once (rollouts need it).
+    pub fn model_trained(&self) -> bool {
+        self.model_trainings > 0
+    }
+    /// The last model training's outcome.
+    pub fn last_training(&self) -> Option<&TrainStats> {
+        self.last_training.as_ref()
+    }
+
+    fn obs_tensor(&self, obs: &[f32], rows: usize) -> Result<Tensor> {
+        Error::check_dim("observations", rows * self.obs_dim, obs.len())?;
+        Error::check_finite("observation", obs)?;
+        Ok(Tensor::from_slice(obs).view([rows as i64, self.obs_dim as i64]).to_device(self.device))
+    }
+
+    /// A uniform random action in [-1, 1]^act_dim (exploration) and its log-density.
+    pub fn random_action(&mut self) -> (Vec<f32>, f32) {
+        let action = self.rng.uniform(self.act_dim, -1.0, 1.0);
+        (action, -(self.act_dim as f32) * std::f32::consts::LN_2)
+    }
+
+    /// A stochastic policy action for `obs` and its log-density under the current policy.
+    pub fn act(&mut self, obs: &[f32]) -> Result<(Vec<f32>, f32)> {
+        let obs = self.obs_tensor(obs, 1)?;
+        let (action, _) = self.sac.sample_actions(&obs, &mut self.rng);
+        let logp = self.sac.log_prob(&obs, &action);
+        Ok((to_host(&action)?, f32::try_from(logp.reshape([-1]).get(0))?))
+    }
+
+    /// Deterministic policy actions for `rows` observations (`rows × obs_dim` floats), flat.
+    pub fn act_deterministic(&self, obs: &[f32], rows: usize) -> Result<Vec<f32>> {
+        let obs = self.obs_tensor(obs, rows)?;
+        Ok(to_host(&self.sac.mean_actions(&obs))?)
+    }
+
+    /// Stores a real transition with the collection-time log-density of its action.
+    pub fn store(
+        &mut self,
+        obs: &[f32],
+        act: &[f32],
+        reward: f32,
+        next_obs: &[f32],
+        terminated: bool,
+        logp: f32,
+    ) -> Result<()> {
+        self.real.push(obs, act, reward, next_obs, terminated, Some(logp))
+    }
+
+    /// Trains the dynamics model on the whole real buffer (MBPO's trainer).
+    pub fn train_model(&mut self) -> Result<&TrainStats> {
+        let data = self.real.stored();
+        let (obs, act, reward, next_obs) = (data.obs(), data.act(), data.reward(), data.next_obs());
+        let input = TrainingData { obs: &obs, act: &act, reward: &reward, next_obs: &next_obs };
+        let stats = self.trainer.train(&mut self.model, &input, &mut self.rng)?;
+        self.model_trainings += 1;
+        Ok(self.last_training.insert(stats))
+    }
+
+    /// Current rollout length k.
+    pub fn rollout_length(&self) -> u32 {
+        self.rollout_length
+    }
+
+    /// Sets k; the model pool is reallocated to hold `model_pool_epochs` epochs of rollouts at
+    /// this k, keeping its newest samples (as MBPO).
+    pub fn set_rollout_length(&mut self, k: u32) -> Result<()> {
+        if k == 0 {
+            return Err(Error::invalid("rollout_length", "must be at least 1"));
+        }
+        if k != self.rollout_length {
+            let capacity = pool_capacity(&self.config, k);
+            self.pool = self.pool.resized(capacity)?;
+            tracing::debug!(k, capacity, kept = self.pool.len(), "model pool resized");
+            self.rollout_length = k;
+        }
+        Ok(())
+    }
+
+    /// One model rollout of `rollout_batch_size` start states at the current k.
+    pub fn rollout(&mut self) -> Result<RolloutStats> {
+        if !self.model_trained() {
+            return Err(Error::invalid("rollout", "the model has not been trained yet"));
+        }
+        let starts = self.real.sample(self.config.mbpo.rollout_batch_size as usize, &mut self.rng)?;
+        model_env::rollout(
+            &self.model,
+            &self.sac,
+            self.termination,
+            &starts.obs(),
+            self.rollout_length,
+            &mut self.rng,
+            &mut self.pool,
+        )
+    }
+
+    /// One SAC update on a batch with a fraction `real_ratio` of real transitions.
+    pub fn update_policy(&mut self, real_ratio: f32) -> Result<SacStats> {
+        let batch =
+            sample_mixed(&self.real, &self.pool, self.config.sac.batch_size as usize, real_ratio, &mut self.rng)?;
+        let stats = self.sac.update(&batch, &mut self.rng)?;
+        self.sac_updates += 1;
+        Ok(stats)
+    }
+
+    /// Hyper-state model loss: the elites' mean holdout MSE at the last training.
+    pub fn model_loss(&self) -> Option<f64> {
+        self.last_training.as_ref().map(|t| t.model_loss)
+    }
+
+    /// Hyper-state value loss: the mean of the two SAC Q losses on a `hyper.value_loss_batch`
+    /// batch drawn at `real_ratio`, without updating (evaluated in chunks).
+    pub fn value_loss(&mut self, real_ratio: f32) -> Result<f64> {
+        let n = self.config.hyper.value_loss_batch as usize;
+        let batch = sample_mixed(&self.real, &self.pool, n, real_ratio, &mut self.rng)?;
+        let mut sum = 0.0;
+        let mut start = 0;
+        while start < n {
+            let len = EVAL_CHUNK.min(n - start);
+            sum += self.sac.q_error_sum(&batch.slice(start, len), &mut self.rng)?;
+            start += len;
+        }
+        Ok(sum / n as f64)
+    }
+
+    /// Hyper-state policy shift: `mean(min(|π_old(a|s) − π_new(a|s)|, clip))` over the newest
+    /// `hyper.policy_shift_window` real transitions, π the probability density (exp of the
+    /// log-density, as the authors' code), π_old the density stored when the action was taken.
+    pub fn policy_shift(&mut self) -> Result<f64> {
+        if self.real.is_empty() {
+            return Err(Error::NotEnoughData { what: "policy shift", needed: 1, have: 0 });
+        }
+        let idx = self.real.recent_indices(self.config.hyper.policy_shift_window as usize);
+        let rows = self.real.gather(&idx);
+        let old = self.real.logp(&idx).ok_or_else(|| Error::invalid("real buffer", "has no logp column"))?;
+        let clip = self.config.hyper.policy_shift_clip as f64;
+        let n = rows.len();
+        let mut sum = 0.0;
+        let mut start = 0;
+        while start < n {
+            let len = EVAL_CHUNK.min(n - start);
+            let part = rows.slice(start, len);
+            let new = self.sac.log_prob(&part.obs(), &part.act());
+            let old = old.narrow(0, start as i64, len as i64);
+            let gap = (old.exp() - new.exp()).abs().clamp_max(clip);
+            sum += f64::try_from(gap.sum(tch::Kind::Double))?;
+            start += len;
+        }
+        Ok(sum / n as f64)
+    }
+}
+
+/// Model pool capacity at rollout length `k`: start states × k × rollouts per epoch × epochs kept.
+pub fn pool_capacity(config: &RunConfig, k: u32) -> usize {
+    let m = &config.mbpo;
+    let per_epoch = m.epoch_length.div_ceil(m.rollout_every.max(1)) as usize;
+    m.rollout_batch_size as usize * k as usize * per_epoch * m.model_pool_epochs as usize
+}

@@ -1,0 +1,97 @@
+//! Where the MBPO core computes: the libtorch device and its CPU thread count.
+
+use std::fmt;
+use std::str::FromStr;
+
+use tch::Device;
+
+use super::error::{Error, Result};
+
+/// Compute settings of one MBPO instance (configuration, not part of the run config, since the
+/// same run can go to a CPU worker or a GPU worker).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Compute {
+    /// Device every tensor of the instance lives on.
+    pub device: Device,
+    /// libtorch intra-op threads; 0 leaves libtorch's default (one per physical core).
+    /// libtorch's thread pool is process-wide, so this is applied to the whole process.
+    pub threads: usize,
+}
+
+impl Compute {
+    /// CPU with `threads` intra-op threads.
+    pub fn cpu(threads: usize) -> Self {
+        Compute { device: Device::Cpu, threads }
+    }
+
+    /// `device` is `cpu`, `cuda` (GPU 0) or `cuda:N`; a CUDA device must exist.
+    pub fn new(device: &str, threads: usize) -> Result<Self> {
+        Ok(Compute { device: parse_device(device)?, threads })
+    }
+
+    /// Sets libtorch's intra-op thread count (process-wide), if one was given.
+    pub fn apply(&self) {
+        if self.threads > 0 {
+            tch::set_num_threads(i32::try_from(self.threads).unwrap_or(i32::MAX));
+        }
+    }
+}
+
+impl Default for Compute {
+    fn default() -> Self {
+        Compute::cpu(0)
+    }
+}
+
+impl fmt::Display for Compute {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.device {
+            Device::Cuda(i) => write!(f, "cuda:{i}")?,
+            _ => write!(f, "cpu")?,
+        }
+        write!(f, " ({} threads)", self.threads)
+    }
+}
+
+impl FromStr for Compute {
+    type Err = Error;
+
+    /// `cpu`, `cuda`, `cuda:N`, optionally followed by `@threads` (`cpu@2`).
+    fn from_str(s: &str) -> Result<Self> {
+        let (device, threads) = match s.split_once('@') {
+            Some((d, t)) => (d, t.parse().map_err(|_| Error::Device(s.to_string()))?),
+            None => (s, 0),
+        };
+        Compute::new(device, threads)
+    }
+}
+
+fn parse_device(s: &str) -> Result<Device> {
+    let s = s.trim();
+    let index = match s {
+        "cpu" => return Ok(Device::Cpu),
+        "cuda" => 0,
+        _ => s.strip_prefix("cuda:").and_then(|i| i.parse::<usize>().ok()).ok_or_else(|| Error::Device(s.into()))?,
+    };
+    if index < tch::Cuda::device_count() as usize {
+        Ok(Device::Cuda(index))
+    } else {
+        Err(Error::Device(s.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_devices() {
+        assert_eq!(Compute::new("cpu", 2).unwrap(), Compute::cpu(2));
+        assert_eq!("cpu@3".parse::<Compute>().unwrap(), Compute::cpu(3));
+        assert!(matches!(Compute::new("tpu", 1), Err(Error::Device(_))));
+        assert!(matches!("cpu@x".parse::<Compute>(), Err(Error::Device(_))));
+        if !tch::Cuda::is_available() {
+            assert!(matches!(Compute::new("cuda:0", 1), Err(Error::Device(_))));
+        }
+    }
+}

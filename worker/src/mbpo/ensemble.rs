@@ -1,0 +1,273 @@
+//! Probabilistic ensemble of MLPs (PETS, Chua et al. 2018; as used by MBPO, Janner et al. 2019,
+//! §4 and appendix C): E members evaluated in one batched pass (weights `[E, in, out]`,
+//! `baddbmm`), L hidden swish layers, each member outputting the mean and log-variance of a
+//! Gaussian, the log-variance soft-bounded by learned maximum and minimum log-variances.
+//!
+//! Training loss (MBPO's): per member the mean over batch and outputs of
+//! `(μ − y)²·exp(−log σ²) + log σ²`, summed over members, plus `0.01·(Σ max_logvar − Σ min_logvar)`;
+//! L2 weight decay per layer (weights only, output layer last) is added to the gradient by Adam.
+
+use tch::{Device, Kind, Tensor};
+
+use super::error::{Error, Result};
+use super::params::{mlp_forward, mlp_layers, Adam, Init, KIND};
+use super::rng::Rng;
+
+/// Coefficient of the log-variance bound regulariser (MBPO).
+const LOGVAR_BOUND_COEF: f64 = 0.01;
+/// Initial soft bounds of the log-variance (MBPO).
+const INIT_MAX_LOGVAR: f32 = 0.5;
+const INIT_MIN_LOGVAR: f32 = -10.0;
+
+/// Shape and optimiser settings of an [`Ensemble`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnsembleSpec {
+    pub members: usize,
+    pub in_dim: usize,
+    pub out_dim: usize,
+    pub hidden: usize,
+    pub hidden_layers: usize,
+    /// One weight decay per linear layer, output layer last (`hidden_layers + 1`).
+    pub weight_decay: Vec<f64>,
+    pub lr: f64,
+}
+
+/// E Gaussian MLPs trained together.
+#[derive(Debug)]
+pub struct Ensemble {
+    spec: EnsembleSpec,
+    /// `[W0, b0, W1, b1, ..]`, `W` `[E, in, out]`, `b` `[E, 1, out]`.
+    layers: Vec<Tensor>,
+    /// `[2, out]`: row 0 max log-variance, row 1 min log-variance (shared by all members).
+    logvar_bounds: Tensor,
+    adam: Adam,
+}
+
+fn swish(x: &Tensor) -> Tensor {
+    x.silu()
+}
+
+impl Ensemble {
+    /// A freshly initialised ensemble (truncated-normal weights, zero biases).
+    pub fn new(spec: EnsembleSpec, rng: &mut Rng, device: Device) -> Result<Self> {
+        if spec.members == 0 || spec.in_dim == 0 || spec.out_dim == 0 || spec.hidden == 0 || spec.hidden_layers == 0 {
+            return Err(Error::invalid("ensemble", "members, dims, hidden and hidden_layers must be at least 1"));
+        }
+        Error::check_dim("ensemble weight_decay", spec.hidden_layers + 1, spec.weight_decay.len())?;
+        let mut widths = vec![spec.in_dim as i64];
+        widths.extend(std::iter::repeat_n(spec.hidden as i64, spec.hidden_layers));
+        widths.push(2 * spec.out_dim as i64);
+        let layers = mlp_layers(spec.members, &widths, Init::TruncatedNormal, rng, device);
+        let bounds: Vec<f32> = [vec![INIT_MAX_LOGVAR; spec.out_dim], vec![INIT_MIN_LOGVAR; spec.out_dim]].concat();
+        let logvar_bounds =
+            Tensor::from_slice(&bounds).view([2, spec.out_dim as i64]).to_device(device).set_requires_grad(true);
+        // Weights decay at their layer's rate; biases and log-variance bounds do not (MBPO).
+        let decay: Vec<f64> = spec.weight_decay.iter().flat_map(|&wd| [wd, 0.0]).collect();
+        let mut params: Vec<&Tensor> = layers.iter().collect();
+        params.push(&logvar_bounds);
+        let adam = Adam::new(&params, spec.lr, &decay);
+        Ok(Ensemble { spec, layers, logvar_bounds, adam })
+    }
+
+    pub fn spec(&self) -> &EnsembleSpec {
+        &self.spec
+    }
+
+    pub fn device(&self) -> Device {
+        self.logvar_bounds.device()
+    }
+
+    /// Mean and bounded log-variance `[E, B, out]` of every member for inputs `[E, B, in]`.
+    pub fn forward(&self, x: &Tensor) -> (Tensor, Tensor) {
+        let out = mlp_forward(&self.layers, x, swish);
+        self.split_output(&out)
+    }
+
+    /// Mean and log-variance `[B, out]` of member `member` alone for inputs `[B, in]`.
+    pub fn forward_member(&self, member: usize, x: &Tensor) -> (Tensor, Tensor) {
+        let views: Vec<Tensor> = self.layers.iter().map(|v| v.select(0, member as i64)).collect();
+        let out = mlp_forward(&views, x, swish);
+        self.split_output(&out)
+    }
+
+    fn split_output(&self, out: &Tensor) -> (Tensor, Tensor) {
+        let d = self.spec.out_dim as i64;
+        let mean = out.narrow(-1, 0, d);
+        let raw = out.narrow(-1, d, d);
+        let max = self.logvar_bounds.get(0);
+        let min = self.logvar_bounds.get(1);
+        let logvar = &max - (&max - raw).softplus();
+        let logvar = &min + (logvar - &min).softplus();
+        (mean, logvar)
+    }
+
+    /// MBPO's training loss for inputs `[E, B, in]` and targets `[E, B, out]` (without decay).
+    pub fn nll_loss(&self, x: &Tensor, y: &Tensor) -> Tensor {
+        let (mean, logvar) = self.forward(x);
+        let per_member = ((mean - y).square() * (-&logvar).exp() + logvar).mean_dim([1i64, 2].as_slice(), false, KIND);
+        let bounds = self.logvar_bounds.get(0).sum(KIND) - self.logvar_bounds.get(1).sum(KIND);
+        per_member.sum(KIND) + bounds * LOGVAR_BOUND_COEF
+    }
+
+    /// One Adam step on [`Ensemble::nll_loss`]; returns the loss before the step.
+    pub fn train_step(&mut self, x: &Tensor, y: &Tensor) -> Result<f64> {
+        let loss = self.nll_loss(x, y);
+        let mut params: Vec<Tensor> = self.layers.iter().map(Tensor::shallow_clone).collect();
+        params.push(self.logvar_bounds.shallow_clone());
+        let mut grads = Tensor::f_run_backward(&[&loss], &params, false, false)?;
+        self.adam.step(&mut params.iter_mut().collect::<Vec<_>>(), &mut grads);
+        Ok(f64::try_from(&loss)?)
+    }
+
+    /// Per-member mean squared error of the means on inputs `[N, in]` and targets `[N, out]`
+    /// shared by all members, evaluated `chunk` rows at a time; `[E]` on the CPU.
+    pub fn mse(&self, x: &Tensor, y: &Tensor, chunk: i64) -> Result<Vec<f64>> {
+        let n = x.size()[0];
+        if n == 0 {
+            return Err(Error::NotEnoughData { what: "ensemble evaluation", needed: 1, have: 0 });
+        }
+        let e = self.spec.members as i64;
+        let total = tch::no_grad(|| {
+            let mut total = Tensor::zeros([e], (Kind::Double, x.device()));
+            let mut start = 0;
+            while start < n {
+                let len = chunk.min(n - start);
+                let xs = x.narrow(0, start, len).unsqueeze(0).expand([e, len, -1], false);
+                let (mean, _) = self.forward(&xs);
+                let err = (mean - y.narrow(0, start, len).unsqueeze(0)).square().sum_dim_intlist(
+                    [1i64, 2].as_slice(),
+                    false,
+                    Kind::Double,
+                );
+                total += err;
+                start += len;
+            }
+            total / (n * self.spec.out_dim as i64) as f64
+        });
+        Ok(Vec::<f64>::try_from(total.to_device(Device::Cpu))?)
+    }
+
+    /// A copy of all members' weights (for [`Ensemble::restore_member`]).
+    pub fn snapshot(&self) -> Vec<Tensor> {
+        self.layers.iter().map(|t| t.detach().copy()).collect()
+    }
+
+    /// Stores member `member`'s current weights into `snapshot`.
+    pub fn save_member(&self, snapshot: &mut [Tensor], member: usize) {
+        tch::no_grad(|| {
+            for (s, t) in snapshot.iter().zip(&self.layers) {
+                s.get(member as i64).copy_(&t.get(member as i64));
+            }
+        });
+    }
+
+    /// Sets member `member`'s weights from `snapshot`.
+    pub fn restore_member(&mut self, snapshot: &[Tensor], member: usize) {
+        tch::no_grad(|| {
+            for (s, t) in snapshot.iter().zip(&self.layers) {
+                t.get(member as i64).copy_(&s.get(member as i64));
+            }
+        });
+    }
+
+    /// All members' weights in one `[E, P]` tensor, per member `W0 (in×out), b0, W1, b1, ..`
+    /// flattened (the layout of the PyTorch fixtures).
+    pub fn flat_parameters(&self) -> Tensor {
+        flatten_members(&self.layers)
+    }
+
+    /// Sets all weights from the `[E, P]` layout of [`Ensemble::flat_parameters`] and the
+    /// log-variance bounds `[2, out]` (max row, min row).
+    pub fn set_parameters(&mut self, flat: &Tensor, logvar_bounds: &Tensor) -> Result<()> {
+        let e = self.spec.members as i64;
+        let sizes: Vec<i64> = self.layers.iter().map(|t| t.numel() as i64 / e).collect();
+        Error::check_dim("ensemble parameters", (e * sizes.iter().sum::<i64>()) as usize, flat.numel())?;
+        Error::check_dim("ensemble logvar bounds", self.logvar_bounds.numel(), logvar_bounds.numel())?;
+        let pieces = flat.f_reshape([e, -1])?.f_split_with_sizes(sizes.as_slice(), 1)?;
+        tch::no_grad(|| {
+            for (t, piece) in self.layers.iter_mut().zip(&pieces) {
+                t.copy_(&piece.reshape(t.size().as_slice()));
+            }
+            self.logvar_bounds.copy_(&logvar_bounds.view_as(&self.logvar_bounds));
+        });
+        Ok(())
+    }
+
+    /// The log-variance bounds `[2, out]` (max row, min row).
+    pub fn logvar_bounds(&self) -> &Tensor {
+        &self.logvar_bounds
+    }
+
+    /// The parameter tensors `[W0, b0, .., logvar_bounds]`, in the order of the gradients of
+    /// [`Ensemble::nll_loss`] used by [`Ensemble::train_step`].
+    pub fn parameters(&self) -> Vec<&Tensor> {
+        self.layers.iter().chain(std::iter::once(&self.logvar_bounds)).collect()
+    }
+}
+
+/// `[E, P]`: per member the given `[E, ..]` tensors flattened and concatenated.
+pub fn flatten_members(tensors: &[impl std::borrow::Borrow<Tensor>]) -> Tensor {
+    let rows: Vec<Tensor> = tensors.iter().map(|t| t.borrow().flatten(1, -1)).collect();
+    Tensor::cat(&rows, 1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mbpo::testutil::assert_close;
+    use std::collections::HashMap;
+
+    fn fixture() -> HashMap<String, Tensor> {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/torch/ensemble.npz");
+        Tensor::read_npz(path).expect("run tests/fixtures/torch/make_fixtures.py").into_iter().collect()
+    }
+
+    fn ensemble(f: &HashMap<String, Tensor>) -> Ensemble {
+        let dims: Vec<i64> = Vec::try_from(&f["dims"]).unwrap();
+        let hyper: Vec<f64> = Vec::try_from(&f["hyper"]).unwrap();
+        let spec = EnsembleSpec {
+            members: dims[0] as usize,
+            in_dim: dims[1] as usize,
+            out_dim: dims[2] as usize,
+            hidden: dims[3] as usize,
+            hidden_layers: dims[4] as usize,
+            weight_decay: hyper[1..].to_vec(),
+            lr: hyper[0],
+        };
+        let mut e = Ensemble::new(spec, &mut Rng::new(0), Device::Cpu).unwrap();
+        e.set_parameters(&f["params"], &f["bounds"]).unwrap();
+        e
+    }
+
+    #[test]
+    fn nll_gradients_and_adam_match_pytorch() {
+        let f = fixture();
+        let mut e = ensemble(&f);
+        let (mean, logvar) = e.forward(&f["x"]);
+        assert_close("mean", &mean, &f["mean"]);
+        assert_close("logvar", &logvar, &f["logvar"]);
+        let loss = e.nll_loss(&f["x"], &f["y"]);
+        assert_close("nll", &loss, &f["loss"]);
+        let mut grads = Tensor::run_backward(&[&loss], &e.parameters(), false, false);
+        let bounds_grad = grads.pop().unwrap();
+        assert_close("params grad", &flatten_members(&grads), &f["params_grad"]);
+        assert_close("bounds grad", &bounds_grad, &f["bounds_grad"]);
+        let mse = e.mse(&f["holdout_x"], &f["holdout_y"], 7).unwrap();
+        assert_close("holdout mse", &Tensor::from_slice(&mse), &f["holdout_mse"]);
+        for _ in 0..3 {
+            e.train_step(&f["x"], &f["y"]).unwrap();
+        }
+        assert_close("params after 3 adam steps", &e.flat_parameters(), &f["params_after3"]);
+        assert_close("bounds after 3 adam steps", e.logvar_bounds(), &f["bounds_after3"]);
+    }
+
+    #[test]
+    fn member_forward_equals_batched_row() {
+        let f = fixture();
+        let e = ensemble(&f);
+        let (mean, logvar) = e.forward(&f["x"]);
+        let (m1, lv1) = e.forward_member(1, &f["x"].get(1));
+        assert_close("member mean", &m1, &mean.get(1));
+        assert_close("member logvar", &lv1, &logvar.get(1));
+    }
+}

@@ -1,0 +1,351 @@
+//! Soft Actor-Critic (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications",
+//! §5 and algorithm 1), as in pranz24's PyTorch SAC that MBPO implementations use: a
+//! tanh-squashed Gaussian policy (log-std clamped to [-20, 2]), twin Q networks with target
+//! copies updated by Polyak averaging, automatic entropy tuning towards a target entropy, one
+//! Adam per network. Update order per step: critic, actor (against the updated critic),
+//! temperature, targets. The critic bootstraps through truncation, not through termination:
+//! a stored transition's `done` is its `terminated` flag only.
+//!
+//! The twin critics are one stacked network (`[2, in, out]` weights, batched matmuls); the
+//! actor's loss reads the critic through detached weights, so its backward pass computes no
+//! critic weight gradients.
+
+use autombpo_proto::config::SacConfig;
+use tch::{Device, Tensor};
+
+use super::buffer::Batch;
+use super::error::{Error, Result};
+use super::params::{mlp_forward, Adam, FlatParams, Init, KIND};
+use super::rng::Rng;
+
+const LOG_STD_MIN: f64 = -20.0;
+const LOG_STD_MAX: f64 = 2.0;
+/// Actions are clamped this far inside (-1, 1) before `atanh` when scoring stored actions.
+const ACTION_EDGE: f64 = 1e-6;
+const HALF_LOG_TAU: f64 = 0.918_938_533_204_672_7; // ½·ln(2π)
+
+/// Losses and temperature of one SAC update.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SacStats {
+    /// Mean of the two Q losses (each the MSE to the soft Bellman target).
+    pub q_loss: f64,
+    pub policy_loss: f64,
+    pub alpha_loss: f64,
+    /// Temperature after the update.
+    pub alpha: f64,
+    /// −mean log π(a|s) of the batch's fresh actions.
+    pub entropy: f64,
+}
+
+/// SAC agent state: networks, targets, temperature, optimisers.
+#[derive(Debug)]
+pub struct Sac {
+    policy: FlatParams,
+    critic: FlatParams,
+    target: Tensor,
+    log_alpha: Tensor,
+    policy_opt: Adam,
+    critic_opt: Adam,
+    alpha_opt: Adam,
+    gamma: f64,
+    tau: f64,
+    target_entropy: f64,
+    obs_dim: usize,
+    act_dim: usize,
+}
+
+fn relu(x: &Tensor) -> Tensor {
+    x.relu()
+}
+
+/// `log(1 − tanh(x)²)`, computed stably as `2·(ln 2 − x − softplus(−2x))`.
+fn log_tanh_jacobian(x: &Tensor) -> Tensor {
+    ((-x * 2.0).softplus() + x - std::f64::consts::LN_2) * -2.0
+}
+
+impl Sac {
+    /// Fresh networks (Xavier-uniform weights, zero biases), targets equal to the critics.
+    pub fn new(config: &SacConfig, obs_dim: usize, act_dim: usize, rng: &mut Rng, device: Device) -> Result<Self> {
+        if obs_dim == 0 || act_dim == 0 || config.hidden.is_empty() || config.hidden.contains(&0) {
+            return Err(Error::invalid("sac", "needs obs_dim, act_dim >= 1 and non-empty hidden sizes >= 1"));
+        }
+        let hidden: Vec<i64> = config.hidden.iter().map(|&h| h as i64).collect();
+        let widths = |input: usize, output: usize| {
+            let mut w = vec![input as i64];
+            w.extend(&hidden);
+            w.push(output as i64);
+            w
+        };
+        let policy = FlatParams::mlp(&[], &widths(obs_dim, 2 * act_dim), Init::XavierUniform, rng, device);
+        let critic = FlatParams::mlp(&[2], &widths(obs_dim + act_dim, 1), Init::XavierUniform, rng, device);
+        let target = critic.flat().detach().copy();
+        let log_alpha = Tensor::from_slice(&[(config.init_alpha as f64).ln() as f32]).to_device(device);
+        Ok(Sac {
+            policy_opt: Adam::new(&[policy.flat()], config.lr, &[]),
+            critic_opt: Adam::new(&[critic.flat()], config.lr, &[]),
+            alpha_opt: Adam::new(&[&log_alpha], config.lr, &[]),
+            policy,
+            critic,
+            target,
+            log_alpha,
+            gamma: config.gamma as f64,
+            tau: config.tau as f64,
+            target_entropy: config.target_entropy as f64,
+            obs_dim,
+            act_dim,
+        })
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    pub fn device(&self) -> Device {
+        self.log_alpha.device()
+    }
+
+    /// Current temperature α.
+    pub fn alpha(&self) -> f64 {
+        f64::try_from(self.log_alpha.exp()).unwrap_or(f64::NAN)
+    }
+
+    /// Policy mean and clamped log-std `[N, act]` for `obs [N, obs]`.
+    fn distribution(&self, views: &[Tensor], obs: &Tensor) -> (Tensor, Tensor) {
+        let out = mlp_forward(views, obs, relu);
+        let a = self.act_dim as i64;
+        (out.narrow(1, 0, a), out.narrow(1, a, a).clamp(LOG_STD_MIN, LOG_STD_MAX))
+    }
+
+    /// Reparameterised squashed sample `tanh(μ + σ·noise)` and its log-probability `[N, 1]`.
+    fn squashed_sample(mean: &Tensor, log_std: &Tensor, noise: &Tensor) -> (Tensor, Tensor) {
+        let x = mean + log_std.exp() * noise;
+        let gauss = (noise.square() * -0.5 - log_std - HALF_LOG_TAU).sum_dim_intlist(1, true, KIND);
+        let logp = gauss - log_tanh_jacobian(&x).sum_dim_intlist(1, true, KIND);
+        (x.tanh(), logp)
+    }
+
+    /// Both critics' values `[2, B, 1]` at `obs_act [B, obs+act]` with critic weights `views`.
+    fn q_values(views: &[Tensor], obs_act: &Tensor) -> Tensor {
+        let size = obs_act.size();
+        mlp_forward(views, &obs_act.unsqueeze(0).expand([2, size[0], size[1]], false), relu)
+    }
+
+    /// Stochastic actions in [-1, 1] and their log-probabilities for `obs [N, obs]`.
+    pub fn sample_actions(&self, obs: &Tensor, rng: &mut Rng) -> (Tensor, Tensor) {
+        let noise = rng.normal_tensor(&[obs.size()[0], self.act_dim as i64], obs.device());
+        tch::no_grad(|| {
+            let (mean, log_std) = self.distribution(&self.policy.views(), obs);
+            Self::squashed_sample(&mean, &log_std, &noise)
+        })
+    }
+
+    /// Deterministic (evaluation) actions `tanh(μ)` for `obs [N, obs]`.
+    pub fn mean_actions(&self, obs: &Tensor) -> Tensor {
+        tch::no_grad(|| self.distribution(&self.policy.views(), obs).0.tanh())
+    }
+
+    /// Log-density `[N, 1]` of actions `act` (in (-1, 1)) under the current policy at `obs`.
+    pub fn log_prob(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let (mean, log_std) = self.distribution(&self.policy.views(), obs);
+            let x = act.clamp(-1.0 + ACTION_EDGE, 1.0 - ACTION_EDGE).atanh();
+            let z = (&x - mean) * (-&log_std).exp();
+            let gauss = (z.square() * -0.5 - log_std - HALF_LOG_TAU).sum_dim_intlist(1, true, KIND);
+            gauss - log_tanh_jacobian(&x).sum_dim_intlist(1, true, KIND)
+        })
+    }
+
+    /// Soft Bellman targets `[B, 1]`: `r + (1 − terminated)·γ·(min Q̄(s', a') − α·log π(a'|s'))`.
+    fn bellman_target(&self, batch: &Batch, noise_next: &Tensor, alpha: f64) -> Tensor {
+        tch::no_grad(|| {
+            let next_obs = batch.next_obs();
+            let (mean, log_std) = self.distribution(&self.policy.views(), &next_obs);
+            let (next_act, next_logp) = Self::squashed_sample(&mean, &log_std, noise_next);
+            let q = Self::q_values(&self.critic.views_of(&self.target), &Tensor::cat(&[&next_obs, &next_act], 1));
+            let soft = q.amin(0, false) - next_logp * alpha;
+            batch.reward() + (1.0 - batch.done()) * soft * self.gamma
+        })
+    }
+
+    /// Squared errors `[2, B, 1]` of both critics against the soft Bellman target.
+    fn critic_errors(&self, batch: &Batch, noise_next: &Tensor, alpha: f64) -> Tensor {
+        let target = self.bellman_target(batch, noise_next, alpha);
+        (Self::q_values(&self.critic.views(), &batch.obs_act()) - target).square()
+    }
+
+    /// The two Q losses `[2]` and the critic gradient of their sum.
+    fn critic_grad(&self, batch: &Batch, noise_next: &Tensor, alpha: f64) -> Result<(Tensor, Tensor)> {
+        let losses = self.critic_errors(batch, noise_next, alpha).mean_dim([1i64, 2].as_slice(), false, KIND);
+        let grad = Tensor::f_run_backward(&[losses.sum(KIND)], &[self.critic.flat()], false, false)?;
+        Ok((losses.detach(), grad.into_iter().next().unwrap_or_default()))
+    }
+
+    fn apply_critic(&mut self, grad: Tensor) {
+        let mut flat = self.critic.flat().shallow_clone();
+        self.critic_opt.step(&mut [&mut flat], &mut [grad]);
+    }
+
+    /// The policy loss against the current critic, the batch's fresh log-probabilities `[B, 1]`
+    /// and the policy gradient.
+    fn actor_grad(&self, obs: &Tensor, noise: &Tensor, alpha: f64) -> Result<(Tensor, Tensor, Tensor)> {
+        let (mean, log_std) = self.distribution(&self.policy.views(), obs);
+        let (act, logp) = Self::squashed_sample(&mean, &log_std, noise);
+        let critic = self.critic.views_of(&self.critic.flat().detach());
+        let q = Self::q_values(&critic, &Tensor::cat(&[obs, &act], 1)).amin(0, false);
+        let loss = (&logp * alpha - q).mean(KIND);
+        let grad = Tensor::f_run_backward(&[&loss], &[self.policy.flat()], false, false)?;
+        Ok((loss.detach(), logp.detach(), grad.into_iter().next().unwrap_or_default()))
+    }
+
+    fn apply_actor(&mut self, grad: Tensor) {
+        let mut flat = self.policy.flat().shallow_clone();
+        self.policy_opt.step(&mut [&mut flat], &mut [grad]);
+    }
+
+    /// Temperature step on `−log α·(log π + target entropy)`: returns the loss and its gradient.
+    fn alpha_step(&mut self, logp: &Tensor) -> (Tensor, Tensor) {
+        let shifted = logp.mean(KIND) + self.target_entropy;
+        let loss = -(&self.log_alpha * &shifted);
+        let grad = -shifted.view([1]);
+        let mut log_alpha = self.log_alpha.shallow_clone();
+        // Adam uses its gradient as scratch space; the caller gets an untouched copy.
+        self.alpha_opt.step(&mut [&mut log_alpha], &mut [grad.copy()]);
+        (loss, grad)
+    }
+
+    fn soft_update(&mut self) {
+        let _ = tch::no_grad(|| self.target.lerp_(self.critic.flat(), self.tau));
+    }
+
+    /// One SAC update on `batch`.
+    pub fn update(&mut self, batch: &Batch, rng: &mut Rng) -> Result<SacStats> {
+        let shape = [batch.len() as i64, self.act_dim as i64];
+        let noise_next = rng.normal_tensor(&shape, self.device());
+        let noise = rng.normal_tensor(&shape, self.device());
+        self.update_with_noise(batch, &noise_next, &noise)
+    }
+
+    fn update_with_noise(&mut self, batch: &Batch, noise_next: &Tensor, noise: &Tensor) -> Result<SacStats> {
+        Error::check_dim("batch obs", self.obs_dim, batch.obs().size()[1] as usize)?;
+        let alpha = self.alpha();
+        let (q_losses, critic_grad) = self.critic_grad(batch, noise_next, alpha)?;
+        self.apply_critic(critic_grad);
+        let (policy_loss, logp, policy_grad) = self.actor_grad(&batch.obs(), noise, alpha)?;
+        self.apply_actor(policy_grad);
+        let (alpha_loss, _) = self.alpha_step(&logp);
+        self.soft_update();
+        Ok(SacStats {
+            q_loss: f64::try_from(q_losses.mean(KIND))?,
+            policy_loss: f64::try_from(&policy_loss)?,
+            alpha_loss: f64::try_from(&alpha_loss)?,
+            alpha: self.alpha(),
+            entropy: -f64::try_from(logp.mean(KIND))?,
+        })
+    }
+
+    /// Sum over the batch of the mean of the two critics' squared errors (no update), for the
+    /// value-loss feature; divide by the batch size for the mean of the two Q losses.
+    pub fn q_error_sum(&self, batch: &Batch, rng: &mut Rng) -> Result<f64> {
+        let noise_next = rng.normal_tensor(&[batch.len() as i64, self.act_dim as i64], self.device());
+        let alpha = self.alpha();
+        let sum = tch::no_grad(|| self.critic_errors(batch, &noise_next, alpha).sum(tch::Kind::Double) / 2.0);
+        Ok(f64::try_from(sum)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mbpo::testutil::assert_close;
+    use std::collections::HashMap;
+
+    fn fixture() -> HashMap<String, Tensor> {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/torch/sac.npz");
+        Tensor::read_npz(path).expect("run tests/fixtures/torch/make_fixtures.py").into_iter().collect()
+    }
+
+    /// Loads the fixture's networks into a SAC agent of the fixture's shapes.
+    fn agent(f: &HashMap<String, Tensor>) -> Sac {
+        let dims: Vec<i64> = Vec::try_from(&f["dims"]).unwrap();
+        let (obs_dim, act_dim, hidden) = (dims[0] as usize, dims[1] as usize, dims[2] as u32);
+        let hyper: Vec<f64> = Vec::try_from(&f["hyper"]).unwrap();
+        let config = SacConfig {
+            hidden: vec![hidden, hidden],
+            lr: hyper[0],
+            batch_size: 32,
+            gamma: hyper[1] as f32,
+            tau: hyper[2] as f32,
+            target_entropy: hyper[3] as f32,
+            init_alpha: 1.0,
+        };
+        let mut sac = Sac::new(&config, obs_dim, act_dim, &mut Rng::new(0), Device::Cpu).unwrap();
+        sac.policy.assign(&f["policy"]);
+        sac.critic.assign(&f["critic"]);
+        sac.target = f["target"].copy();
+        sac.log_alpha = f["log_alpha"].copy();
+        sac
+    }
+
+    fn batch(f: &HashMap<String, Tensor>) -> Batch {
+        Batch::from_parts(&f["obs"], &f["act"], &f["reward"], &f["next_obs"], &f["done"]).unwrap()
+    }
+
+    #[test]
+    fn losses_and_gradients_match_pytorch() {
+        let f = fixture();
+        let mut sac = agent(&f);
+        let batch = batch(&f);
+        let alpha = sac.alpha();
+        let (q_losses, critic_grad) = sac.critic_grad(&batch, &f["noise_next"], alpha).unwrap();
+        assert_close("q losses", &q_losses, &f["q_losses"]);
+        assert_close("critic grad", &critic_grad, &f["critic_grad"]);
+        sac.apply_critic(critic_grad);
+        assert_close("critic after adam", sac.critic.flat(), &f["critic_after"]);
+        let (policy_loss, logp, policy_grad) = sac.actor_grad(&batch.obs(), &f["noise"], alpha).unwrap();
+        assert_close("policy loss", &policy_loss, &f["policy_loss"]);
+        assert_close("log pi", &logp, &f["logp"]);
+        assert_close("policy grad", &policy_grad, &f["policy_grad"]);
+        sac.apply_actor(policy_grad);
+        assert_close("policy after adam", sac.policy.flat(), &f["policy_after"]);
+        let (alpha_loss, alpha_grad) = sac.alpha_step(&logp);
+        assert_close("alpha loss", &alpha_loss, &f["alpha_loss"]);
+        assert_close("alpha grad", &alpha_grad, &f["alpha_grad"]);
+        assert_close("log alpha after adam", &sac.log_alpha, &f["log_alpha_after"]);
+        sac.soft_update();
+        assert_close("target after soft update", &sac.target, &f["target_after"]);
+    }
+
+    #[test]
+    fn two_full_updates_match_pytorch() {
+        let f = fixture();
+        let mut sac = agent(&f);
+        let batch = batch(&f);
+        let first = sac.update_with_noise(&batch, &f["noise_next"], &f["noise"]).unwrap();
+        assert!((first.q_loss - f64::try_from(f["q_losses"].mean(KIND)).unwrap()).abs() < 1e-5 * first.q_loss.abs());
+        sac.update_with_noise(&batch, &f["noise_next2"], &f["noise2"]).unwrap();
+        assert_close("policy after two updates", sac.policy.flat(), &f["policy_after2"]);
+        assert_close("critic after two updates", sac.critic.flat(), &f["critic_after2"]);
+        assert_close("target after two updates", &sac.target, &f["target_after2"]);
+        assert_close("log alpha after two updates", &sac.log_alpha, &f["log_alpha_after2"]);
+    }
+
+    #[test]
+    fn log_prob_scores_sampled_actions() {
+        let f = fixture();
+        let sac = agent(&f);
+        let obs = f["obs"].shallow_clone();
+        let (mean, log_std) = sac.distribution(&sac.policy.views(), &obs);
+        let (act, logp) = Sac::squashed_sample(&mean.detach(), &log_std.detach(), &f["noise"]);
+        // Rows whose actions are not saturated in f32 (atanh recovers the pre-tanh sample).
+        let rows = act.abs().amax(1, false).lt(0.99).nonzero().reshape([-1]);
+        assert!(rows.size()[0] > 5, "too few unsaturated rows");
+        let scored = sac.log_prob(&obs.index_select(0, &rows), &act.index_select(0, &rows));
+        assert_close("log prob of sampled actions", &scored, &logp.index_select(0, &rows));
+        let det = sac.mean_actions(&obs);
+        assert_close("deterministic action", &det, &mean.tanh());
+    }
+}

@@ -1,0 +1,258 @@
+//! The step-level agent and the driver: reproducibility, the fixed schedule, the stop flag,
+//! lost envs, typed errors on bad input, the hyper-state measurements.
+
+mod common;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use autombpo_proto::config::{FixedSchedule, RunConfig};
+use autombpo_worker::mbpo::agent::pool_capacity;
+use autombpo_worker::mbpo::Env;
+use autombpo_worker::mbpo::{
+    driver, Agent, Compute, EnvSpec, EpochStats, Error, FixedScheduler, Knobs, LocalEnvSet, Result, Scheduler,
+    StepContext, StepDecision, Transition,
+};
+use common::{pendulum_config, Pendulum};
+
+/// A small, fast configuration.
+fn tiny() -> RunConfig {
+    let mut c = pendulum_config();
+    c.env.eval_episodes = 2;
+    c.sac.hidden = vec![16, 16];
+    c.sac.batch_size = 32;
+    c.model.hidden = 16;
+    c.model.max_train_epochs = 3;
+    c.mbpo.epoch_length = 40;
+    c.mbpo.init_exploration_steps = 60;
+    c.mbpo.rollout_every = 20;
+    c.mbpo.rollout_batch_size = 50;
+    c.mbpo.fixed_model_train_every = 40;
+    c.mbpo.fixed = FixedSchedule {
+        real_ratio: 0.5,
+        policy_updates: 1,
+        rollout_epoch_start: 1,
+        rollout_epoch_end: 4,
+        rollout_min: 1,
+        rollout_max: 4,
+    };
+    c.hyper.value_loss_batch = 1000;
+    c.hyper.policy_shift_window = 100;
+    c
+}
+
+fn agent(config: &RunConfig, seed: u64) -> Agent {
+    Agent::new(config, 3, 1, "Pendulum-v1", Compute::cpu(1), seed).unwrap()
+}
+
+fn eval_set() -> LocalEnvSet<Pendulum> {
+    LocalEnvSet::new(vec![Pendulum::new(), Pendulum::new()]).unwrap()
+}
+
+/// Stores `n` random-action Pendulum transitions.
+fn fill(agent: &mut Agent, n: usize) {
+    let mut env = Pendulum::new();
+    let mut obs = env.reset(Some(3)).unwrap();
+    for _ in 0..n {
+        let (a, logp) = agent.random_action();
+        let t = env.step(&env.spec().scale_action(&a).unwrap()).unwrap();
+        agent.store(&obs, &a, t.reward, &t.obs, t.terminated, logp).unwrap();
+        obs = if t.done() { env.reset(None).unwrap() } else { t.obs };
+    }
+}
+
+#[test]
+fn same_seed_gives_the_same_first_sac_update() {
+    let config = tiny();
+    let run = |seed| {
+        let mut a = agent(&config, seed);
+        fill(&mut a, 100);
+        let stats = a.update_policy(1.0).unwrap();
+        let act = a.act(&[1.0, 0.0, 0.5]).unwrap();
+        (stats, act)
+    };
+    let (first, second, other) = (run(5), run(5), run(6));
+    assert_eq!(first, second);
+    assert_ne!(first.0, other.0);
+}
+
+#[test]
+fn fixed_schedule_ramps_k_and_the_driver_resizes_the_pool() {
+    let config = tiny();
+    let mut scheduler = FixedScheduler::new(&config.mbpo);
+    let mut probe = agent(&config, 0);
+    let mut knobs = scheduler.initial_knobs();
+    assert_eq!(knobs, Knobs { real_ratio: 0.5, policy_updates: 1, rollout_length: 1 });
+    let mut ks = Vec::new();
+    let mut trainings = 0;
+    for epoch in 0..6 {
+        for step in 0..40 {
+            let ctx = StepContext { epoch, step_in_epoch: step, total_steps: 0, n_epochs: 6, epoch_length: 40 };
+            trainings += u32::from(scheduler.before_step(&ctx, &mut probe, &mut knobs).unwrap().train_model);
+            if step == 0 {
+                ks.push(knobs.rollout_length);
+            }
+        }
+    }
+    assert_eq!(ks, vec![1, 1, 2, 3, 4, 4]);
+    assert_eq!(trainings, 6);
+
+    let mut a = agent(&config, 1);
+    let mut scheduler = FixedScheduler::new(&config.mbpo);
+    let summary =
+        driver::run(&mut a, &mut Pendulum::new(), &mut eval_set(), &mut scheduler, 6, &AtomicBool::new(false)).unwrap();
+    assert!(summary.complete);
+    assert_eq!(summary.epochs.iter().map(|e| e.rollout_length).collect::<Vec<_>>(), ks);
+    assert!(summary.epochs.iter().all(|e| e.model_trainings == 1 && e.rollout_transitions > 0));
+    assert_eq!(a.model_pool().capacity(), pool_capacity(&config, 4));
+    assert_eq!(pool_capacity(&config, 4), 50 * 4 * 2);
+    assert_eq!(summary.env_steps, 60 + 6 * 40);
+    assert_eq!(a.real_buffer().len() as u64, summary.env_steps);
+    assert_eq!(a.sac_updates(), 6 * 40);
+    assert!(summary.epochs.iter().all(|e| e.eval_return.is_finite() && e.model_loss.is_some()));
+}
+
+/// Sets the stop flag at epoch 1, step 10.
+struct StopAt<'a> {
+    inner: FixedScheduler,
+    stop: &'a AtomicBool,
+}
+
+impl Scheduler for StopAt<'_> {
+    fn initial_knobs(&self) -> Knobs {
+        self.inner.initial_knobs()
+    }
+    fn before_step(&mut self, ctx: &StepContext, agent: &mut Agent, knobs: &mut Knobs) -> Result<StepDecision> {
+        if ctx.epoch == 1 && ctx.step_in_epoch == 9 {
+            self.stop.store(true, Ordering::Relaxed);
+        }
+        self.inner.before_step(ctx, agent, knobs)
+    }
+    fn after_epoch(&mut self, epoch: u32, eval_return: f64, stats: &EpochStats) -> Result<()> {
+        self.inner.after_epoch(epoch, eval_return, stats)
+    }
+}
+
+#[test]
+fn stop_flag_ends_the_run_incomplete() {
+    let config = tiny();
+    let stop = AtomicBool::new(false);
+    let mut scheduler = StopAt { inner: FixedScheduler::new(&config.mbpo), stop: &stop };
+    let mut a = agent(&config, 2);
+    let summary = driver::run(&mut a, &mut Pendulum::new(), &mut eval_set(), &mut scheduler, 5, &stop).unwrap();
+    assert!(!summary.complete);
+    assert_eq!(summary.epochs.len(), 1);
+    assert_eq!(summary.env_steps, 60 + 40 + 10);
+}
+
+/// Pendulum that loses itself on its `lose_at`-th step call and returns NaN on `nan_at`.
+struct Flaky {
+    inner: Pendulum,
+    calls: u32,
+    resets: u32,
+    lose_at: u32,
+    nan_at: u32,
+}
+
+impl Env for Flaky {
+    fn spec(&self) -> &EnvSpec {
+        self.inner.spec()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f32>> {
+        self.resets += 1;
+        self.inner.reset(seed)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Transition> {
+        self.calls += 1;
+        if self.calls == self.lose_at {
+            return Err(Error::EnvLost("server went away".into()));
+        }
+        let mut t = self.inner.step(action)?;
+        if self.calls == self.nan_at {
+            t.obs[1] = f32::NAN;
+        }
+        Ok(t)
+    }
+}
+
+#[test]
+fn lost_env_ends_the_episode_and_the_run_goes_on() {
+    let config = tiny();
+    let mut env = Flaky { inner: Pendulum::new(), calls: 0, resets: 0, lose_at: 25, nan_at: 0 };
+    let mut a = agent(&config, 3);
+    let mut scheduler = FixedScheduler::new(&config.mbpo);
+    let summary = driver::run(&mut a, &mut env, &mut eval_set(), &mut scheduler, 1, &AtomicBool::new(false)).unwrap();
+    assert!(summary.complete);
+    assert_eq!(summary.failovers, 1);
+    assert_eq!(summary.env_steps, 60 + 40 - 1);
+    assert_eq!(a.real_buffer().len() as u64, summary.env_steps);
+    assert_eq!(env.resets, 2, "the initial reset and the one after the loss (no episode reached 200 steps)");
+}
+
+#[test]
+fn bad_inputs_are_typed_errors() {
+    let config = tiny();
+    let mut a = agent(&config, 4);
+    assert!(matches!(a.act(&[0.0, 1.0]), Err(Error::Dim { .. })));
+    assert!(matches!(a.act(&[0.0, f32::NAN, 1.0]), Err(Error::NonFinite { .. })));
+    assert!(matches!(a.store(&[0.0; 3], &[0.0, 0.0], 0.0, &[0.0; 3], false, 0.0), Err(Error::Dim { .. })));
+    assert!(matches!(a.rollout(), Err(Error::Invalid { .. })));
+    assert!(matches!(a.set_rollout_length(0), Err(Error::Invalid { .. })));
+    assert!(matches!(a.update_policy(0.5), Err(Error::NotEnoughData { .. })));
+    assert!(matches!(Agent::new(&config, 3, 1, "CartPole-v1", Compute::cpu(1), 0), Err(Error::UnknownEnv(_))));
+
+    let mut env = Flaky { inner: Pendulum::new(), calls: 0, resets: 0, lose_at: 0, nan_at: 7 };
+    let mut scheduler = FixedScheduler::new(&config.mbpo);
+    let out = driver::run(&mut a, &mut env, &mut eval_set(), &mut scheduler, 1, &AtomicBool::new(false));
+    assert!(matches!(out, Err(Error::NonFinite { what: "observation" })), "{out:?}");
+
+    let bad_knobs = Knobs { real_ratio: 1.5, policy_updates: 1, rollout_length: 1 };
+    struct Bad(Knobs);
+    impl Scheduler for Bad {
+        fn initial_knobs(&self) -> Knobs {
+            self.0
+        }
+        fn before_step(&mut self, _: &StepContext, _: &mut Agent, _: &mut Knobs) -> Result<StepDecision> {
+            Ok(StepDecision::default())
+        }
+        fn after_epoch(&mut self, _: u32, _: f64, _: &EpochStats) -> Result<()> {
+            Ok(())
+        }
+    }
+    let mut b = agent(&config, 4);
+    let out =
+        driver::run(&mut b, &mut Pendulum::new(), &mut eval_set(), &mut Bad(bad_knobs), 1, &AtomicBool::new(false));
+    assert!(matches!(out, Err(Error::Invalid { .. })), "{out:?}");
+}
+
+#[test]
+fn hyper_state_measurements() {
+    let config = tiny();
+    let mut a = agent(&config, 8);
+    assert_eq!(a.model_loss(), None);
+    fill(&mut a, 150);
+    // Exploration actions were uniform (density 1/2 on [-1, 1]); the fresh policy differs.
+    let shift_uniform = a.policy_shift().unwrap();
+    assert!(shift_uniform > 0.0 && shift_uniform <= config.hyper.policy_shift_clip as f64);
+    // Transitions collected by the current policy: π_old = π_new.
+    let mut env = Pendulum::new();
+    let mut obs = env.reset(Some(9)).unwrap();
+    for _ in 0..120 {
+        let (act, logp) = a.act(&obs).unwrap();
+        let t = env.step(&env.spec().scale_action(&act).unwrap()).unwrap();
+        a.store(&obs, &act, t.reward, &t.obs, t.terminated, logp).unwrap();
+        obs = t.obs;
+    }
+    assert!(a.policy_shift().unwrap().abs() < 1e-6);
+    a.update_policy(1.0).unwrap();
+    a.update_policy(1.0).unwrap();
+    assert!(a.policy_shift().unwrap() > 0.0);
+
+    let stats = a.train_model().unwrap().clone();
+    assert_eq!(a.model_loss(), Some(stats.model_loss));
+    assert_eq!(stats.train_samples + stats.holdout_samples, 270);
+    let before = a.value_loss(0.5).unwrap();
+    assert!(before.is_finite() && before >= 0.0);
+    a.rollout().unwrap();
+    let mixed = a.value_loss(0.05).unwrap();
+    assert!(mixed.is_finite() && mixed >= 0.0);
+}

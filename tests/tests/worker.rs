@@ -298,3 +298,21 @@ fn worker_waits_out_an_absent_learner_and_submits_once() {
     assert!(unanswered >= 1, "hyper-steps without the learner are marked");
     assert!(t.steps.iter().filter(|s| !s.answered).all(|s| s.actions.iter().all(|a| a.heads.is_empty())));
 }
+
+#[test]
+fn sigterm_hands_in_an_incomplete_trajectory_and_exits_cleanly() {
+    let run = "wk4";
+    let (rig, _servers) = rig("worker-sigterm", run, &["envA"]);
+    let state = Arc::new(Mutex::new(State::default()));
+    let _standin = StandIn::start(&rig.hub_endpoint, run, state.clone());
+    let mut worker = spawn_worker(&rig, run);
+    wait_until(Duration::from_secs(120), "the first hyper-step", || hyper_step_records(&rig) >= 1);
+    let status =
+        worker.terminate(Duration::from_secs(60)).unwrap_or_else(|| panic!("worker hung:\n{}", worker.log_text()));
+    assert!(status.success(), "SIGTERM exits 0:\n{}", worker.log_text());
+    let st = state.lock().unwrap();
+    assert_eq!(st.submissions.len(), 1, "the stopped run is handed in");
+    let t = &st.submissions[0];
+    assert!(!t.complete, "and flagged incomplete");
+    assert!(!t.steps.is_empty() && t.steps.len() < expected_steps(&RunConfig::preset("smoke").unwrap()));
+}

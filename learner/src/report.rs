@@ -2,7 +2,8 @@
 //!
 //! Learning curves (mean ± std over runs) of the controller against the
 //! plain-MBPO baseline, the hyperparameter schedules the controller chose
-//! (β, G, k over real steps), the mean return of each stage, and a Welch
+//! (β, G, k over real steps), the histogram of model error on fresh real
+//! transitions (the paper's Appendix B), the mean return of each stage, and a Welch
 //! t-test of controller against baseline on the final-epoch returns. Every
 //! plot is written as PNG and SVG.
 
@@ -189,6 +190,48 @@ fn draw_stages<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, means: &[(u32,
     Ok(())
 }
 
+/// Model-error histograms (share of transitions per bin), one colour per set.
+fn draw_histogram<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, sets: &[(String, Vec<f32>)]) -> Result<()> {
+    const BINS: usize = 30;
+    let mut all: Vec<f32> = sets.iter().flat_map(|(_, e)| e.iter().copied()).filter(|x| x.is_finite()).collect();
+    all.sort_by(f32::total_cmp);
+    // The top 1% would stretch the axis over a long thin tail.
+    let hi = all.get(all.len().saturating_sub(1) * 99 / 100).copied().unwrap_or(1.0).max(1e-6) as f64;
+    let width = hi / BINS as f64;
+    let shares: Vec<Vec<f64>> = sets
+        .iter()
+        .map(|(_, errors)| {
+            let mut counts = vec![0.0; BINS];
+            for e in errors.iter().filter(|x| x.is_finite()) {
+                counts[((*e as f64 / width) as usize).min(BINS - 1)] += 1.0;
+            }
+            let n = errors.len().max(1) as f64;
+            counts.into_iter().map(|c| c / n).collect()
+        })
+        .collect();
+    let top = shares.iter().flatten().copied().fold(0.0, f64::max).max(1e-3) * 1.1;
+    let mut chart = ChartBuilder::on(root)
+        .caption("model error ‖ŝ′ − s′‖ on fresh real transitions", ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..hi, 0f64..top)
+        .map_err(plot_err)?;
+    chart.configure_mesh().x_desc("‖ŝ′ − s′‖").y_desc("share of transitions").draw().map_err(plot_err)?;
+    for (i, ((label, errors), share)) in sets.iter().zip(&shares).enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        chart
+            .draw_series(share.iter().enumerate().map(|(b, s)| {
+                Rectangle::new([(b as f64 * width, 0.0), ((b + 1) as f64 * width, *s)], color.mix(0.45).filled())
+            }))
+            .map_err(plot_err)?
+            .label(format!("{label} (n = {})", errors.len()))
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], color.mix(0.45).filled()));
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(plot_err)?;
+    Ok(())
+}
+
 /// Welch's t-test: (t, degrees of freedom, two-sided p).
 pub fn welch(a: &[f64], b: &[f64]) -> Option<(f64, f64, f64)> {
     let (ma, va) = mean_var(a)?;
@@ -328,6 +371,25 @@ pub fn render(run_dir: &Path, out: Option<&Path>) -> Result<Report> {
     if !scheduled.is_empty() {
         plots.extend(both!(out, "schedules", (900, 900), |root| draw_schedules(&root, &scheduled)));
     }
+    let baseline_dir = run_dir.join("baseline");
+    let baseline_runs = if baseline_dir.join("trajectories").is_dir() {
+        RunDir::open(&baseline_dir)?.load_trajectories()?
+    } else {
+        vec![]
+    };
+    let errors: Vec<(String, Vec<f32>)> = [
+        (
+            "AutoMBPO".to_string(),
+            controller_runs.iter().flat_map(|t| t.model_errors.0.iter().copied()).collect::<Vec<_>>(),
+        ),
+        ("MBPO".to_string(), baseline_runs.iter().flat_map(|t| t.model_errors.0.iter().copied()).collect()),
+    ]
+    .into_iter()
+    .filter(|(_, e)| !e.is_empty())
+    .collect();
+    if !errors.is_empty() {
+        plots.extend(both!(out, "model_error", (900, 540), |root| draw_histogram(&root, &errors)));
+    }
     let means: Vec<(u32, f64)> = stages.iter().map(|s| (s.stage, s.mean_return)).collect();
     if !means.is_empty() {
         plots.extend(both!(out, "stage_returns", (900, 540), |root| draw_stages(&root, &means)));
@@ -357,10 +419,6 @@ pub fn render(run_dir: &Path, out: Option<&Path>) -> Result<Report> {
         .map(|(t, df, p)| format!("{t:.3} | {df:.1} | {p:.4}"))
         .unwrap_or_else(|| "- | - | - (needs ≥ 2 runs on each side)".into());
     md.push_str(&format!("| {env} | {} | {} | {} | {} | {test} |\n", fmt_mean(&a), a.len(), fmt_mean(&b), b.len()));
-    md.push_str(
-        "\nNot in this report: the histogram of model error on fresh real transitions (the paper's Appendix B), \
-         which needs model errors the workers do not record yet.\n",
-    );
     let summary = out.join("summary.md");
     crate::store::write_atomic(&summary, md.as_bytes())?;
     Ok(Report { summary, plots })

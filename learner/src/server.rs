@@ -666,6 +666,7 @@ mod tests {
             ],
             epoch_returns: F32s(vec![100.0]),
             env_failovers: 0,
+            model_errors: F32s::default(),
         };
         let samples = samples_of(&[&t], 2);
         let got: Vec<(usize, f32)> = samples.iter().map(|s| (s.controller, s.return_to_go)).collect();

@@ -257,6 +257,7 @@ mod tests {
             steps: vec![],
             epoch_returns: F32s(vec![1.0]),
             env_failovers: 0,
+            model_errors: F32s::default(),
         }
     }
 

@@ -9,7 +9,7 @@ fn report_renders_every_plot_and_the_summary() {
     let report = autombpo_learner::report::render(&fixture, Some(&out)).unwrap();
     let names: Vec<String> =
         report.plots.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
-    for plot in ["learning_curves", "schedules", "stage_returns"] {
+    for plot in ["learning_curves", "schedules", "model_error", "stage_returns"] {
         for ext in ["png", "svg"] {
             assert!(names.contains(&format!("{plot}.{ext}")), "{plot}.{ext} missing from {names:?}");
         }

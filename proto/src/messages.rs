@@ -214,6 +214,9 @@ pub struct Trajectory {
     pub epoch_returns: F32s,
     /// Env-server failures survived (env re-made on another server).
     pub env_failovers: u32,
+    /// Model error ‖ŝ′ − s′‖ on the freshest τ real transitions at each epoch's start
+    /// (the paper's Appendix B histogram).
+    pub model_errors: F32s,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -106,7 +106,7 @@ proptest! {
         round_trip(&ActReply { actions, policy_version: attempt });
         round_trip(&SubmitRequest { trajectory: Trajectory {
             run: worker.clone(), episode, attempt, worker, mode: RunMode::Train, env: "Hopper".into(), seed,
-            complete: slot % 2 == 0, steps, epoch_returns: returns, env_failovers: slot,
+            complete: slot % 2 == 0, steps, epoch_returns: returns.clone(), env_failovers: slot, model_errors: returns,
         }});
         round_trip(&SubmitAck { episode, attempt, status: SubmitStatus::Stale });
     }

@@ -151,6 +151,7 @@ fn every_queryable_refuses_bad_input_and_a_run_beside_it_finishes() {
         steps: vec![],
         epoch_returns: F32s(vec![1e9]),
         env_failovers: 0,
+        model_errors: F32s::default(),
     };
     check(&keys.submit(), variants(&SubmitRequest { trajectory: traj.clone() }, &mut rng), false);
     check(&keys.submit(), vec![codec::encode(&SubmitRequest { trajectory: traj })], false);

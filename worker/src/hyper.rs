@@ -126,6 +126,7 @@ pub struct HyperScheduler {
     sink: MetricsSink,
     tags: Vec<(String, String)>,
     steps: Vec<HyperStep>,
+    model_errors: Vec<f32>,
     policy_shift: f32,
     last_eval: f32,
     hyper_step: u32,
@@ -150,6 +151,7 @@ impl HyperScheduler {
             sink,
             tags: Vec::new(),
             steps: Vec::new(),
+            model_errors: Vec::new(),
             policy_shift: 0.0,
             last_eval: 0.0,
             hyper_step: 0,
@@ -162,9 +164,9 @@ impl HyperScheduler {
         self
     }
 
-    /// The recorded hyper-steps.
-    pub fn into_steps(self) -> Vec<HyperStep> {
-        self.steps
+    /// The recorded hyper-steps and model errors.
+    pub fn into_parts(self) -> (Vec<HyperStep>, Vec<f32>) {
+        (self.steps, self.model_errors)
     }
 
     pub fn steps(&self) -> &[HyperStep] {
@@ -215,6 +217,8 @@ impl Scheduler for HyperScheduler {
         }
         if epoch_start {
             self.policy_shift = agent.policy_shift()? as f32;
+            // The last τ transitions came after the last training decision: fresh to the model.
+            self.model_errors.extend(agent.model_errors(self.hyper.hyper_step as usize)?);
         }
         let measurements = Measurements {
             progress: progress(ctx),

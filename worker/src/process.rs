@@ -175,6 +175,8 @@ struct ReportingFixed {
     inner: FixedScheduler,
     sink: MetricsSink,
     tags: Vec<(String, String)>,
+    fresh: usize,
+    model_errors: Vec<f32>,
 }
 
 impl Scheduler for ReportingFixed {
@@ -183,6 +185,9 @@ impl Scheduler for ReportingFixed {
     }
 
     fn before_step(&mut self, ctx: &StepContext, agent: &mut Agent, knobs: &mut Knobs) -> mbpo::Result<StepDecision> {
+        if ctx.step_in_epoch == 0 {
+            self.model_errors.extend(agent.model_errors(self.fresh)?);
+        }
         self.inner.before_step(ctx, agent, knobs)
     }
 
@@ -262,10 +267,17 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
     ];
     let sink = metrics_sink(ctx, a.n_epochs);
     let started = Instant::now();
-    let (summary, steps) = match a.mode {
+    let (summary, steps, model_errors) = match a.mode {
         RunMode::Fixed => {
-            let mut scheduler = ReportingFixed { inner: FixedScheduler::new(&config.mbpo), sink, tags };
-            (mbpo::run(&mut agent, &mut env, &mut eval, &mut scheduler, a.n_epochs, &ctx.stop), Vec::new())
+            let mut scheduler = ReportingFixed {
+                inner: FixedScheduler::new(&config.mbpo),
+                sink,
+                tags,
+                fresh: config.hyper.hyper_step as usize,
+                model_errors: Vec::new(),
+            };
+            let summary = mbpo::run(&mut agent, &mut env, &mut eval, &mut scheduler, a.n_epochs, &ctx.stop);
+            (summary, Vec::new(), scheduler.model_errors)
         }
         RunMode::Train | RunMode::Eval => {
             let act = ZenohActClient {
@@ -278,7 +290,8 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
                 HyperScheduler::new(config, a.episode, a.attempt, a.baseline.0.clone(), Box::new(act), sink)
                     .with_tags(tags);
             let summary = mbpo::run(&mut agent, &mut env, &mut eval, &mut scheduler, a.n_epochs, &ctx.stop);
-            (summary, scheduler.into_steps())
+            let (steps, errors) = scheduler.into_parts();
+            (summary, steps, errors)
         }
     };
     let summary = match summary {
@@ -305,6 +318,7 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
         steps,
         epoch_returns: F32s(summary.epochs.iter().map(|e| e.eval_return as f32).collect()),
         env_failovers: summary.failovers.max(client.failovers()),
+        model_errors: F32s(model_errors),
     }))
 }
 

@@ -101,6 +101,7 @@ pub fn all() -> Vec<Sample> {
                     steps: vec![hyper_step(true), hyper_step(false)],
                     epoch_returns: F32s(vec![310.5, 402.25]),
                     env_failovers: 1,
+                    model_errors: F32s(vec![0.01, 0.25]),
                 },
             },
         ),

@@ -276,6 +276,28 @@ impl Agent {
     }
 }
 
+impl Agent {
+    /// ‖ŝ′ − s′‖ of the elites' mean prediction on the `n` most recent real
+    /// transitions (Lai et al. 2021, Appendix B); empty before the first training.
+    pub fn model_errors(&self, n: usize) -> Result<Vec<f32>> {
+        let elites = self.model.elites();
+        if !self.model_trained() || self.real.is_empty() || elites.is_empty() || n == 0 {
+            return Ok(Vec::new());
+        }
+        let rows = self.real.gather(&self.real.recent_indices(n));
+        let (obs, act, next_obs) = (rows.obs(), rows.act(), rows.next_obs());
+        let zeros = tch::Tensor::zeros([rows.len() as i64, self.obs_dim as i64 + 1], (tch::Kind::Float, self.device));
+        let mut sum = obs.zeros_like();
+        for &member in elites {
+            let (predicted, _) = self.model.sample_member(member, &obs, &act, &zeros)?;
+            sum += predicted;
+        }
+        let mean = sum / elites.len() as f64;
+        let errors = (mean - next_obs).square().sum_dim_intlist(1, false, tch::Kind::Float).sqrt();
+        Ok(Vec::<f32>::try_from(errors.to_device(Device::Cpu))?)
+    }
+}
+
 /// Model pool capacity at rollout length `k`: start states × k × rollouts per epoch × epochs kept.
 pub fn pool_capacity(config: &RunConfig, k: u32) -> usize {
     let m = &config.mbpo;

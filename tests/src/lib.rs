@@ -173,3 +173,12 @@ pub fn env_servers(session: &zenoh::Session) -> Vec<String> {
 pub fn wait_for_env_server(session: &zenoh::Session, id: &str, timeout: Duration) {
     wait_until(timeout, &format!("env server {id}"), || env_servers(session).iter().any(|s| s == id));
 }
+
+/// A run dir at `dir` holding a made-up smoke baseline, so `train` can start
+/// without first running `baseline` (the pipeline test covers that command).
+pub fn smoke_run_dir(dir: &Path) -> PathBuf {
+    std::fs::create_dir_all(dir).expect("run dir");
+    let baseline = r#"{"preset": "smoke", "env": "InvertedPendulum-v5", "curve": [20.0, 30.0], "runs": []}"#;
+    std::fs::write(dir.join("baseline.json"), baseline).expect("baseline.json");
+    dir.to_path_buf()
+}

@@ -87,10 +87,7 @@ fn every_queryable_refuses_bad_input_and_a_run_beside_it_finishes() {
     let mut env_server = Proc::spawn("envF", &env_server_bin(), &env_args, logs.path());
     let fuzzer = session(ZenohMode::Client, std::slice::from_ref(&hub), &[]);
     wait_for_env_server(&fuzzer, "envF", Duration::from_secs(60));
-    let run_dir = logs.path().join("run");
-    std::fs::create_dir_all(&run_dir).unwrap();
-    let baseline = r#"{"preset": "smoke", "env": "InvertedPendulum-v5", "curve": [20.0, 30.0], "runs": []}"#;
-    std::fs::write(run_dir.join("baseline.json"), baseline).unwrap();
+    let run_dir = smoke_run_dir(&logs.path().join("run"));
     let dir = run_dir.to_string_lossy().into_owned();
     let learner_args = [
         "train",

@@ -14,17 +14,12 @@ use autombpo_proto::codec::decode_with_limit;
 use autombpo_proto::SubmitRequest;
 use autombpo_tests::*;
 
-const BASELINE: &str = r#"{"preset": "smoke", "env": "InvertedPendulum-v5", "curve": [20.0, 30.0], "runs": []}"#;
-
 fn strings(items: &[&str]) -> Vec<String> {
     items.iter().map(|s| s.to_string()).collect()
 }
 
 fn learner(logs: &Path, run_dir: &Path, hub: &str, run: &str, extra: &[&str]) -> Proc {
-    std::fs::create_dir_all(run_dir).unwrap();
-    if !run_dir.join("baseline.json").exists() {
-        std::fs::write(run_dir.join("baseline.json"), BASELINE).unwrap();
-    }
+    smoke_run_dir(run_dir);
     let dir = run_dir.to_string_lossy().into_owned();
     let mut args = strings(&["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir]);
     args.extend(strings(&["--run", run, "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "2"]));

@@ -77,10 +77,7 @@ fn a_smoke_run_completes_across_network_namespaces() {
     let router_ip = format!("10.77.{subnet}.1");
     let endpoint = format!("tcp/{router_ip}:7447");
     let logs = TempDir::new("hosts");
-    let run_dir = logs.path().join("run");
-    std::fs::create_dir_all(&run_dir).unwrap();
-    let baseline = r#"{"preset": "smoke", "env": "InvertedPendulum-v5", "curve": [20.0, 30.0], "runs": []}"#;
-    std::fs::write(run_dir.join("baseline.json"), baseline).unwrap();
+    let run_dir = smoke_run_dir(&logs.path().join("run"));
     let s = |items: &[&str]| items.iter().map(|x| x.to_string()).collect::<Vec<_>>();
     let dir = run_dir.display().to_string();
     let mut learner = in_ns(

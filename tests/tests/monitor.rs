@@ -14,10 +14,7 @@ fn monitor_json_sees_learner_and_worker_records() {
     let _hub = router(port);
     let hub = endpoint(port);
     let _env = spawn_env_server("envM", &hub, logs.path());
-    let run_dir = logs.path().join("run");
-    std::fs::create_dir_all(&run_dir).unwrap();
-    let baseline = r#"{"preset": "smoke", "env": "InvertedPendulum-v5", "curve": [20.0, 30.0], "runs": []}"#;
-    std::fs::write(run_dir.join("baseline.json"), baseline).unwrap();
+    let run_dir = smoke_run_dir(&logs.path().join("run"));
 
     let mut monitor = Command::new(bin("autombpo-monitor"))
         .args(["--json", "--run", "mon", "--connect", &hub, "--zenoh-mode", "client"])

@@ -112,10 +112,7 @@ fn a_killed_learner_resumes_and_counts_every_episode_once() {
     let _hub = router(port);
     let hub = endpoint(port);
     let _env = spawn_env_server("envR", &hub, logs.path());
-    let run_dir = logs.path().join("run");
-    std::fs::create_dir_all(&run_dir).unwrap();
-    let baseline = r#"{"preset": "smoke", "env": "InvertedPendulum-v5", "curve": [20.0, 30.0], "runs": []}"#;
-    std::fs::write(run_dir.join("baseline.json"), baseline).unwrap();
+    let run_dir = smoke_run_dir(&logs.path().join("run"));
     let dir = run_dir.to_string_lossy().into_owned();
 
     let mut first = learner(logs.path(), "learner1", &["train", "--preset", "smoke", "--run-dir", &dir], &hub, "p2");

@@ -211,10 +211,7 @@ impl Coordinator {
     /// How to treat a submission (before it is persisted).
     pub fn verdict(&self, t: &Trajectory) -> Verdict {
         if t.run != self.run || !self.was_issued(t.episode, t.attempt) {
-            return match self.slots.get(&t.episode) {
-                Some(Slot::Done { attempt }) if *attempt == t.attempt => Verdict::Duplicate,
-                _ => Verdict::Unknown,
-            };
+            return Verdict::Unknown;
         }
         match self.slots.get(&t.episode) {
             Some(Slot::Done { attempt }) if *attempt == t.attempt => Verdict::Duplicate,

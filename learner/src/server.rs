@@ -294,8 +294,12 @@ fn payload_of(ctx: &Ctx, query: &Query) -> Option<Vec<u8>> {
 }
 
 fn decode_query<M: Message>(ctx: &Ctx, query: &Query) -> Option<M> {
-    let bytes = payload_of(ctx, query)?;
-    match decode_with_limit::<M>(&bytes, ctx.settings.max_payload) {
+    decode_payload(ctx, query, &payload_of(ctx, query)?)
+}
+
+/// Decodes `bytes`, answering the query with the decode error when it fails.
+fn decode_payload<M: Message>(ctx: &Ctx, query: &Query, bytes: &[u8]) -> Option<M> {
+    match decode_with_limit::<M>(bytes, ctx.settings.max_payload) {
         Ok(message) => Some(message),
         Err(e) => {
             let reply = error_for(&e);
@@ -343,7 +347,8 @@ async fn handle_act(ctx: &Arc<Ctx>, query: Query) {
 }
 
 async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
-    let Some(SubmitRequest { trajectory }) = decode_query::<SubmitRequest>(ctx, &query) else { return };
+    let Some(frame) = payload_of(ctx, &query) else { return };
+    let Some(SubmitRequest { trajectory }) = decode_payload(ctx, &query, &frame) else { return };
     let verdict = lock(ctx).coordinator.verdict(&trajectory);
     let status = match verdict {
         Verdict::Unknown => {
@@ -359,7 +364,7 @@ async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
         Verdict::Duplicate => SubmitStatus::Duplicate,
         Verdict::Stale => SubmitStatus::Stale,
         Verdict::Count | Verdict::Incomplete => {
-            if let Err(e) = ctx.dir.write_trajectory(&trajectory) {
+            if let Err(e) = ctx.dir.write_trajectory(&trajectory, &frame) {
                 // Not persisted, so not acknowledged: the worker keeps it and retries.
                 return reply_error(&query, ErrorCode::Unavailable, format!("could not persist the trajectory: {e}"));
             }
@@ -536,7 +541,7 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
         ppo_loss: stats.loss,
         clip_fraction: stats.clip_fraction,
         policy_version: run_state.policy_version,
-        time_ms: MetricsRecord::new("", "", "", "").time_ms,
+        time_ms: autombpo_proto::metrics::now_ms(),
     };
     ctx.dir.append_stage(&record)?;
     run_state.stage = stage + 1;

@@ -120,15 +120,15 @@ impl RunDir {
         write_baseline(&self.baseline_path(), baseline)
     }
 
-    /// Persists a trajectory before it is acknowledged.
-    pub fn write_trajectory(&self, trajectory: &Trajectory) -> Result<PathBuf> {
+    /// Persists a trajectory before it is acknowledged; `frame` is its
+    /// `SubmitRequest` frame exactly as received.
+    pub fn write_trajectory(&self, trajectory: &Trajectory, frame: &[u8]) -> Result<PathBuf> {
         let suffix = if trajectory.complete { "" } else { "-incomplete" };
         let path = self
             .root
             .join("trajectories")
             .join(format!("ep{:06}-{:016x}{suffix}.bin", trajectory.episode, trajectory.attempt));
-        let frame = codec::encode(&SubmitRequest { trajectory: trajectory.clone() });
-        write_atomic(&path, &frame)?;
+        write_atomic(&path, frame)?;
         Ok(path)
     }
 
@@ -265,8 +265,9 @@ mod tests {
     fn trajectories_and_stage_log_survive_reopening() {
         let root = std::env::temp_dir().join(format!("autombpo-store-{}", std::process::id()));
         let dir = RunDir::open(&root).unwrap();
-        dir.write_trajectory(&trajectory(1, true)).unwrap();
-        dir.write_trajectory(&trajectory(2, false)).unwrap();
+        for t in [trajectory(1, true), trajectory(2, false)] {
+            dir.write_trajectory(&t, &codec::encode(&SubmitRequest { trajectory: t.clone() })).unwrap();
+        }
         let record = StageRecord {
             stage: 0,
             episodes: vec![1],

@@ -23,12 +23,14 @@ pub struct MetricsRecord {
     pub tags: BTreeMap<String, String>,
 }
 
+/// Milliseconds since the Unix epoch (0 if the clock is before it).
+pub fn now_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+}
+
 impl MetricsRecord {
     pub fn new(run: &str, role: &str, source: &str, event: &str) -> Self {
-        let time_ms = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_millis() as u64)
-            .unwrap_or(0);
+        let time_ms = now_ms();
         Self {
             run: run.into(),
             role: role.into(),

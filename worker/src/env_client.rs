@@ -329,8 +329,7 @@ impl EnvSet for RemoteEnvSet {
 
     fn reset_all(&mut self, seed: Option<u64>) -> Result<Vec<Vec<f32>>> {
         if self.server.is_none() {
-            let avoid: Vec<String> = Vec::new();
-            self.place(&avoid)?;
+            self.place(&[])?;
             self.client.failovers.fetch_add(1, Ordering::Relaxed);
         }
         let server = self.server.clone().unwrap_or_default();

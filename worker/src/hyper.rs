@@ -13,6 +13,7 @@
 //! training while the learner does not answer.
 
 use autombpo_proto::config::{HyperConfig, MbpoConfig};
+use autombpo_proto::keys::Role;
 use autombpo_proto::{ActReply, ActRequest, ControllerAction, F32s, HyperStep, Knob, MetricsRecord, RunConfig};
 
 use crate::mbpo::{Agent, EpochStats, Knobs, Scheduler, StepContext, StepDecision};
@@ -178,11 +179,7 @@ impl HyperScheduler {
     }
 
     fn record(&mut self, event: &str) -> MetricsRecord {
-        let mut record = MetricsRecord::new("", "worker", "", event);
-        for (k, v) in &self.tags {
-            record = record.tag(k, v.clone());
-        }
-        record.tag("episode", self.episode.to_string())
+        worker_record(event, &self.tags).tag("episode", self.episode.to_string())
     }
 }
 
@@ -313,6 +310,11 @@ impl Scheduler for HyperScheduler {
         (self.sink)(record);
         Ok(())
     }
+}
+
+/// A worker metrics record carrying `tags`; the sink fills in run and source.
+pub fn worker_record(event: &str, tags: &[(String, String)]) -> MetricsRecord {
+    tags.iter().fold(MetricsRecord::new("", Role::Worker.as_str(), "", event), |r, (k, v)| r.tag(k, v.clone()))
 }
 
 /// The per-epoch metrics of any mode.

@@ -18,7 +18,7 @@ use tracing::{error, info, warn};
 use zenoh::Wait;
 
 use crate::env_client::{EnvClient, RemoteEnv, RemoteEnvSet};
-use crate::hyper::{epoch_record, ActClient, ActOutcome, HyperScheduler, MetricsSink, Superseded};
+use crate::hyper::{epoch_record, worker_record, ActClient, ActOutcome, HyperScheduler, MetricsSink, Superseded};
 use crate::mbpo::{self, Agent, Compute, Env, EpochStats, FixedScheduler, Knobs, Scheduler, StepContext, StepDecision};
 use crate::net::{open_session, query, QueryError};
 
@@ -192,11 +192,7 @@ impl Scheduler for ReportingFixed {
     }
 
     fn after_epoch(&mut self, epoch: u32, eval_return: f64, stats: &EpochStats) -> mbpo::Result<()> {
-        let mut record = MetricsRecord::new("", "worker", "", "epoch");
-        for (k, v) in &self.tags {
-            record = record.tag(k, v.clone());
-        }
-        (self.sink)(epoch_record(record, stats));
+        (self.sink)(epoch_record(worker_record("epoch", &self.tags), stats));
         self.inner.after_epoch(epoch, eval_return, stats)
     }
 }

@@ -10,7 +10,7 @@
 
 use std::path::Path;
 
-use autombpo_proto::config::{HyperConfig, LearnerConfig};
+use autombpo_proto::config::{Algorithm, HyperConfig, LearnerConfig};
 use autombpo_proto::{ControllerAction, Knob};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -39,22 +39,48 @@ pub struct PpoStats {
     pub steps: usize,
 }
 
-struct ControllerNet {
-    heads: Vec<nn::Sequential>,
-    n_actions: Vec<i64>,
+pub(crate) struct ControllerNet {
+    pub(crate) heads: Vec<nn::Sequential>,
+    pub(crate) n_actions: Vec<i64>,
     value: Option<nn::Sequential>,
 }
 
 /// All controllers of a run, their optimiser and a policy version.
 pub struct HyperController {
-    vs: nn::VarStore,
-    nets: Vec<ControllerNet>,
-    opt: nn::Optimizer,
-    state_dim: usize,
+    pub(crate) vs: nn::VarStore,
+    pub(crate) nets: Vec<ControllerNet>,
+    pub(crate) opt: nn::Optimizer,
+    pub(crate) state_dim: usize,
     clip: f64,
     normalize_advantage: bool,
-    version: u64,
-    rng: StdRng,
+    pub(crate) version: u64,
+    pub(crate) rng: StdRng,
+    /// RoR's value learner state; `None` for PPO, whose heads are policies.
+    pub(crate) ror: Option<crate::ror::RorState>,
+}
+
+/// One network per head of every controller (their outputs are logits for PPO, action
+/// values for RoR).
+pub(crate) fn build_nets(vs: &nn::VarStore, hyper: &HyperConfig, learner: &LearnerConfig) -> Vec<ControllerNet> {
+    let state_dim = hyper.state_dim() as i64;
+    let hidden = learner.hidden as i64;
+    hyper
+        .controllers
+        .iter()
+        .enumerate()
+        .map(|(c, knobs)| {
+            let root = vs.root() / format!("controller{c}");
+            ControllerNet {
+                heads: knobs
+                    .iter()
+                    .map(|knob| mlp(&root / knob_name(*knob), state_dim, hidden, knob.n_actions() as i64))
+                    .collect(),
+                n_actions: knobs.iter().map(|k| k.n_actions() as i64).collect(),
+                value: (learner.value_baseline && learner.algorithm == Algorithm::Ppo)
+                    .then(|| mlp(&root / "value", state_dim, hidden, 1)),
+            }
+        })
+        .collect()
 }
 
 fn mlp(path: nn::Path, input: i64, hidden: i64, output: i64) -> nn::Sequential {
@@ -71,24 +97,12 @@ impl HyperController {
         tch::manual_seed(seed as i64);
         let vs = nn::VarStore::new(Device::Cpu);
         let state_dim = hyper.state_dim();
-        let hidden = learner.hidden as i64;
-        let nets = hyper
-            .controllers
-            .iter()
-            .enumerate()
-            .map(|(c, knobs)| {
-                let root = vs.root() / format!("controller{c}");
-                ControllerNet {
-                    heads: knobs
-                        .iter()
-                        .map(|knob| mlp(&root / knob_name(*knob), state_dim as i64, hidden, knob.n_actions() as i64))
-                        .collect(),
-                    n_actions: knobs.iter().map(|k| k.n_actions() as i64).collect(),
-                    value: learner.value_baseline.then(|| mlp(&root / "value", state_dim as i64, hidden, 1)),
-                }
-            })
-            .collect();
+        let nets = build_nets(&vs, hyper, learner);
         let opt = nn::Adam::default().build(&vs, learner.lr)?;
+        let ror = match learner.algorithm {
+            Algorithm::Ppo => None,
+            Algorithm::Ror => Some(crate::ror::RorState::new(&vs, hyper, learner)?),
+        };
         Ok(Self {
             vs,
             nets,
@@ -98,11 +112,17 @@ impl HyperController {
             normalize_advantage: learner.normalize_advantage,
             version: 0,
             rng: StdRng::seed_from_u64(seed ^ 0x5eed),
+            ror,
         })
     }
 
     pub fn version(&self) -> u64 {
         self.version
+    }
+
+    /// Actions of each head, per controller.
+    pub fn heads(&self) -> Vec<Vec<i64>> {
+        self.nets.iter().map(|n| n.n_actions.clone()).collect()
     }
 
     pub fn n_controllers(&self) -> usize {
@@ -162,6 +182,9 @@ impl HyperController {
                     let row = &lp[r * n..(r + 1) * n];
                     let choice = if self.rng.random::<f32>() < epsilon[r] {
                         self.rng.random_range(0..n)
+                    } else if self.ror.is_some() {
+                        // RoR acts greedily on its action values (the log-softmax keeps their order).
+                        argmax(row)
                     } else {
                         sample_categorical(row, self.rng.random::<f32>())
                     };
@@ -274,6 +297,9 @@ impl HyperController {
     /// Loads parameters (and version) written by [`save`](Self::save).
     pub fn load(&mut self, path: &Path) -> Result<()> {
         self.vs.load(path)?;
+        if let Some(ror) = self.ror.as_mut() {
+            ror.sync_target(&self.vs)?;
+        }
         let meta = std::fs::read_to_string(path.with_extension("json")).map_err(|e| Error::io(path, e))?;
         let meta: serde_json::Value =
             serde_json::from_str(&meta).map_err(|e| Error::Corrupt(format!("{}: {e}", path.display())))?;
@@ -307,6 +333,10 @@ pub fn clipped_surrogate(new_logp: &Tensor, old_logp: &Tensor, advantage: &Tenso
     let unclipped = &ratio * advantage;
     let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * advantage;
     unclipped.minimum(&clipped)
+}
+
+fn argmax(values: &[f32]) -> usize {
+    values.iter().enumerate().fold(0, |best, (i, v)| if *v > values[best] { i } else { best })
 }
 
 /// Index drawn from log-probabilities `log_probs` with a uniform `u` in [0, 1).

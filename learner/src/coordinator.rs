@@ -8,7 +8,8 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::time::{Duration, Instant};
 
-use autombpo_proto::{AssignReply, Assignment, F32s, RunConfig, RunMode, Trajectory};
+use autombpo_proto::config::Algorithm;
+use autombpo_proto::{AssignReply, Assignment, F32s, PbtKnobs, RunConfig, RunMode, Trajectory};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -21,6 +22,9 @@ pub enum Plan {
     Baseline { runs: u32 },
     /// For each seed, one controller-driven eval episode and one fixed-schedule one.
     Eval { seeds: Vec<u64> },
+    /// Population-based training: one member per knob set, run side by side (the server
+    /// fills the knobs from the run's population).
+    Pbt { initial: Vec<PbtKnobs> },
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -28,6 +32,8 @@ struct Spec {
     mode: RunMode,
     seed: u64,
     n_epochs: u32,
+    /// A PBT member's own knobs.
+    knobs: Option<PbtKnobs>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -92,7 +98,7 @@ impl Coordinator {
     pub fn total_stages(&self) -> u32 {
         match &self.plan {
             Plan::Train => self.config.learner.total_episodes.div_ceil(self.config.learner.episodes_per_stage),
-            Plan::Baseline { .. } | Plan::Eval { .. } => 1,
+            Plan::Baseline { .. } | Plan::Eval { .. } | Plan::Pbt { .. } => 1,
         }
     }
 
@@ -109,12 +115,13 @@ impl Coordinator {
     }
 
     /// ε of a stage: max(0, 1 − stage / epsilon_stages), 0 when disabled (DESIGN.md §6).
+    /// RoR never explores less than `ror_min_epsilon` (see `ror.rs`).
     pub fn epsilon_for(config: &RunConfig, stage: u32) -> f32 {
         let stages = config.learner.epsilon_stages;
-        if stages == 0 {
-            0.0
-        } else {
-            (1.0 - stage as f32 / stages as f32).max(0.0)
+        let schedule = if stages == 0 { 0.0 } else { (1.0 - stage as f32 / stages as f32).max(0.0) };
+        match config.learner.algorithm {
+            Algorithm::Ppo => schedule,
+            Algorithm::Ror => schedule.max(config.learner.ror_min_epsilon),
         }
     }
 
@@ -136,14 +143,14 @@ impl Coordinator {
                 let first = stage as u64 * per;
                 let last = (first + per).min(c.learner.total_episodes as u64);
                 for episode in first..last {
-                    let spec = Spec { mode: RunMode::Train, seed: self.seed_base + episode, n_epochs: c.mbpo.n_epochs };
+                    let spec = Spec { mode: RunMode::Train, seed: self.seed_base + episode, n_epochs: c.mbpo.n_epochs, knobs: None };
                     self.specs.insert(episode, spec);
                 }
             }
             Plan::Baseline { runs } => {
                 self.epsilon = 0.0;
                 for episode in 0..*runs as u64 {
-                    let spec = Spec { mode: RunMode::Fixed, seed: self.seed_base + episode, n_epochs: c.mbpo.n_epochs };
+                    let spec = Spec { mode: RunMode::Fixed, seed: self.seed_base + episode, n_epochs: c.mbpo.n_epochs, knobs: None };
                     self.specs.insert(episode, spec);
                 }
             }
@@ -151,8 +158,21 @@ impl Coordinator {
                 self.epsilon = 0.0;
                 for (i, seed) in seeds.iter().enumerate() {
                     let n_epochs = c.mbpo.eval_epochs;
-                    self.specs.insert(2 * i as u64, Spec { mode: RunMode::Eval, seed: *seed, n_epochs });
-                    self.specs.insert(2 * i as u64 + 1, Spec { mode: RunMode::Fixed, seed: *seed, n_epochs });
+                    self.specs.insert(2 * i as u64, Spec { mode: RunMode::Eval, seed: *seed, n_epochs, knobs: None });
+                    self.specs.insert(2 * i as u64 + 1, Spec { mode: RunMode::Fixed, seed: *seed, n_epochs, knobs: None });
+                }
+            }
+            Plan::Pbt { initial } => {
+                self.epsilon = 0.0;
+                for (episode, knobs) in initial.iter().enumerate() {
+                    let episode = episode as u64;
+                    let spec = Spec {
+                        mode: RunMode::Pbt,
+                        seed: self.seed_base + episode,
+                        n_epochs: c.mbpo.n_epochs,
+                        knobs: Some(*knobs),
+                    };
+                    self.specs.insert(episode, spec);
                 }
             }
         }
@@ -173,7 +193,14 @@ impl Coordinator {
         let attempt = self.rng.random::<u64>();
         self.issued.entry(episode).or_default().push(attempt);
         self.slots.insert(episode, Slot::Running { worker: worker.to_string(), attempt, since: Instant::now() });
-        let baseline = if spec.mode == RunMode::Fixed { F32s::default() } else { F32s(self.baseline.clone()) };
+        let baseline = match spec.mode {
+            RunMode::Train | RunMode::Eval => F32s(self.baseline.clone()),
+            RunMode::Fixed | RunMode::Pbt => F32s::default(),
+        };
+        let config = match &spec.knobs {
+            Some(knobs) => crate::pbt::member_config(&self.config, knobs),
+            None => self.config.clone(),
+        };
         AssignReply::Assigned(Box::new(Assignment {
             run: self.run.clone(),
             episode,
@@ -182,7 +209,7 @@ impl Coordinator {
             seed: spec.seed,
             epsilon: self.epsilon,
             n_epochs: spec.n_epochs,
-            config: self.config.clone(),
+            config,
             baseline,
         }))
     }

@@ -7,7 +7,9 @@ pub mod controller;
 pub mod coordinator;
 pub mod error;
 pub mod monitor;
+pub mod pbt;
 pub mod report;
+pub mod ror;
 pub mod server;
 pub mod store;
 

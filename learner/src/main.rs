@@ -1,4 +1,4 @@
-//! `autombpo-learner`: train, baseline, eval and bench-act.
+//! `autombpo-learner`: train, baseline, eval, pbt, report and bench-act.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -59,6 +59,18 @@ enum Command {
         #[arg(long)]
         baseline: Option<PathBuf>,
     },
+    /// Population-based training, the paper's PBT baseline: members with randomly drawn
+    /// hyperparameters; after each epoch the bottom ones copy the top ones or re-draw.
+    Pbt {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Members of the population (default: the preset's, 10).
+        #[arg(long)]
+        population: Option<u32>,
+        /// Continue the PBT run in this directory.
+        #[arg(long, conflicts_with = "run_dir")]
+        resume: Option<PathBuf>,
+    },
     /// Plots and a markdown summary from a run dir.
     Report {
         /// The run directory.
@@ -66,6 +78,21 @@ enum Command {
         /// Output directory (default: <run-dir>/report).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Another run drawn beside this one, LABEL=DIR: a PBT run, an RoR run or its eval
+        /// (repeatable).
+        #[arg(long, value_parser = parse_compare)]
+        compare: Vec<(String, PathBuf)>,
+    },
+    /// Plain-MBPO learning curves of baseline runs against the published reference curves:
+    /// plots and a markdown table of the per-epoch gap (printed).
+    LearningReport {
+        /// ENV=DIR: an env of the reference file and a baseline run dir (repeatable).
+        #[arg(long = "run", value_parser = parse_compare, required = true)]
+        runs: Vec<(String, PathBuf)>,
+        #[arg(long, default_value = "reference/mbpo_curves.csv")]
+        reference: PathBuf,
+        #[arg(long, default_value = "bench-results/learning")]
+        out: PathBuf,
     },
     /// Latency of the action server under many concurrent simulated workers.
     BenchAct {
@@ -157,6 +184,13 @@ fn resume_settings(run: &RunArgs, dir: PathBuf) -> anyhow::Result<LearnerSetting
     Ok(settings)
 }
 
+fn parse_compare(arg: &str) -> Result<(String, PathBuf), String> {
+    match arg.split_once('=') {
+        Some((label, dir)) if !label.is_empty() && !dir.is_empty() => Ok((label.to_string(), PathBuf::from(dir))),
+        _ => Err(format!("`{arg}` is not LABEL=DIR")),
+    }
+}
+
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
@@ -204,12 +238,33 @@ async fn main() -> anyhow::Result<()> {
             settings.baseline = baseline;
             settings
         }
-        Command::Report { run_dir, out } => {
-            let report = autombpo_learner::report::render(&run_dir, out.as_deref())?;
+        Command::Pbt { mut run, population, resume } => {
+            if let Some(n) = population {
+                run.set.push(format!("pbt.population={n}"));
+            }
+            // The population draws the members' knobs (or reloads them when resuming).
+            let plan = Plan::Pbt { initial: Vec::new() };
+            let mut settings = match resume {
+                Some(dir) => resume_settings(&run, dir)?,
+                None => run.settings(plan.clone())?,
+            };
+            settings.plan = plan;
+            settings
+        }
+        Command::Report { run_dir, out, compare } => {
+            let report = autombpo_learner::report::render(&run_dir, out.as_deref(), &compare)?;
             println!("report: {}", report.summary.display());
             for plot in report.plots {
                 println!("  {}", plot.display());
             }
+            return Ok(());
+        }
+        Command::LearningReport { runs, reference, out } => {
+            let (markdown, plots) = autombpo_learner::report::learning_report(&runs, &reference, &out)?;
+            for plot in plots {
+                eprintln!("  {}", plot.display());
+            }
+            print!("{markdown}");
             return Ok(());
         }
         Command::BenchAct { workers, requests, interval_ms, preset, port } => {

@@ -4,8 +4,10 @@
 //! plain-MBPO baseline, the hyperparameter schedules the controller chose
 //! (β, G, k over real steps), the histogram of model error on fresh real
 //! transitions (the paper's Appendix B), the mean return of each stage, and a Welch
-//! t-test of controller against baseline on the final-epoch returns. Every
-//! plot is written as PNG and SVG.
+//! t-test of controller against baseline on the final-epoch returns. Other runs
+//! — PBT (`pbt.json`: its best member at each epoch, and the members), RoR or
+//! any other controller (`eval.json`, else its last stage) — are drawn beside
+//! them with `--compare LABEL=DIR`. Every plot is written as PNG and SVG.
 
 use std::path::{Path, PathBuf};
 
@@ -31,10 +33,11 @@ pub struct Report {
     pub plots: Vec<PathBuf>,
 }
 
-/// A named set of per-epoch curves.
-struct Curves {
-    label: String,
-    runs: Vec<Vec<f32>>,
+/// A named set of per-epoch curves (one per run).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Curves {
+    pub label: String,
+    pub runs: Vec<Vec<f32>>,
 }
 
 impl Curves {
@@ -109,8 +112,15 @@ fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
-const COLORS: [RGBColor; 4] =
-    [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189)];
+const COLORS: [RGBColor; 7] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(255, 127, 14),
+    RGBColor(140, 86, 75),
+    RGBColor(23, 190, 207),
+];
 
 fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, sets: &[Curves]) -> Result<()> {
     let stats: Vec<Vec<(f64, f64)>> = sets.iter().map(Curves::mean_std).collect();
@@ -312,8 +322,64 @@ fn ln_gamma(x: f64) -> f64 {
     0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + sum.ln()
 }
 
-/// Renders the report of `run_dir` into `out` (default `<run_dir>/report`).
-pub fn render(run_dir: &Path, out: Option<&Path>) -> Result<Report> {
+fn curves_of(value: &serde_json::Value) -> Vec<Vec<f32>> {
+    value
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|r| r.get("returns").unwrap_or(r).as_array())
+                .map(|r| r.iter().filter_map(|x| x.as_f64()).map(|x| x as f32).collect())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn read_json(path: &Path) -> Result<Option<serde_json::Value>> {
+    match std::fs::read_to_string(path) {
+        Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| Error::Corrupt(format!("{}: {e}", path.display()))),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(Error::io(path, e)),
+    }
+}
+
+/// A PBT run's curves: the population's best member at each epoch, and every member.
+fn pbt_curves(label: &str, pbt: &serde_json::Value) -> Vec<Curves> {
+    let best: Vec<f32> = pbt["best_curve"].as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).map(|x| x as f32).collect()).unwrap_or_default();
+    vec![
+        Curves { label: format!("{label} (best member)"), runs: vec![best] },
+        Curves { label: format!("{label} (members)"), runs: curves_of(&pbt["members"]) },
+    ]
+}
+
+/// The curves another run dir contributes to the comparison, labelled `label`.
+pub fn comparison_curves(label: &str, dir: &Path) -> Result<Vec<Curves>> {
+    let sets = if let Some(pbt) = read_json(&dir.join("pbt.json"))? {
+        pbt_curves(label, &pbt)
+    } else if let Some(eval) = read_json(&dir.join("eval.json"))? {
+        vec![Curves { label: format!("{label} (eval)"), runs: curves_of(&eval["controller_runs"]) }]
+    } else if dir.join("stages.jsonl").is_file() {
+        let run = RunDir::open(dir)?;
+        let last: Vec<u64> = run.read_stages()?.last().map(|s| s.episodes.clone()).unwrap_or_default();
+        let runs = run
+            .load_trajectories()?
+            .into_iter()
+            .filter(|t| t.complete && t.mode == RunMode::Train && last.contains(&t.episode))
+            .map(|t| t.epoch_returns.0)
+            .collect();
+        vec![Curves { label: format!("{label} (last stage)"), runs }]
+    } else {
+        Vec::new()
+    };
+    let sets: Vec<Curves> = sets.into_iter().filter(|c| !c.runs.is_empty()).collect();
+    if sets.is_empty() {
+        return Err(Error::Usage(format!("{} has no learning curves (no pbt.json, eval.json or finished stage)", dir.display())));
+    }
+    Ok(sets)
+}
+
+/// Renders the report of `run_dir` into `out` (default `<run_dir>/report`), with the curves of
+/// other runs (`label=dir`) beside its own.
+pub fn render(run_dir: &Path, out: Option<&Path>, compare: &[(String, PathBuf)]) -> Result<Report> {
     let dir = RunDir::open(run_dir)?;
     let out = out.map(Path::to_path_buf).unwrap_or_else(|| run_dir.join("report"));
     std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
@@ -331,7 +397,8 @@ pub fn render(run_dir: &Path, out: Option<&Path>) -> Result<Report> {
     let controller_runs: Vec<&Trajectory> = trajectories
         .iter()
         .filter(|t| {
-            t.mode != RunMode::Fixed && (last_stage_episodes.is_empty() || last_stage_episodes.contains(&t.episode))
+            matches!(t.mode, RunMode::Train | RunMode::Eval)
+                && (last_stage_episodes.is_empty() || last_stage_episodes.contains(&t.episode))
         })
         .collect();
     let mut controller = Curves {
@@ -362,7 +429,17 @@ pub fn render(run_dir: &Path, out: Option<&Path>) -> Result<Report> {
         .unwrap_or_default();
 
     let mut plots = Vec::new();
-    let sets: Vec<Curves> = [controller, fixed].into_iter().filter(|c| !c.runs.is_empty()).collect();
+    let mut sets: Vec<Curves> = [controller, fixed].into_iter().filter(|c| !c.runs.is_empty()).collect();
+    let welch_pair = match sets.as_slice() {
+        [c, f] => (c.finals(), f.finals()),
+        _ => (vec![], vec![]),
+    };
+    if let Some(pbt) = read_json(&run_dir.join("pbt.json"))? {
+        sets.extend(pbt_curves("PBT", &pbt).into_iter().filter(|c| !c.runs.is_empty()));
+    }
+    for (label, dir) in compare {
+        sets.extend(comparison_curves(label, dir)?);
+    }
     if !sets.is_empty() {
         let title = format!("{env}: learning curves (mean ± std)");
         plots.extend(both!(out, "learning_curves", (900, 540), |root| draw_curves(&root, &title, &sets)));
@@ -410,23 +487,118 @@ pub fn render(run_dir: &Path, out: Option<&Path>) -> Result<Report> {
     }
     md.push_str("\n## Controller against baseline (final-epoch return, Welch's t-test)\n\n");
     md.push_str("| env | controller mean | n | baseline mean | n | t | df | p |\n|---|---|---|---|---|---|---|---|\n");
-    let (a, b) = match sets.as_slice() {
-        [c, f] => (c.finals(), f.finals()),
-        _ => (vec![], vec![]),
-    };
+    let (a, b) = welch_pair;
     let fmt_mean = |xs: &[f64]| mean_var(xs).map(|(m, _)| format!("{m:.1}")).unwrap_or_else(|| "-".into());
     let test = welch(&a, &b)
         .map(|(t, df, p)| format!("{t:.3} | {df:.1} | {p:.4}"))
         .unwrap_or_else(|| "- | - | - (needs ≥ 2 runs on each side)".into());
     md.push_str(&format!("| {env} | {} | {} | {} | {} | {test} |\n", fmt_mean(&a), a.len(), fmt_mean(&b), b.len()));
+    md.push_str("\n## Every curve (final-epoch return)\n\n| curve | runs | epochs | mean | std |\n|---|---|---|---|---|\n");
+    for set in &sets {
+        let finals = set.finals();
+        let (mean, std) = mean_var(&finals).map(|(m, v)| (format!("{m:.1}"), format!("{:.1}", v.sqrt()))).unwrap_or(("-".into(), "-".into()));
+        let epochs = set.runs.iter().map(Vec::len).min().unwrap_or(0);
+        md.push_str(&format!("| {} | {} | {epochs} | {mean} | {std} |\n", set.label, set.runs.len()));
+    }
     let summary = out.join("summary.md");
     crate::store::write_atomic(&summary, md.as_bytes())?;
     Ok(Report { summary, plots })
 }
 
+/// The published per-epoch returns of plain MBPO (`reference/mbpo_curves.csv`: `env,epoch,return`,
+/// `#` comments) for `env`.
+pub fn reference_curve(csv: &Path, env: &str) -> Result<Vec<f32>> {
+    let text = std::fs::read_to_string(csv).map_err(|e| Error::io(csv, e))?;
+    let mut points = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') || line.starts_with("env,") {
+            continue;
+        }
+        let bad = || Error::Corrupt(format!("{}:{}: `{line}` is not env,epoch,return", csv.display(), n + 1));
+        let mut cols = line.split(',');
+        let (Some(name), Some(epoch), Some(ret)) = (cols.next(), cols.next(), cols.next()) else { return Err(bad()) };
+        if name == env {
+            let epoch: usize = epoch.trim().parse().map_err(|_| bad())?;
+            let ret: f32 = ret.trim().parse().map_err(|_| bad())?;
+            points.push((epoch, ret));
+        }
+    }
+    points.sort_by_key(|p| p.0);
+    if points.iter().enumerate().any(|(i, p)| p.0 != i) {
+        return Err(Error::Corrupt(format!("{}: the epochs of {env} are not 0, 1, 2, ...", csv.display())));
+    }
+    Ok(points.into_iter().map(|p| p.1).collect())
+}
+
+/// The learning curves of the plain-MBPO runs in `dir` (a baseline run dir), per finished or
+/// unfinished run: complete runs give every epoch, a run still going gives none.
+fn fixed_runs(dir: &Path) -> Result<Vec<Vec<f32>>> {
+    let run = RunDir::open(dir)?;
+    let mut runs: Vec<(u64, Vec<f32>)> = run
+        .load_trajectories()?
+        .into_iter()
+        .filter(|t| t.complete && t.mode == RunMode::Fixed)
+        .map(|t| (t.seed, t.epoch_returns.0))
+        .collect();
+    runs.sort_by_key(|r| r.0);
+    runs.dedup_by_key(|r| r.0);
+    Ok(runs.into_iter().map(|r| r.1).collect())
+}
+
+/// Plain MBPO on this system against the published curve: a plot per env and a markdown table of
+/// the per-epoch gap. `runs` are (env, baseline run dir) pairs.
+pub fn learning_report(runs: &[(String, PathBuf)], reference: &Path, out: &Path) -> Result<(String, Vec<PathBuf>)> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    register_font();
+    let mut md = String::new();
+    let mut plots = Vec::new();
+    for (env, dir) in runs {
+        let reference_curve = reference_curve(reference, env)?;
+        let ours = Curves { label: "this MBPO".into(), runs: fixed_runs(dir)? };
+        let published = Curves { label: "published MBPO".into(), runs: vec![reference_curve.clone()] };
+        let stats = ours.mean_std();
+        let name = format!("learning_{}", env.to_lowercase());
+        let title = format!("{env}: plain MBPO against the published curve");
+        let sets = [ours.clone(), published];
+        plots.extend(both!(out, name, (900, 540), |root| draw_curves(&root, &title, &sets)));
+        md.push_str(&format!(
+            "### {env}\n\n{} finished run(s) in `{}`; plot `{name}.png`.\n\n",
+            ours.runs.len(),
+            dir.display()
+        ));
+        md.push_str("| epoch | this MBPO (mean ± std) | published | gap | ratio |\n|---|---|---|---|---|\n");
+        for (epoch, (mean, std)) in stats.iter().enumerate() {
+            let Some(reference) = reference_curve.get(epoch).map(|r| *r as f64) else { break };
+            md.push_str(&format!(
+                "| {epoch} | {mean:.1} ± {std:.1} | {reference:.1} | {:+.1} | {:.2} |\n",
+                mean - reference,
+                mean / reference
+            ));
+        }
+        md.push('\n');
+    }
+    Ok((md, plots))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_reference_csv_reads_per_env_and_refuses_gaps() {
+        let dir = std::env::temp_dir().join(format!("autombpo-ref-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let csv = dir.join("ref.csv");
+        std::fs::write(&csv, "# note\nenv,epoch,return\nHopper,1,20\nHopper,0,10.5\nAnt,0,3\n").unwrap();
+        assert_eq!(reference_curve(&csv, "Hopper").unwrap(), vec![10.5, 20.0]);
+        assert_eq!(reference_curve(&csv, "Ant").unwrap(), vec![3.0]);
+        std::fs::write(&csv, "Hopper,0,1\nHopper,2,3\n").unwrap();
+        assert!(reference_curve(&csv, "Hopper").is_err());
+        std::fs::write(&csv, "Hopper,zero,1\n").unwrap();
+        assert!(reference_curve(&csv, "Hopper").is_err());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
 
     #[test]
     fn welch_matches_a_hand_computed_case() {

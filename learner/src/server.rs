@@ -24,7 +24,10 @@ use zenoh::Wait;
 use crate::controller::{HyperController, PpoStats, Sample};
 use crate::coordinator::{Coordinator, Plan, Verdict};
 use crate::error::{Error, Result};
-use crate::store::{read_baseline, Baseline, RunDir, RunState, StageRecord};
+use crate::pbt::{ChunkError, Population, SnapshotStore};
+use crate::ror::{transitions_of, Transition};
+use autombpo_proto::config::Algorithm;
+use crate::store::{read_baseline, write_atomic, Baseline, RunDir, RunState, StageRecord};
 
 /// Everything the learner process needs, resolved from the CLI.
 #[derive(Debug, Clone)]
@@ -50,11 +53,16 @@ pub struct LearnerSettings {
 enum PolicyMsg {
     Act { query: Query, request: ActRequest, epsilon: f32 },
     Update { samples: Vec<Sample>, steps: usize, minibatch: usize, done: oneshot::Sender<Result<PpoStats>> },
+    TdUpdate { transitions: Vec<Transition>, steps: usize, minibatch: usize, done: oneshot::Sender<Result<PpoStats>> },
     Save { path: PathBuf, done: oneshot::Sender<Result<()>> },
 }
 
 struct Shared {
     coordinator: Coordinator,
+    /// A PBT run's population.
+    population: Option<Population>,
+    /// Workers' snapshots: PBT exchanges and checkpoints of long runs.
+    snapshots: SnapshotStore,
     run_state: RunState,
     workers: BTreeSet<String>,
     stage_running: bool,
@@ -78,7 +86,7 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
     config.validate()?;
 
     let baseline = match (&settings.plan, &settings.baseline) {
-        (Plan::Baseline { .. }, _) => Vec::new(),
+        (Plan::Baseline { .. } | Plan::Pbt { .. }, _) => Vec::new(),
         (_, path) => {
             let path = path.clone().unwrap_or_else(|| dir.baseline_path());
             let baseline = read_baseline(&path)?.ok_or_else(|| Error::MissingBaseline {
@@ -95,11 +103,27 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
     };
 
     let mut controller = HyperController::new(&config.hyper, &config.learner, settings.seed)?;
+    info!(state_dim = config.hyper.state_dim(), heads = ?controller.heads(), "hyper-controller built");
     let mut run_state = if settings.resume { dir.read_state()?.unwrap_or_default() } else { RunState::default() };
     run_state.run = settings.run.clone();
     run_state.seed = settings.seed;
     if settings.resume && dir.checkpoint("current").exists() {
         controller.load(&dir.checkpoint("current"))?;
+        if config.learner.algorithm == Algorithm::Ror {
+            // RoR replays every earlier stage: refill its memory from the persisted episodes.
+            let done_before = run_state.stage as u64 * config.learner.episodes_per_stage as u64;
+            let mut earlier: Vec<Trajectory> = dir
+                .load_trajectories()?
+                .into_iter()
+                .filter(|t| t.complete && t.mode == RunMode::Train && t.episode < done_before)
+                .collect();
+            // A stale duplicate of an episode on disk is not replayed twice.
+            earlier.sort_by_key(|t| t.episode);
+            earlier.dedup_by_key(|t| t.episode);
+            let refs: Vec<&Trajectory> = earlier.iter().collect();
+            controller.remember(transitions_of(&refs, config.hyper.controllers.len()))?;
+            info!(episodes = earlier.len(), "RoR replay memory refilled");
+        }
     } else if let Some(path) = &settings.controller {
         controller.load(path)?;
     }
@@ -108,10 +132,26 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
     dir.write_state(&run_state)?;
     info!(run = %settings.run, dir = %settings.run_dir.display(), "resolved config:\n{}", config.to_toml());
 
+    let mut plan = settings.plan.clone();
+    let population = match plan {
+        Plan::Pbt { .. } => {
+            let state_path = pbt_state_path(&dir);
+            let population = match std::fs::read_to_string(&state_path) {
+                Ok(text) if settings.resume => Population::from_json(&text, &config)?,
+                _ => Population::new(&config, settings.seed),
+            };
+            write_atomic(&state_path, population.to_json().as_bytes())?;
+            plan = Plan::Pbt { initial: population.initial_knobs().to_vec() };
+            info!(members = population.members(), initial = ?population.initial_knobs(), "pbt population");
+            Some(population)
+        }
+        _ => None,
+    };
+    let snapshots = SnapshotStore::open(&dir.root().join("snapshots"), config.pbt.chunk_bytes as usize)?;
     let mut coordinator = Coordinator::new(
         &settings.run,
         config.clone(),
-        settings.plan.clone(),
+        plan,
         baseline,
         settings.seed,
         run_state.stage,
@@ -133,7 +173,14 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
         settings: settings.clone(),
         keys: keys.clone(),
         dir,
-        shared: Mutex::new(Shared { coordinator, run_state, workers: BTreeSet::new(), stage_running: false }),
+        shared: Mutex::new(Shared {
+            coordinator,
+            population,
+            snapshots,
+            run_state,
+            workers: BTreeSet::new(),
+            stage_running: false,
+        }),
         policy: policy_tx,
         session: session.clone(),
         done: CancellationToken::new(),
@@ -144,6 +191,8 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
     let assign = session.declare_queryable(keys.assign()).await.map_err(Error::zenoh)?;
     let act = session.declare_queryable(keys.act()).await.map_err(Error::zenoh)?;
     let submit = session.declare_queryable(keys.submit()).await.map_err(Error::zenoh)?;
+    let pbt = session.declare_queryable(keys.pbt()).await.map_err(Error::zenoh)?;
+    let snapshot = session.declare_queryable(keys.snapshot()).await.map_err(Error::zenoh)?;
     let workers = session
         .liveliness()
         .declare_subscriber(keys.alive_all(Role::Worker))
@@ -170,6 +219,14 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
             },
             query = submit.recv_async() => match query {
                 Ok(query) => handle_submit(&ctx, query).await,
+                Err(e) => break Err(Error::zenoh(e)),
+            },
+            query = pbt.recv_async() => match query {
+                Ok(query) => handle_pbt(&ctx, query).await,
+                Err(e) => break Err(Error::zenoh(e)),
+            },
+            query = snapshot.recv_async() => match query {
+                Ok(query) => handle_snapshot(&ctx, query).await,
                 Err(e) => break Err(Error::zenoh(e)),
             },
             sample = workers.recv_async() => match sample {
@@ -231,6 +288,9 @@ fn policy_loop(mut controller: HyperController, rx: mpsc::Receiver<PolicyMsg>) {
             match msg {
                 PolicyMsg::Update { samples, steps, minibatch, done } => {
                     let _ = done.send(controller.ppo_update(&samples, steps, minibatch));
+                }
+                PolicyMsg::TdUpdate { transitions, steps, minibatch, done } => {
+                    let _ = done.send(controller.td_update(transitions, steps, minibatch));
                 }
                 PolicyMsg::Save { path, done } => {
                     let _ = done.send(controller.save(&path));
@@ -371,6 +431,10 @@ async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
             let mut shared = lock(ctx);
             // Re-check: a concurrent submit of the same episode may have won meanwhile.
             let verdict = shared.coordinator.verdict(&trajectory);
+            // A PBT member's snapshots stay: another member may still be copying one.
+            if verdict == Verdict::Count && shared.population.is_none() {
+                shared.snapshots.remove_member(trajectory.episode);
+            }
             shared.coordinator.record(trajectory.clone(), verdict);
             match verdict {
                 Verdict::Duplicate => SubmitStatus::Duplicate,
@@ -383,6 +447,78 @@ async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
     let ack = SubmitAck { episode: trajectory.episode, attempt: trajectory.attempt, status };
     reply_frame(&query, codec::encode(&ack));
     maybe_finish_stage(ctx);
+}
+
+fn pbt_state_path(dir: &RunDir) -> PathBuf {
+    dir.root().join("pbt-state.json")
+}
+
+fn not_pbt(query: &Query) {
+    reply_error(query, ErrorCode::NotAssigned, "this run is not a PBT run".into());
+}
+
+async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
+    let Some(report) = decode_query::<PbtReport>(ctx, &query) else { return };
+    let outcome = {
+        let mut guard = lock(ctx);
+        let shared = &mut *guard;
+        if !shared.coordinator.is_live(report.episode, report.attempt) {
+            drop(guard);
+            return reply_error(
+                &query,
+                ErrorCode::NotAssigned,
+                format!("episode {} attempt {:x} is not running here", report.episode, report.attempt),
+            );
+        }
+        let Some(population) = shared.population.as_mut() else { return not_pbt(&query) };
+        population.report(&report).map(|reply| (reply, population.to_json()))
+    };
+    match outcome {
+        Ok((reply, state)) => {
+            if matches!(reply, PbtReply::Go { .. }) {
+                // Decisions are persisted before any member acts on them.
+                if let Err(e) = write_atomic(&pbt_state_path(&ctx.dir), state.as_bytes()) {
+                    return reply_error(&query, ErrorCode::Unavailable, format!("could not persist the decision: {e}"));
+                }
+            }
+            reply_frame(&query, codec::encode(&reply));
+        }
+        Err(e) => reply_error(&query, ErrorCode::InvalidArgument, e.to_string()),
+    }
+}
+
+async fn handle_snapshot(ctx: &Arc<Ctx>, query: Query) {
+    let Some(request) = decode_query::<SnapshotRequest>(ctx, &query) else { return };
+    let mut guard = lock(ctx);
+    let shared = &mut *guard;
+    if let SnapshotRequest::Put { attempt, chunk } = &request {
+        if !shared.coordinator.is_live(chunk.id.episode, *attempt) {
+            drop(guard);
+            return reply_error(&query, ErrorCode::NotAssigned, format!("member {} is not running here", chunk.id.episode));
+        }
+    }
+    let store = &mut shared.snapshots;
+    let reply = match request {
+        SnapshotRequest::Put { chunk, .. } => match store.put(chunk) {
+            Ok(complete) => Ok(SnapshotReply::Stored { complete }),
+            Err(e @ ChunkError::Io(_)) => Err((ErrorCode::Unavailable, e.to_string())),
+            Err(e) => Err((ErrorCode::InvalidArgument, e.to_string())),
+        },
+        SnapshotRequest::Get { id, index } => match store.get(id, index) {
+            Ok(Some(chunk)) => Ok(SnapshotReply::Chunk(chunk)),
+            Ok(None) => Ok(SnapshotReply::Missing),
+            Err(e) => Err((ErrorCode::Unavailable, e.to_string())),
+        },
+        SnapshotRequest::Latest { episode } => Ok(match store.latest(episode) {
+            Some((id, chunks)) => SnapshotReply::Found { id, chunks },
+            None => SnapshotReply::Missing,
+        }),
+    };
+    drop(guard);
+    match reply {
+        Ok(reply) => reply_frame(&query, codec::encode(&reply)),
+        Err((code, message)) => reply_error(&query, code, message),
+    }
 }
 
 fn handle_liveliness(ctx: &Arc<Ctx>, key: &str, kind: SampleKind) {
@@ -521,16 +657,25 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
                 run_state.best_stage = Some(stage);
             }
             let n_controllers = config.hyper.controllers.len();
-            let samples = samples_of(&refs, n_controllers);
             let steps = (config.learner.updates_per_episode as usize) * trajectories.len();
             let minibatch = config.learner.minibatch_size as usize;
-            stats = call_policy(ctx, |done| PolicyMsg::Update { samples, steps, minibatch, done }).await?;
+            stats = match config.learner.algorithm {
+                Algorithm::Ppo => {
+                    let samples = samples_of(&refs, n_controllers);
+                    call_policy(ctx, |done| PolicyMsg::Update { samples, steps, minibatch, done }).await?
+                }
+                Algorithm::Ror => {
+                    let transitions = transitions_of(&refs, n_controllers);
+                    call_policy(ctx, |done| PolicyMsg::TdUpdate { transitions, steps, minibatch, done }).await?
+                }
+            };
             let path = ctx.dir.checkpoint("current");
             call_policy(ctx, |done| PolicyMsg::Save { path, done }).await?;
             run_state.policy_version += 1;
         }
         Plan::Baseline { .. } => write_baseline_curve(ctx, &refs)?,
         Plan::Eval { .. } => write_eval(ctx, &refs)?,
+        Plan::Pbt { .. } => write_pbt(ctx, &refs)?,
     }
     let record = StageRecord {
         stage,
@@ -553,7 +698,13 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
         .value("charts/epsilon", epsilon as f64)
         .value("charts/stage_mean_return", mean)
         .value("charts/best_return", record.best_return)
-        .value("losses/ppo", stats.loss)
+        .value(
+            match config.learner.algorithm {
+                Algorithm::Ppo => "losses/ppo",
+                Algorithm::Ror => "losses/td",
+            },
+            stats.loss,
+        )
         .value("losses/clip_fraction", stats.clip_fraction)
         .value("charts/policy_version", run_state.policy_version as f64);
     publish(ctx, metrics).await;
@@ -592,6 +743,32 @@ fn write_eval(ctx: &Ctx, trajectories: &[&Trajectory]) -> Result<()> {
     let path = ctx.dir.root().join("eval.json");
     crate::store::write_atomic(&path, serde_json::to_string_pretty(&report).unwrap_or_default().as_bytes())?;
     info!(path = %path.display(), "evaluation curves written");
+    Ok(())
+}
+
+fn write_pbt(ctx: &Ctx, trajectories: &[&Trajectory]) -> Result<()> {
+    let report = {
+        let shared = lock(ctx);
+        let Some(p) = shared.population.as_ref() else { return Ok(()) };
+        serde_json::json!({
+            "env": ctx.settings.config.env.name,
+            "population": p.members(),
+            "best_curve": p.best_curve(),
+            "members": p.curves().iter().enumerate().map(|(m, curve)| serde_json::json!({
+                "member": m,
+                "initial": p.initial_knobs()[m],
+                "final": p.knobs(m as u64),
+                "returns": curve,
+            })).collect::<Vec<_>>(),
+            "events": p.events(),
+            "trajectories": trajectories.iter().map(|t| serde_json::json!({
+                "member": t.episode, "seed": t.seed, "returns": t.epoch_returns.0,
+            })).collect::<Vec<_>>(),
+        })
+    };
+    let path = ctx.dir.root().join("pbt.json");
+    write_atomic(&path, serde_json::to_string_pretty(&report).unwrap_or_default().as_bytes())?;
+    info!(path = %path.display(), "pbt curves written");
     Ok(())
 }
 

@@ -6,7 +6,19 @@ use std::path::PathBuf;
 fn report_renders_every_plot_and_the_summary() {
     let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/smoke-run");
     let out = std::env::temp_dir().join(format!("autombpo-report-{}", std::process::id()));
-    let report = autombpo_learner::report::render(&fixture, Some(&out)).unwrap();
+    // A PBT run and an RoR eval beside the fixture's own curves.
+    let others = std::env::temp_dir().join(format!("autombpo-report-others-{}", std::process::id()));
+    let (pbt, ror) = (others.join("pbt"), others.join("ror"));
+    std::fs::create_dir_all(&pbt).unwrap();
+    std::fs::create_dir_all(&ror).unwrap();
+    std::fs::write(
+        pbt.join("pbt.json"),
+        r#"{"best_curve": [30.0, 60.0], "members": [{"returns": [30.0, 50.0]}, {"returns": [20.0, 60.0]}]}"#,
+    )
+    .unwrap();
+    std::fs::write(ror.join("eval.json"), r#"{"controller_runs": [{"seed": 0, "returns": [25.0, 41.0]}]}"#).unwrap();
+    let compare = vec![("PBT".to_string(), pbt.clone()), ("RoR".to_string(), ror.clone())];
+    let report = autombpo_learner::report::render(&fixture, Some(&out), &compare).unwrap();
     let names: Vec<String> =
         report.plots.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
     for plot in ["learning_curves", "schedules", "model_error", "stage_returns"] {
@@ -27,5 +39,12 @@ fn report_renders_every_plot_and_the_summary() {
     }
     let summary = std::fs::read_to_string(&report.summary).unwrap();
     assert!(summary.contains("| 1 | [2, 3] |") && summary.contains("Welch"), "{summary}");
+    for row in ["| PBT (best member) | 1 | 2 | 60.0 |", "| PBT (members) | 2 | 2 | 55.0 |", "| RoR (eval) | 1 | 2 | 41.0 |"] {
+        assert!(summary.contains(row), "{row} missing:\n{summary}");
+    }
+    let svg = std::fs::read_to_string(out.join("learning_curves.svg")).unwrap();
+    assert!(svg.contains("PBT (best member)") && svg.contains("RoR (eval)"), "comparison curves not drawn");
+    assert!(autombpo_learner::report::render(&fixture, Some(&out), &[("x".into(), others.join("missing"))]).is_err());
+    std::fs::remove_dir_all(others).unwrap();
     std::fs::remove_dir_all(out).unwrap();
 }

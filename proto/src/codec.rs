@@ -54,6 +54,10 @@ messages! {
     EnvCloseReply => 29, "env_close_reply";
     EnvStatusRequest => 30, "env_status_request";
     EnvStatusReply => 31, "env_status_reply";
+    PbtReport => 40, "pbt_report";
+    PbtReply => 41, "pbt_reply";
+    SnapshotRequest => 42, "snapshot_request";
+    SnapshotReply => 43, "snapshot_reply";
 }
 
 fn body_config() -> bincode::config::Configuration<bincode::config::LittleEndian, bincode::config::Fixint> {
@@ -112,8 +116,23 @@ pub fn decode_reply<M: Message>(bytes: &[u8]) -> Result<Result<M, ErrorReply>, D
     }
 }
 
+/// Encodes a value carried inside messages as opaque bytes (a worker snapshot) the way frame
+/// bodies are encoded, without a header.
+pub fn encode_blob<T: Serialize>(value: &T) -> Vec<u8> {
+    bincode::serde::encode_to_vec(value, body_config()).expect("blobs always serialise")
+}
+
+/// Decodes what [`encode_blob`] wrote; `name` names the type in errors.
+pub fn decode_blob<T: DeserializeOwned>(bytes: &[u8], name: &'static str) -> Result<T, DecodeError> {
+    decode_value(bytes, name)
+}
+
 fn decode_body<M: Message>(body: &[u8]) -> Result<M, DecodeError> {
-    let malformed = |reason: String| DecodeError::Malformed { kind: M::NAME, reason };
+    decode_value(body, M::NAME)
+}
+
+fn decode_value<M: DeserializeOwned>(body: &[u8], name: &'static str) -> Result<M, DecodeError> {
+    let malformed = |reason: String| DecodeError::Malformed { kind: name, reason };
     // bincode allocates what a length prefix claims, bounded only by its limit,
     // which must be a constant: take the smallest class that fits the input so a
     // forged length can never claim more than 16× the bytes actually received.

@@ -45,6 +45,7 @@ pub struct RunConfig {
     pub model: ModelConfig,
     pub hyper: HyperConfig,
     pub learner: LearnerConfig,
+    pub pbt: PbtConfig,
 }
 
 /// Which environment the env servers make for this run.
@@ -80,6 +81,9 @@ pub struct MbpoConfig {
     /// Plain MBPO only: real steps between model trainings.
     pub fixed_model_train_every: u32,
     /// Plain MBPO schedule (fixed mode).
+    /// Plain-MBPO runs store a snapshot of the whole worker state every this many epochs, and
+    /// a re-assigned run resumes from its newest one (0: never; for long runs).
+    pub checkpoint_every: u32,
     pub fixed: FixedSchedule,
 }
 
@@ -195,6 +199,16 @@ impl HyperConfig {
     }
 }
 
+/// Which learner trains the hyper-controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Algorithm {
+    /// AutoMBPO's PPO (DESIGN.md §6).
+    Ppo,
+    /// RoR: value-based learning of the schedule (after Dong et al.), see `learner/src/ror.rs`.
+    Ror,
+}
+
 /// PPO hyper-controller and run coordinator (DESIGN.md §6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -217,6 +231,42 @@ pub struct LearnerConfig {
     pub normalize_advantage: bool,
     /// Plain-MBPO runs averaged into the reward baseline.
     pub baseline_runs: u32,
+    pub algorithm: Algorithm,
+    /// RoR: discount of the TD target over hyper-steps.
+    pub ror_gamma: f32,
+    /// RoR: minibatch TD steps between target-network copies.
+    pub ror_target_every: u32,
+    /// RoR: hyper-steps kept in the replay buffer (all stages so far, up to this many).
+    pub ror_replay: u32,
+    /// RoR: ε never goes below this while training.
+    pub ror_min_epsilon: f32,
+}
+
+/// Population-based training baseline (the paper's Appendix E, after Zhang et al. 2021):
+/// after every epoch the bottom `truncation` of the members by evaluation return take a top
+/// member's hyperparameters, networks and buffers, or re-draw their hyperparameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PbtConfig {
+    /// Members trained side by side (the paper: 10).
+    pub population: u32,
+    /// Share of the population in the top and in the bottom group (the paper: 0.2).
+    pub truncation: f32,
+    /// Probability that a bottom member re-draws its hyperparameters instead of copying.
+    pub resample_probability: f32,
+    /// β is drawn log-uniformly from this range.
+    pub real_ratio_range: [f32; 2],
+    /// G is drawn uniformly from this inclusive range.
+    pub policy_updates_range: [u32; 2],
+    /// k is drawn uniformly from this inclusive range.
+    pub rollout_range: [u32; 2],
+    /// Real steps between model trainings, drawn from these.
+    pub model_train_every: Vec<u32>,
+    /// Every member also stores a snapshot every this many epochs, from which a re-assigned
+    /// member resumes (0: snapshots only when a member is copied).
+    pub checkpoint_every: u32,
+    /// Bytes per snapshot chunk on the wire (every snapshot, PBT's and plain MBPO's).
+    pub chunk_bytes: u32,
 }
 
 impl Default for RunConfig {
@@ -229,6 +279,7 @@ impl Default for RunConfig {
             model: ModelConfig::default(),
             hyper: HyperConfig::default(),
             learner: LearnerConfig::default(),
+            pbt: PbtConfig::default(),
         }
     }
 }
@@ -251,6 +302,7 @@ impl Default for MbpoConfig {
             rollout_batch_size: 50_000,
             model_pool_epochs: 1,
             fixed_model_train_every: 250,
+            checkpoint_every: 0,
             fixed: FixedSchedule::default(),
         }
     }
@@ -341,6 +393,27 @@ impl Default for LearnerConfig {
             value_baseline: false,
             normalize_advantage: false,
             baseline_runs: 3,
+            algorithm: Algorithm::Ppo,
+            ror_gamma: 0.99,
+            ror_target_every: 100,
+            ror_replay: 100_000,
+            ror_min_epsilon: 0.05,
+        }
+    }
+}
+
+impl Default for PbtConfig {
+    fn default() -> Self {
+        Self {
+            population: 10,
+            truncation: 0.2,
+            resample_probability: 0.25,
+            real_ratio_range: [0.01, 1.0],
+            policy_updates_range: [1, 20],
+            rollout_range: [1, 15],
+            model_train_every: vec![125, 250, 500, 1000],
+            checkpoint_every: 5,
+            chunk_bytes: 4 << 20,
         }
     }
 }
@@ -431,6 +504,11 @@ impl RunConfig {
             }
             "smoke" => smoke(&mut c),
             other => return Err(ConfigError::UnknownPreset(other.to_string())),
+        }
+        // PBT searches the ranges the hyper-controller can reach on this env.
+        if name != "smoke" {
+            c.pbt.rollout_range = [1, c.hyper.rollout_max];
+            c.pbt.policy_updates_range = [c.hyper.policy_updates_min, c.hyper.policy_updates_max];
         }
         Ok(c)
     }
@@ -568,6 +646,28 @@ impl RunConfig {
         check(l.total_episodes >= l.episodes_per_stage, "learner.total_episodes", "must be >= episodes_per_stage")?;
         check(l.minibatch_size >= 1, "learner.minibatch_size", "must be at least 1")?;
         check(l.baseline_runs >= 1, "learner.baseline_runs", "must be at least 1")?;
+        check(l.ror_gamma >= 0.0 && l.ror_gamma <= 1.0, "learner.ror_gamma", "must be in [0, 1]")?;
+        check(l.ror_target_every >= 1, "learner.ror_target_every", "must be at least 1")?;
+        check(l.ror_replay >= 1, "learner.ror_replay", "must be at least 1")?;
+        check((0.0..=1.0).contains(&l.ror_min_epsilon), "learner.ror_min_epsilon", "must be in [0, 1]")?;
+        let p = &c.pbt;
+        check(p.population >= 2, "pbt.population", "must be at least 2")?;
+        check(p.truncation > 0.0 && p.truncation <= 0.5, "pbt.truncation", "must be in (0, 0.5]")?;
+        check((0.0..=1.0).contains(&p.resample_probability), "pbt.resample_probability", "must be in [0, 1]")?;
+        check(
+            in_ratio(p.real_ratio_range[0]) && in_ratio(p.real_ratio_range[1]) && p.real_ratio_range[0] <= p.real_ratio_range[1],
+            "pbt.real_ratio_range",
+            "needs 0 < lo <= hi <= 1",
+        )?;
+        for (name, [lo, hi]) in [("pbt.policy_updates_range", p.policy_updates_range), ("pbt.rollout_range", p.rollout_range)] {
+            check(lo >= 1 && lo <= hi, name, "needs 1 <= lo <= hi")?;
+        }
+        check(
+            !p.model_train_every.is_empty() && p.model_train_every.iter().all(|&n| n >= 1),
+            "pbt.model_train_every",
+            "needs at least one value, each >= 1",
+        )?;
+        check(p.chunk_bytes >= 1024 && p.chunk_bytes <= 8 << 20, "pbt.chunk_bytes", "must be in [1 KiB, 8 MiB]")?;
         Ok(())
     }
 }
@@ -631,6 +731,14 @@ fn smoke(c: &mut RunConfig) {
     c.learner.updates_per_episode = 5;
     c.learner.epsilon_stages = 2;
     c.learner.baseline_runs = 1;
+    c.pbt.population = 3;
+    c.pbt.truncation = 0.34;
+    c.pbt.resample_probability = 0.0;
+    c.pbt.policy_updates_range = [1, 4];
+    c.pbt.rollout_range = [1, 3];
+    c.pbt.model_train_every = vec![50, 100];
+    c.pbt.checkpoint_every = 0;
+    c.pbt.chunk_bytes = 64 << 10;
 }
 
 fn check(ok: bool, field: &str, reason: &str) -> Result<()> {

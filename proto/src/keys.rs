@@ -81,6 +81,16 @@ impl RunKeys {
         format!("{ROOT}/{}/learner/submit", self.run)
     }
 
+    /// PBT members report each epoch here and get their next step.
+    pub fn pbt(&self) -> String {
+        format!("{ROOT}/{}/learner/pbt", self.run)
+    }
+
+    /// Worker snapshots (PBT exploits, crash recovery), chunked.
+    pub fn snapshot(&self) -> String {
+        format!("{ROOT}/{}/learner/snapshot", self.run)
+    }
+
     pub fn metrics(&self, role: Role, id: &str) -> String {
         format!("{ROOT}/{}/metrics/{}/{id}", self.run, role.as_str())
     }

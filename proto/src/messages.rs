@@ -71,6 +71,41 @@ impl<'de> Deserialize<'de> for F32s {
     }
 }
 
+/// Opaque bytes on the wire: `u64` length, then the bytes (a snapshot chunk).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Bytes(pub Vec<u8>);
+
+impl Serialize for Bytes {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        if serializer.is_human_readable() {
+            return self.0.serialize(serializer);
+        }
+        serializer.serialize_bytes(&self.0)
+    }
+}
+
+impl<'de> Deserialize<'de> for Bytes {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        if deserializer.is_human_readable() {
+            return Vec::<u8>::deserialize(deserializer).map(Bytes);
+        }
+        struct BytesVisitor;
+        impl<'de> serde::de::Visitor<'de> for BytesVisitor {
+            type Value = Bytes;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("bytes")
+            }
+            fn visit_bytes<E: serde::de::Error>(self, bytes: &[u8]) -> Result<Bytes, E> {
+                Ok(Bytes(bytes.to_vec()))
+            }
+            fn visit_byte_buf<E: serde::de::Error>(self, bytes: Vec<u8>) -> Result<Bytes, E> {
+                Ok(Bytes(bytes))
+            }
+        }
+        deserializer.deserialize_bytes(BytesVisitor)
+    }
+}
+
 /// Why a request failed. The index is the wire value (WIRE.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum ErrorCode {
@@ -114,6 +149,9 @@ pub enum RunMode {
     Eval,
     /// Plain MBPO schedule of the preset (baseline curves, comparisons).
     Fixed,
+    /// A member of a population-based training run: fixed knobs between epochs, exchanged
+    /// with the learner after each.
+    Pbt,
 }
 
 /// A worker slot asking for work.
@@ -239,6 +277,87 @@ pub struct SubmitAck {
     pub episode: u64,
     pub attempt: u64,
     pub status: SubmitStatus,
+}
+
+// ---- learner: population-based training ---------------------------------
+
+/// The hyperparameters of one PBT member.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PbtKnobs {
+    pub real_ratio: f32,
+    pub policy_updates: u32,
+    pub rollout_length: u32,
+    /// Real steps between model trainings.
+    pub model_train_every: u32,
+}
+
+/// A member (its episode) at the end of an epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PbtReport {
+    pub episode: u64,
+    pub attempt: u64,
+    pub epoch: u32,
+    pub eval_return: f32,
+}
+
+/// What a member does after an epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum PbtAction {
+    /// Go on unchanged.
+    Continue,
+    /// Store a snapshot of this epoch (a member copies it, or it is a checkpoint), then go on.
+    Upload,
+    /// Load member `from`'s snapshot of this epoch and take its knobs.
+    Exploit { from: u64 },
+    /// Keep the networks and buffers; the knobs were re-drawn.
+    Explore,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum PbtReply {
+    /// Not every member has finished this epoch yet.
+    Wait { retry_after_ms: u32 },
+    /// The decision for `epoch`, with the knobs for the next one.
+    Go { epoch: u32, action: PbtAction, knobs: PbtKnobs },
+}
+
+/// A worker's full MBPO state after `epoch` of member `episode`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub struct SnapshotId {
+    pub episode: u64,
+    pub epoch: u32,
+}
+
+/// One piece of a snapshot; `crc32` covers the whole snapshot, `size` bytes in `chunks` pieces.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SnapshotChunk {
+    pub id: SnapshotId,
+    pub index: u32,
+    pub chunks: u32,
+    pub size: u64,
+    pub crc32: u32,
+    pub data: Bytes,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum SnapshotRequest {
+    /// Store a chunk (from the member's running attempt).
+    Put { attempt: u64, chunk: SnapshotChunk },
+    /// Fetch chunk `index` of a snapshot.
+    Get { id: SnapshotId, index: u32 },
+    /// The newest complete snapshot of a member, to resume a re-assigned episode from.
+    Latest { episode: u64 },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum SnapshotReply {
+    /// A chunk was stored; `complete` once every chunk is in and the checksum matched.
+    Stored { complete: bool },
+    Chunk(SnapshotChunk),
+    /// No such (complete) snapshot yet.
+    Missing,
+    /// The newest complete snapshot of the member asked about.
+    Found { id: SnapshotId, chunks: u32 },
 }
 
 // ---- env servers ----------------------------------------------------------

@@ -6,6 +6,7 @@ pub mod env_client;
 pub mod hyper;
 pub mod mbpo;
 pub mod net;
+pub mod pbt;
 pub mod process;
 
 pub use process::{run, WorkerSettings};

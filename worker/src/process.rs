@@ -21,6 +21,7 @@ use crate::env_client::{EnvClient, RemoteEnv, RemoteEnvSet};
 use crate::hyper::{epoch_record, worker_record, ActClient, ActOutcome, HyperScheduler, MetricsSink, Superseded};
 use crate::mbpo::{self, Agent, Compute, Env, EpochStats, FixedScheduler, Knobs, Scheduler, StepContext, StepDecision};
 use crate::net::{open_session, query, QueryError};
+use crate::pbt::{self, PbtScheduler, SnapshotLink};
 
 /// Everything the worker process needs.
 #[derive(Debug, Clone)]
@@ -177,6 +178,7 @@ struct ReportingFixed {
     tags: Vec<(String, String)>,
     fresh: usize,
     model_errors: Vec<f32>,
+    checkpoints: pbt::Checkpoints,
 }
 
 impl Scheduler for ReportingFixed {
@@ -193,7 +195,15 @@ impl Scheduler for ReportingFixed {
 
     fn after_epoch(&mut self, epoch: u32, eval_return: f64, stats: &EpochStats) -> mbpo::Result<()> {
         (self.sink)(epoch_record(worker_record("epoch", &self.tags), stats));
+        self.checkpoints.record(eval_return);
         self.inner.after_epoch(epoch, eval_return, stats)
+    }
+
+    fn between_epochs(&mut self, stats: &EpochStats, agent: &mut Agent, _: &mut Knobs) -> mbpo::Result<()> {
+        if self.checkpoints.due(stats.epoch) {
+            self.checkpoints.store(stats.epoch, agent, None)?;
+        }
+        Ok(())
     }
 }
 
@@ -263,6 +273,23 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
     ];
     let sink = metrics_sink(ctx, a.n_epochs);
     let started = Instant::now();
+    let snapshots = SnapshotLink {
+        session: ctx.session.clone(),
+        key: ctx.keys.snapshot(),
+        timeout: ctx.settings.act_timeout.max(SUBMIT_TIMEOUT),
+        chunk_bytes: config.pbt.chunk_bytes as usize,
+        stop: ctx.stop.clone(),
+    };
+    // A re-assigned plain-MBPO run or PBT member goes on from its newest snapshot, when the
+    // learner keeps one (long runs store them every `checkpoint_every` epochs).
+    let resumed = match a.mode {
+        RunMode::Fixed | RunMode::Pbt => pbt::resume(&snapshots, &mut agent, a.episode)?,
+        RunMode::Train | RunMode::Eval => None,
+    };
+    let (first_epoch, history) = match &resumed {
+        Some(r) => (r.first_epoch, r.epoch_returns.clone()),
+        None => (0, Vec::new()),
+    };
     let (summary, steps, model_errors) = match a.mode {
         RunMode::Fixed => {
             let mut scheduler = ReportingFixed {
@@ -271,8 +298,10 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
                 tags,
                 fresh: config.hyper.hyper_step as usize,
                 model_errors: Vec::new(),
+                checkpoints: pbt::Checkpoints::new(snapshots, a.episode, a.attempt, config.mbpo.checkpoint_every, history.clone()),
             };
-            let summary = mbpo::run(&mut agent, &mut env, &mut eval, &mut scheduler, a.n_epochs, &ctx.stop);
+            let summary =
+                mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, first_epoch, a.n_epochs, &ctx.stop);
             (summary, Vec::new(), scheduler.model_errors)
         }
         RunMode::Train | RunMode::Eval => {
@@ -288,6 +317,29 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
             let summary = mbpo::run(&mut agent, &mut env, &mut eval, &mut scheduler, a.n_epochs, &ctx.stop);
             let (steps, errors) = scheduler.into_parts();
             (summary, steps, errors)
+        }
+        RunMode::Pbt => {
+            let knobs = match &resumed {
+                Some(r) => pbt::knobs_of(&r.state)?,
+                None => pbt::assigned_knobs(config),
+            };
+            let checkpoints = pbt::Checkpoints::new(snapshots, a.episode, a.attempt, 0, history.clone());
+            let mut scheduler = PbtScheduler::new(
+                knobs,
+                a.episode,
+                a.attempt,
+                a.n_epochs,
+                ctx.keys.pbt(),
+                ctx.settings.act_timeout,
+                checkpoints,
+                sink,
+                tags,
+                config.hyper.hyper_step as usize,
+            );
+            let summary =
+                mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, first_epoch, a.n_epochs, &ctx.stop);
+            info!(episode = a.episode, log = ?scheduler.log, "member done");
+            (summary, Vec::new(), scheduler.into_model_errors())
         }
     };
     let summary = match summary {
@@ -312,7 +364,7 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
         seed: a.seed,
         complete: summary.complete,
         steps,
-        epoch_returns: F32s(summary.epochs.iter().map(|e| e.eval_return as f32).collect()),
+        epoch_returns: F32s(history.iter().copied().chain(summary.epochs.iter().map(|e| e.eval_return as f32)).collect()),
         env_failovers: summary.failovers.max(client.failovers()),
         model_errors: F32s(model_errors),
     }))

@@ -106,6 +106,35 @@ pub fn all() -> Vec<Sample> {
             },
         ),
         sample("submit_ack", SubmitAck { episode: 12, attempt: 7, status: SubmitStatus::Duplicate }),
+        sample("pbt_report", PbtReport { episode: 2, attempt: 9, epoch: 4, eval_return: 812.5 }),
+        sample("pbt_reply_wait", PbtReply::Wait { retry_after_ms: 250 }),
+        sample(
+            "pbt_reply_go",
+            PbtReply::Go {
+                epoch: 4,
+                action: PbtAction::Exploit { from: 1 },
+                knobs: PbtKnobs { real_ratio: 0.1, policy_updates: 12, rollout_length: 3, model_train_every: 250 },
+            },
+        ),
+        sample(
+            "snapshot_request_put",
+            SnapshotRequest::Put {
+                attempt: 9,
+                chunk: SnapshotChunk {
+                    id: SnapshotId { episode: 1, epoch: 4 },
+                    index: 1,
+                    chunks: 3,
+                    size: 9,
+                    crc32: 0xdead_beef,
+                    data: Bytes(vec![1, 2, 3]),
+                },
+            },
+        ),
+        sample("snapshot_request_get", SnapshotRequest::Get { id: SnapshotId { episode: 1, epoch: 4 }, index: 2 }),
+        sample("snapshot_request_latest", SnapshotRequest::Latest { episode: 1 }),
+        sample("snapshot_reply_stored", SnapshotReply::Stored { complete: true }),
+        sample("snapshot_reply_missing", SnapshotReply::Missing),
+        sample("snapshot_reply_found", SnapshotReply::Found { id: SnapshotId { episode: 1, epoch: 4 }, chunks: 3 }),
         sample(
             "env_make_request",
             EnvMakeRequest { client: "node7-w0".into(), env: "HopperBullet".into(), seed: Some(7) },

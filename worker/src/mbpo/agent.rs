@@ -18,6 +18,7 @@ use super::model_env::{self, RolloutStats};
 use super::params::to_host;
 use super::rng::Rng;
 use super::sac::{Sac, SacStats};
+use super::snapshot::{to_usize, AgentState};
 use super::termination::{self, TerminationFn};
 use super::trainer::{TrainStats, Trainer, TrainingData};
 
@@ -171,6 +172,80 @@ impl Agent {
         logp: f32,
     ) -> Result<()> {
         self.real.push(obs, act, reward, next_obs, terminated, Some(logp))
+    }
+
+    /// Everything of this instance a later step reads (see [`super::snapshot`]).
+    pub fn snapshot(&self) -> Result<AgentState> {
+        let mut s = AgentState::new();
+        s.put_int("agent.obs_dim".into(), self.obs_dim as i64);
+        s.put_int("agent.act_dim".into(), self.act_dim as i64);
+        s.put_int("agent.seed".into(), self.seed as i64);
+        s.put_int("agent.rollout_length".into(), self.rollout_length as i64);
+        s.put_int("agent.model_trainings".into(), self.model_trainings as i64);
+        s.put_int("agent.sac_updates".into(), self.sac_updates as i64);
+        s.put_words("agent.rng".into(), self.rng.state());
+        if let Some(t) = &self.last_training {
+            s.put_int("training.epochs".into(), t.epochs as i64);
+            s.put_int("training.train_samples".into(), t.train_samples as i64);
+            s.put_int("training.holdout_samples".into(), t.holdout_samples as i64);
+            s.put_words("training.holdout_mse".into(), t.holdout_mse.iter().map(|x| x.to_bits()).collect());
+            s.put_words("training.elites".into(), t.elites.iter().map(|&e| e as u64).collect());
+            s.put_float("training.model_loss".into(), t.model_loss);
+            s.put_float("training.train_loss".into(), t.train_loss);
+            s.put_float("training.seconds".into(), t.seconds);
+        }
+        self.sac.save_state(&mut s)?;
+        self.model.save_state(&mut s)?;
+        self.real.save_state("real", &mut s)?;
+        self.pool.save_state("pool", &mut s)?;
+        Ok(s)
+    }
+
+    /// Continues from `state` (taken from an agent of the same env and config): networks,
+    /// optimisers, buffers, counters and the random generator all become the snapshot's.
+    /// On an error this agent is left as it was.
+    pub fn restore(&mut self, state: &AgentState) -> Result<()> {
+        Error::check_dim("snapshot obs_dim", self.obs_dim, to_usize("obs_dim", state.int("agent.obs_dim")?)?)?;
+        Error::check_dim("snapshot act_dim", self.act_dim, to_usize("act_dim", state.int("agent.act_dim")?)?)?;
+        let rng = Rng::from_state(state.words("agent.rng")?).ok_or_else(|| Error::invalid("snapshot", "bad rng state"))?;
+        let rollout_length = u32::try_from(state.int("agent.rollout_length")?)
+            .ok()
+            .filter(|&k| k >= 1)
+            .ok_or_else(|| Error::invalid("snapshot", "bad rollout length"))?;
+        let last_training = if state.integers.contains_key("training.epochs") {
+            Some(TrainStats {
+                epochs: state.int("training.epochs")? as u32,
+                train_samples: to_usize("train_samples", state.int("training.train_samples")?)?,
+                holdout_samples: to_usize("holdout_samples", state.int("training.holdout_samples")?)?,
+                holdout_mse: state.words("training.holdout_mse")?.iter().map(|&w| f64::from_bits(w)).collect(),
+                elites: state.words("training.elites")?.iter().map(|&e| e as usize).collect(),
+                model_loss: state.float("training.model_loss")?,
+                train_loss: state.float("training.train_loss")?,
+                seconds: state.float("training.seconds")?,
+            })
+        } else {
+            None
+        };
+        let model_trainings = state.int("agent.model_trainings")?.max(0) as u64;
+        let sac_updates = state.int("agent.sac_updates")?.max(0) as u64;
+        let real = self.real.from_state("real", state)?;
+        let pool = self.pool.from_state("pool", state)?;
+        // Load into scratch copies first, so that a failing load leaves this agent untouched.
+        let mut rng_for_copy = Rng::new(0);
+        let mut sac = Sac::new(&self.config.sac, self.obs_dim, self.act_dim, &mut rng_for_copy, self.device)?;
+        sac.load_state(state)?;
+        let mut model = TransitionModel::new(self.obs_dim, self.act_dim, &self.config.model, &mut rng_for_copy, self.device)?;
+        model.load_state(state)?;
+        self.sac = sac;
+        self.model = model;
+        self.real = real;
+        self.pool = pool;
+        self.rng = rng;
+        self.rollout_length = rollout_length;
+        self.last_training = last_training;
+        self.model_trainings = model_trainings;
+        self.sac_updates = sac_updates;
+        Ok(())
     }
 
     /// Trains the dynamics model on the whole real buffer (MBPO's trainer).

@@ -10,6 +10,7 @@ use tch::{Device, Tensor};
 use super::error::{Error, Result};
 use super::params::KIND;
 use super::rng::Rng;
+use super::snapshot::{to_usize, AgentState};
 
 /// Column layout of a transition row.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -238,6 +239,35 @@ impl ReplayBuffer {
     pub fn stored(&self) -> Batch {
         let rows = self.storage.narrow(0, 0, self.len as i64).narrow(1, 0, self.layout.width());
         Batch { rows, layout: self.layout }
+    }
+
+    /// Capacity, ring position and the stored rows into `state` under `name`.
+    pub fn save_state(&self, name: &str, state: &mut AgentState) -> Result<()> {
+        state.put_int(format!("{name}.capacity"), self.capacity as i64);
+        state.put_int(format!("{name}.len"), self.len as i64);
+        state.put_int(format!("{name}.pos"), self.pos as i64);
+        state.put_tensor(format!("{name}.rows"), &self.storage.narrow(0, 0, self.len as i64))
+    }
+
+    /// A buffer of this one's layout rebuilt from [`ReplayBuffer::save_state`]'s entries.
+    pub fn from_state(&self, name: &str, state: &AgentState) -> Result<ReplayBuffer> {
+        let capacity = to_usize(name, state.int(&format!("{name}.capacity"))?)?;
+        let len = to_usize(name, state.int(&format!("{name}.len"))?)?;
+        let pos = to_usize(name, state.int(&format!("{name}.pos"))?)?;
+        if len > capacity || pos >= capacity.max(1) || (len < capacity && pos != len) {
+            return Err(Error::invalid("snapshot", format!("{name}: len {len}, pos {pos}, capacity {capacity}")));
+        }
+        let mut out = ReplayBuffer::new(capacity, self.layout, self.with_logp, self.storage.device())?;
+        let rows = state.tensor(&format!("{name}.rows"), self.storage.device())?;
+        if rows.size() != [len as i64, out.storage.size()[1]] {
+            return Err(Error::invalid("snapshot", format!("{name}.rows has shape {:?}", rows.size())));
+        }
+        if len > 0 {
+            out.storage.narrow(0, 0, len as i64).copy_(&rows);
+        }
+        out.len = len;
+        out.pos = pos;
+        Ok(out)
     }
 
     /// A buffer of `capacity` holding the newest `min(len, capacity)` transitions of this one

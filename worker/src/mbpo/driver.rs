@@ -118,6 +118,12 @@ pub trait Scheduler {
 
     /// Called after each epoch's evaluation.
     fn after_epoch(&mut self, epoch: u32, eval_return: f64, stats: &EpochStats) -> Result<()>;
+
+    /// Called after [`Scheduler::after_epoch`], before the next epoch: may replace the agent's
+    /// whole state (PBT's exploit step) and set the knobs.
+    fn between_epochs(&mut self, _stats: &EpochStats, _agent: &mut Agent, _knobs: &mut Knobs) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// Plain MBPO: constant β and G, k from [`FixedSchedule::rollout_length`] at each epoch's
@@ -260,6 +266,21 @@ pub fn run(
     n_epochs: u32,
     stop: &AtomicBool,
 ) -> Result<RunSummary> {
+    run_from(agent, env, eval_envs, scheduler, 0, n_epochs, stop)
+}
+
+/// [`run`] from epoch `first_epoch` on, for an agent restored from a snapshot taken after
+/// epoch `first_epoch - 1`: the exploration steps are skipped when `first_epoch > 0` (their
+/// transitions are in the restored buffer). The summary holds the epochs run here.
+pub fn run_from(
+    agent: &mut Agent,
+    env: &mut dyn Env,
+    eval_envs: &mut dyn EnvSet,
+    scheduler: &mut dyn Scheduler,
+    first_epoch: u32,
+    n_epochs: u32,
+    stop: &AtomicBool,
+) -> Result<RunSummary> {
     let spec = env.spec().clone();
     Error::check_dim("env obs_dim", agent.obs_dim(), spec.obs_dim)?;
     Error::check_dim("env act_dim", agent.act_dim(), spec.act_dim)?;
@@ -274,7 +295,10 @@ pub fn run(
     let mut tally = Tally::default();
     real.reset(Some(seed), &mut tally)?;
 
-    for _ in 0..mbpo.init_exploration_steps {
+    let exploration = if first_epoch == 0 { mbpo.init_exploration_steps } else { 0 };
+    // Every epoch takes exactly epoch_length real steps, so a resumed run knows its count.
+    real.steps = (mbpo.init_exploration_steps - exploration) as u64 + first_epoch as u64 * mbpo.epoch_length as u64;
+    for _ in 0..exploration {
         if stop.load(Ordering::Relaxed) {
             summary.env_steps = real.steps;
             summary.failovers = real.failovers;
@@ -287,7 +311,7 @@ pub fn run(
 
     let mut knobs = scheduler.initial_knobs();
     knobs.check()?;
-    for epoch in 0..n_epochs {
+    for epoch in first_epoch..n_epochs {
         let epoch_start = Instant::now();
         tally = Tally::default();
         for t in 0..mbpo.epoch_length {
@@ -375,6 +399,10 @@ pub fn run(
             "epoch done"
         );
         scheduler.after_epoch(epoch, eval_return, &stats)?;
+        if epoch + 1 < n_epochs {
+            scheduler.between_epochs(&stats, agent, &mut knobs)?;
+            knobs.check()?;
+        }
         summary.epochs.push(stats);
     }
     summary.complete = true;

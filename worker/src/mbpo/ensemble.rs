@@ -12,6 +12,7 @@ use tch::{Device, Kind, Tensor};
 use super::error::{Error, Result};
 use super::params::{mlp_forward, mlp_layers, Adam, Init, KIND};
 use super::rng::Rng;
+use super::snapshot::AgentState;
 
 /// Coefficient of the log-variance bound regulariser (MBPO).
 const LOGVAR_BOUND_COEF: f64 = 0.01;
@@ -145,6 +146,24 @@ impl Ensemble {
             total / (n * self.spec.out_dim as i64) as f64
         });
         Ok(Vec::<f64>::try_from(total.to_device(Device::Cpu))?)
+    }
+
+    /// Weights, log-variance bounds and Adam moments into `state` (prefix `model.ensemble`).
+    pub fn save_state(&self, state: &mut AgentState) -> Result<()> {
+        for (i, t) in self.layers.iter().enumerate() {
+            state.put_tensor(format!("model.ensemble.layer.{i}"), t)?;
+        }
+        state.put_tensor("model.ensemble.logvar_bounds".into(), &self.logvar_bounds)?;
+        self.adam.save_state("model.ensemble.adam", state)
+    }
+
+    /// The inverse of [`Ensemble::save_state`]; shapes must match.
+    pub fn load_state(&mut self, state: &AgentState) -> Result<()> {
+        for (i, t) in self.layers.iter().enumerate() {
+            state.copy_into(&format!("model.ensemble.layer.{i}"), t)?;
+        }
+        state.copy_into("model.ensemble.logvar_bounds", &self.logvar_bounds)?;
+        self.adam.load_state("model.ensemble.adam", state)
     }
 
     /// A copy of all members' weights (for [`Ensemble::restore_member`]).

@@ -20,6 +20,7 @@ pub mod model_env;
 mod params;
 pub mod rng;
 pub mod sac;
+pub mod snapshot;
 pub mod termination;
 #[cfg(test)]
 mod testutil;
@@ -27,6 +28,7 @@ pub mod trainer;
 
 pub use agent::Agent;
 pub use compute::Compute;
-pub use driver::{run, EpochStats, FixedScheduler, Knobs, RunSummary, Scheduler, StepContext, StepDecision};
+pub use driver::{run, run_from, EpochStats, FixedScheduler, Knobs, RunSummary, Scheduler, StepContext, StepDecision};
 pub use env::{Env, EnvSet, EnvSpec, LocalEnvSet, Transition};
 pub use error::{Error, Result};
+pub use snapshot::AgentState;

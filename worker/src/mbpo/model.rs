@@ -8,6 +8,7 @@ use super::ensemble::{Ensemble, EnsembleSpec};
 use super::error::{Error, Result};
 use super::params::KIND;
 use super::rng::Rng;
+use super::snapshot::{to_usize, AgentState};
 
 /// Ensemble + input normaliser + elite set.
 #[derive(Debug)]
@@ -79,6 +80,33 @@ impl TransitionModel {
 
     pub(crate) fn set_elites(&mut self, elites: Vec<usize>) {
         self.elites = elites;
+    }
+
+    /// Ensemble, normaliser and elites into `state` (prefix `model.`).
+    pub fn save_state(&self, state: &mut AgentState) -> Result<()> {
+        self.ensemble.save_state(state)?;
+        state.put_tensor("model.input_mean".into(), &self.input_mean)?;
+        state.put_tensor("model.input_std".into(), &self.input_std)?;
+        state.put_words("model.elites".into(), self.elites.iter().map(|&e| e as u64).collect());
+        Ok(())
+    }
+
+    /// The inverse of [`TransitionModel::save_state`]; shapes must match.
+    pub fn load_state(&mut self, state: &AgentState) -> Result<()> {
+        self.ensemble.load_state(state)?;
+        state.copy_into("model.input_mean", &self.input_mean)?;
+        state.copy_into("model.input_std", &self.input_std)?;
+        let members = self.ensemble.spec().members;
+        let elites = state
+            .words("model.elites")?
+            .iter()
+            .map(|&e| to_usize("model.elites", e as i64).and_then(|e| if e < members { Ok(e) } else { Err(Error::invalid("snapshot", format!("elite {e} of {members} members"))) }))
+            .collect::<Result<Vec<_>>>()?;
+        if elites.is_empty() {
+            return Err(Error::invalid("snapshot", "no elites"));
+        }
+        self.elites = elites;
+        Ok(())
     }
 
     /// Fits the normaliser to raw inputs `[N, obs+act]` (σ below 1e-12 is taken as 1, as MBPO).

@@ -8,7 +8,9 @@
 
 use tch::{Device, Kind, Tensor};
 
+use super::error::{Error, Result};
 use super::rng::Rng;
+use super::snapshot::AgentState;
 
 /// Element kind of every tensor of the core.
 pub(crate) const KIND: Kind = Kind::Float;
@@ -85,6 +87,14 @@ impl FlatParams {
     #[cfg(test)]
     pub(crate) fn assign(&mut self, source: &Tensor) {
         tch::no_grad(|| self.flat.copy_(source));
+    }
+
+    pub(crate) fn save_state(&self, name: &str, state: &mut AgentState) -> Result<()> {
+        state.put_tensor(name.to_string(), &self.flat)
+    }
+
+    pub(crate) fn load_state(&self, name: &str, state: &AgentState) -> Result<()> {
+        state.copy_into(name, &self.flat)
     }
 }
 
@@ -180,6 +190,26 @@ impl Adam {
             scratch: params.iter().map(zeros).collect(),
             weight_decay,
         }
+    }
+
+    /// Step count and moments under `prefix`.
+    pub(crate) fn save_state(&self, prefix: &str, state: &mut AgentState) -> Result<()> {
+        state.put_int(format!("{prefix}.steps"), self.steps as i64);
+        for (i, (m, v)) in self.exp_avg.iter().zip(&self.exp_avg_sq).enumerate() {
+            state.put_tensor(format!("{prefix}.exp_avg.{i}"), m)?;
+            state.put_tensor(format!("{prefix}.exp_avg_sq.{i}"), v)?;
+        }
+        Ok(())
+    }
+
+    pub(crate) fn load_state(&mut self, prefix: &str, state: &AgentState) -> Result<()> {
+        let steps = state.int(&format!("{prefix}.steps"))?;
+        self.steps = i32::try_from(steps).map_err(|_| Error::invalid("snapshot", format!("{prefix}.steps is {steps}")))?;
+        for (i, (m, v)) in self.exp_avg.iter().zip(&self.exp_avg_sq).enumerate() {
+            state.copy_into(&format!("{prefix}.exp_avg.{i}"), m)?;
+            state.copy_into(&format!("{prefix}.exp_avg_sq.{i}"), v)?;
+        }
+        Ok(())
     }
 
     /// One update of `params` with their gradients `grads` (same order as at construction;

@@ -5,20 +5,45 @@
 //! generator, which all instances in a process share: a CPU run is reproducible from its seed
 //! even while other instances run in other threads.
 
-use rand::rngs::StdRng;
 use rand::{Rng as _, SeedableRng};
+// ChaCha12, the generator behind rand's `StdRng`, named directly for its seekable state.
+use rand_chacha::ChaCha12Rng;
 use tch::{Device, Tensor};
 
 /// Seeded generator with the draws the core needs.
 #[derive(Debug, Clone)]
 pub struct Rng {
-    inner: StdRng,
+    inner: ChaCha12Rng,
 }
 
 impl Rng {
     /// A generator seeded from `seed`.
     pub fn new(seed: u64) -> Self {
-        Rng { inner: StdRng::seed_from_u64(seed) }
+        Rng { inner: ChaCha12Rng::seed_from_u64(seed) }
+    }
+
+    /// The generator's position: seed (4 words), stream, word position (2 words, low first).
+    pub fn state(&self) -> Vec<u64> {
+        let seed = self.inner.get_seed();
+        let mut words: Vec<u64> =
+            seed.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8-byte chunks"))).collect();
+        words.push(self.inner.get_stream());
+        let pos = self.inner.get_word_pos();
+        words.extend([pos as u64, (pos >> 64) as u64]);
+        words
+    }
+
+    /// A generator at the position [`Rng::state`] returned; `None` for a malformed state.
+    pub fn from_state(words: &[u64]) -> Option<Self> {
+        let [s0, s1, s2, s3, stream, lo, hi] = *words else { return None };
+        let mut seed = [0u8; 32];
+        for (chunk, word) in seed.chunks_exact_mut(8).zip([s0, s1, s2, s3]) {
+            chunk.copy_from_slice(&word.to_le_bytes());
+        }
+        let mut inner = ChaCha12Rng::from_seed(seed);
+        inner.set_stream(stream);
+        inner.set_word_pos(u128::from(lo) | (u128::from(hi) << 64));
+        Some(Rng { inner })
     }
 
     /// A fresh `u64` (to seed something else).
@@ -100,6 +125,19 @@ mod tests {
         assert_eq!(a.normal(5), b.normal(5));
         assert_eq!(a.below(100), b.below(100));
         assert_ne!(Rng::new(8).normal(5), Rng::new(7).normal(5));
+    }
+
+    #[test]
+    fn is_rands_std_rng_and_resumes_from_its_state() {
+        use rand::rngs::StdRng;
+        let mut std = StdRng::seed_from_u64(11);
+        let mut ours = Rng::new(11);
+        let expected: Vec<u64> = (0..5).map(|_| std.random()).collect();
+        assert_eq!((0..5).map(|_| ours.next_u64()).collect::<Vec<_>>(), expected);
+        let _ = ours.normal(3);
+        let mut resumed = Rng::from_state(&ours.state()).unwrap();
+        assert_eq!(resumed.normal(7), ours.normal(7));
+        assert!(Rng::from_state(&[1, 2]).is_none());
     }
 
     #[test]

@@ -17,6 +17,7 @@ use super::buffer::Batch;
 use super::error::{Error, Result};
 use super::params::{mlp_forward, Adam, FlatParams, Init, KIND};
 use super::rng::Rng;
+use super::snapshot::AgentState;
 
 const LOG_STD_MIN: f64 = -20.0;
 const LOG_STD_MAX: f64 = 2.0;
@@ -94,6 +95,28 @@ impl Sac {
             obs_dim,
             act_dim,
         })
+    }
+
+    /// Networks, target, temperature and optimiser moments into `state` (prefix `sac.`).
+    pub fn save_state(&self, state: &mut AgentState) -> Result<()> {
+        self.policy.save_state("sac.policy", state)?;
+        self.critic.save_state("sac.critic", state)?;
+        state.put_tensor("sac.target".into(), &self.target)?;
+        state.put_tensor("sac.log_alpha".into(), &self.log_alpha)?;
+        self.policy_opt.save_state("sac.policy_opt", state)?;
+        self.critic_opt.save_state("sac.critic_opt", state)?;
+        self.alpha_opt.save_state("sac.alpha_opt", state)
+    }
+
+    /// The inverse of [`Sac::save_state`]; shapes must match this agent's.
+    pub fn load_state(&mut self, state: &AgentState) -> Result<()> {
+        self.policy.load_state("sac.policy", state)?;
+        self.critic.load_state("sac.critic", state)?;
+        state.copy_into("sac.target", &self.target)?;
+        state.copy_into("sac.log_alpha", &self.log_alpha)?;
+        self.policy_opt.load_state("sac.policy_opt", state)?;
+        self.critic_opt.load_state("sac.critic_opt", state)?;
+        self.alpha_opt.load_state("sac.alpha_opt", state)
     }
 
     pub fn obs_dim(&self) -> usize {

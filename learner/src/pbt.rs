@@ -1,0 +1,535 @@
+//! Population-based training, the paper's PBT baseline (Lai et al. 2021, Appendix E, after
+//! Zhang et al. 2021 and Jaderberg et al. 2017).
+//!
+//! [`Population`] is the pure decision state: members start from randomly drawn
+//! hyperparameters; once every member has reported epoch e, the members are ranked by
+//! evaluation return and each of the bottom `truncation` share either copies a random member
+//! of the top share — its hyperparameters, networks and buffers, through a snapshot the top
+//! member stores — or, with probability `resample_probability`, re-draws its hyperparameters
+//! and keeps its own state. Decisions are deterministic given the run seed, and the state
+//! persists as JSON, so a restarted learner answers the same.
+//!
+//! [`SnapshotStore`] keeps the snapshots members upload, in chunks checked by CRC-32, under
+//! `<run-dir>/snapshots/`.
+//!
+//! Choices the paper leaves open: only the hyperparameters the run's controllers schedule are
+//! searched (the others stay at the preset's plain-MBPO values, so the importance configs apply
+//! to PBT too); β is drawn log-uniformly, G and k uniformly over the ranges the controller can
+//! reach, the model-training interval from a list; the group size is
+//! `max(1, floor(truncation · population))`; nothing is exchanged after the last epoch.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use autombpo_proto::config::{Knob, RunConfig};
+use autombpo_proto::{Bytes, PbtAction, PbtKnobs, PbtReply, PbtReport, SnapshotChunk, SnapshotId};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::store::write_atomic;
+
+/// Largest snapshot accepted (a paper-size Humanoid member is well below this).
+pub const MAX_SNAPSHOT_BYTES: u64 = 8 << 30;
+/// Snapshots kept per member (the newest ones).
+const KEEP_PER_MEMBER: usize = 2;
+
+/// One decision, as logged in `pbt.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PbtEvent {
+    pub epoch: u32,
+    pub member: u64,
+    pub action: PbtAction,
+    pub knobs: PbtKnobs,
+}
+
+/// A member's report of one epoch: its return and the attempt that made it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct Reported {
+    eval_return: f32,
+    attempt: u64,
+}
+
+/// Why a report was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ReportError {
+    #[error("member {0} is not in this population")]
+    UnknownMember(u64),
+    #[error("epoch {epoch} is beyond the run's {n_epochs}")]
+    BadEpoch { epoch: u32, n_epochs: u32 },
+    #[error("evaluation return {0} is not finite")]
+    NonFinite(f32),
+}
+
+/// The population's decision state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Population {
+    seed: u64,
+    n_epochs: u32,
+    initial: Vec<PbtKnobs>,
+    knobs: Vec<PbtKnobs>,
+    /// `[member][epoch]`
+    reports: Vec<Vec<Option<Reported>>>,
+    /// Per decided epoch, per member: action and the knobs for the next epoch.
+    decisions: BTreeMap<u32, Vec<(PbtAction, PbtKnobs)>>,
+    events: Vec<PbtEvent>,
+    #[serde(skip)]
+    config: Option<RunConfig>,
+}
+
+impl Population {
+    /// A population of `config.pbt.population` members with freshly drawn knobs.
+    pub fn new(config: &RunConfig, seed: u64) -> Self {
+        let members = config.pbt.population as usize;
+        let mut rng = StdRng::seed_from_u64(seed);
+        let initial: Vec<PbtKnobs> = (0..members).map(|_| draw_knobs(config, &mut rng)).collect();
+        let n_epochs = config.mbpo.n_epochs;
+        Population {
+            seed,
+            n_epochs,
+            knobs: initial.clone(),
+            initial,
+            reports: vec![vec![None; n_epochs as usize]; members],
+            decisions: BTreeMap::new(),
+            events: Vec::new(),
+            config: Some(config.clone()),
+        }
+    }
+
+    /// A population saved by [`Population::to_json`], for `config`.
+    pub fn from_json(text: &str, config: &RunConfig) -> Result<Self> {
+        let mut p: Population =
+            serde_json::from_str(text).map_err(|e| Error::Corrupt(format!("pbt state: {e}")))?;
+        if p.initial.len() != config.pbt.population as usize || p.n_epochs != config.mbpo.n_epochs {
+            return Err(Error::Corrupt("pbt state is for another population size or run length".into()));
+        }
+        p.config = Some(config.clone());
+        Ok(p)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+
+    pub fn members(&self) -> usize {
+        self.initial.len()
+    }
+
+    pub fn initial_knobs(&self) -> &[PbtKnobs] {
+        &self.initial
+    }
+
+    pub fn knobs(&self, member: u64) -> Option<PbtKnobs> {
+        self.knobs.get(member as usize).copied()
+    }
+
+    pub fn events(&self) -> &[PbtEvent] {
+        &self.events
+    }
+
+    /// Reported returns per member, epoch by epoch (a gap ends a member's curve).
+    pub fn curves(&self) -> Vec<Vec<f32>> {
+        self.reports.iter().map(|r| r.iter().map_while(|x| x.map(|x| x.eval_return)).collect()).collect()
+    }
+
+    /// The population's curve: the best member's return at each epoch every member reached.
+    pub fn best_curve(&self) -> Vec<f32> {
+        let curves = self.curves();
+        let epochs = curves.iter().map(Vec::len).min().unwrap_or(0);
+        (0..epochs).map(|e| curves.iter().map(|c| c[e]).fold(f32::NEG_INFINITY, f32::max)).collect()
+    }
+
+    /// Records a member's end-of-epoch report and answers it.
+    pub fn report(&mut self, r: &PbtReport) -> std::result::Result<PbtReply, ReportError> {
+        let m = r.episode as usize;
+        if m >= self.members() {
+            return Err(ReportError::UnknownMember(r.episode));
+        }
+        if r.epoch >= self.n_epochs {
+            return Err(ReportError::BadEpoch { epoch: r.epoch, n_epochs: self.n_epochs });
+        }
+        if !r.eval_return.is_finite() {
+            return Err(ReportError::NonFinite(r.eval_return));
+        }
+        let slot = &mut self.reports[m][r.epoch as usize];
+        let first = *slot.get_or_insert(Reported { eval_return: r.eval_return, attempt: r.attempt });
+        if r.epoch + 1 == self.n_epochs {
+            return Ok(self.go(r.epoch, PbtAction::Continue, self.knobs[m]));
+        }
+        if !self.decisions.contains_key(&r.epoch) {
+            if self.reports.iter().any(|member| member[r.epoch as usize].is_none()) {
+                return Ok(PbtReply::Wait { retry_after_ms: 250 });
+            }
+            self.decide(r.epoch);
+        }
+        let (action, knobs) = self.decisions[&r.epoch][m];
+        if first.attempt != r.attempt {
+            // A re-run of an epoch decided for an earlier attempt: its snapshot exchange is
+            // over, so only the knobs carry over.
+            return Ok(self.go(r.epoch, PbtAction::Continue, knobs));
+        }
+        Ok(self.go(r.epoch, action, knobs))
+    }
+
+    fn go(&self, epoch: u32, action: PbtAction, knobs: PbtKnobs) -> PbtReply {
+        PbtReply::Go { epoch, action, knobs }
+    }
+
+    /// Ranks the population on `epoch` and decides every member's next step.
+    fn decide(&mut self, epoch: u32) {
+        let config = self.config.clone().expect("population has its config");
+        let n = self.members();
+        let mut rng = StdRng::seed_from_u64(self.seed ^ (u64::from(epoch) + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let ret = |m: usize| self.reports[m][epoch as usize].map(|x| x.eval_return).unwrap_or(f32::NEG_INFINITY);
+        let mut ranked: Vec<usize> = (0..n).collect();
+        ranked.sort_by(|&a, &b| ret(b).total_cmp(&ret(a)).then(a.cmp(&b)));
+        let group = ((config.pbt.truncation * n as f32).floor() as usize).clamp(1, n / 2);
+        let top = &ranked[..group];
+        let bottom = &ranked[n - group..];
+        let mut decisions: Vec<(PbtAction, PbtKnobs)> = self.knobs.iter().map(|k| (PbtAction::Continue, *k)).collect();
+        let checkpoint = config.pbt.checkpoint_every > 0 && (epoch + 1).is_multiple_of(config.pbt.checkpoint_every);
+        if checkpoint {
+            for d in decisions.iter_mut() {
+                d.0 = PbtAction::Upload;
+            }
+        }
+        for &b in bottom {
+            if rng.random::<f32>() < config.pbt.resample_probability {
+                decisions[b] = (PbtAction::Explore, draw_knobs(&config, &mut rng));
+            } else {
+                let t = top[rng.random_range(0..top.len())];
+                decisions[b] = (PbtAction::Exploit { from: t as u64 }, self.knobs[t]);
+                decisions[t].0 = PbtAction::Upload;
+            }
+        }
+        for (m, (action, knobs)) in decisions.iter().enumerate() {
+            if *action != PbtAction::Continue {
+                self.events.push(PbtEvent { epoch, member: m as u64, action: *action, knobs: *knobs });
+            }
+            self.knobs[m] = *knobs;
+        }
+        tracing::info!(epoch, ranked = ?ranked, events = ?&self.events[self.events.len().saturating_sub(2 * group)..], "pbt decisions");
+        self.decisions.insert(epoch, decisions);
+    }
+}
+
+/// Knobs drawn for a member: searched where a controller schedules the knob, else the preset's.
+pub fn draw_knobs(config: &RunConfig, rng: &mut StdRng) -> PbtKnobs {
+    let (p, h, fixed) = (&config.pbt, &config.hyper, &config.mbpo.fixed);
+    let real_ratio = if h.scheduled(Knob::Ratio) {
+        let [lo, hi] = p.real_ratio_range.map(f32::ln);
+        (lo + (hi - lo) * rng.random::<f32>()).exp().clamp(p.real_ratio_range[0], p.real_ratio_range[1])
+    } else {
+        fixed.real_ratio
+    };
+    let policy_updates = if h.scheduled(Knob::Policy) {
+        rng.random_range(p.policy_updates_range[0]..=p.policy_updates_range[1])
+    } else {
+        fixed.policy_updates
+    };
+    let rollout_length = if h.scheduled(Knob::Rollout) {
+        rng.random_range(p.rollout_range[0]..=p.rollout_range[1])
+    } else {
+        fixed.rollout_min
+    };
+    let model_train_every = if h.scheduled(Knob::Model) {
+        p.model_train_every[rng.random_range(0..p.model_train_every.len())]
+    } else {
+        config.mbpo.fixed_model_train_every
+    };
+    PbtKnobs { real_ratio, policy_updates, rollout_length, model_train_every }
+}
+
+/// The config a member is assigned: the run's, with the member's knobs as its fixed schedule
+/// (the worker reads them back with `autombpo_worker::pbt::assigned_knobs`).
+pub fn member_config(base: &RunConfig, knobs: &PbtKnobs) -> RunConfig {
+    let mut c = base.clone();
+    c.mbpo.fixed.real_ratio = knobs.real_ratio;
+    c.mbpo.fixed.policy_updates = knobs.policy_updates;
+    c.mbpo.fixed.rollout_min = knobs.rollout_length;
+    c.mbpo.fixed.rollout_max = knobs.rollout_length;
+    c.mbpo.fixed_model_train_every = knobs.model_train_every;
+    c
+}
+
+/// CRC-32 (IEEE), as the worker computes it.
+pub fn checksum(bytes: &[u8]) -> u32 {
+    crc32fast::hash(bytes)
+}
+
+/// Why a chunk was not stored.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ChunkError {
+    #[error("bad chunk header: {0}")]
+    Header(String),
+    #[error("snapshot {0:?} does not match its checksum or size; upload it again")]
+    Corrupt(SnapshotId),
+    #[error("could not write the snapshot: {0}")]
+    Io(String),
+}
+
+struct Partial {
+    chunks: u32,
+    size: u64,
+    crc32: u32,
+    parts: Vec<Option<Vec<u8>>>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Stored {
+    size: u64,
+    crc32: u32,
+}
+
+/// Snapshots of the run's members, on disk under `<run-dir>/snapshots/`.
+pub struct SnapshotStore {
+    dir: PathBuf,
+    chunk_bytes: usize,
+    partial: HashMap<SnapshotId, Partial>,
+    stored: BTreeMap<SnapshotId, Stored>,
+}
+
+impl SnapshotStore {
+    /// Opens (creating) the store and indexes the snapshots already in it.
+    pub fn open(dir: &Path, chunk_bytes: usize) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let mut stored = BTreeMap::new();
+        for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+            let path = entry.map_err(|e| Error::io(dir, e))?.path();
+            let Some(id) = path.file_name().and_then(|n| n.to_str()).and_then(parse_name) else { continue };
+            let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+            stored.insert(id, Stored { size: bytes.len() as u64, crc32: checksum(&bytes) });
+        }
+        Ok(SnapshotStore { dir: dir.to_path_buf(), chunk_bytes: chunk_bytes.max(1), partial: HashMap::new(), stored })
+    }
+
+    fn path(&self, id: SnapshotId) -> PathBuf {
+        self.dir.join(format!("member-{}-epoch-{}.bin", id.episode, id.epoch))
+    }
+
+    pub fn contains(&self, id: SnapshotId) -> bool {
+        self.stored.contains_key(&id)
+    }
+
+    /// Takes one uploaded chunk; `Ok(true)` once the snapshot is whole, checked and on disk.
+    pub fn put(&mut self, chunk: SnapshotChunk) -> std::result::Result<bool, ChunkError> {
+        let SnapshotChunk { id, index, chunks, size, crc32, data } = chunk;
+        if chunks == 0 || index >= chunks || size > MAX_SNAPSHOT_BYTES || data.0.len() as u64 > size {
+            return Err(ChunkError::Header(format!("chunk {index} of {chunks}, {} of {size} bytes", data.0.len())));
+        }
+        if self.stored.get(&id).is_some_and(|s| s.size == size && s.crc32 == crc32) {
+            return Ok(true);
+        }
+        let partial = self.partial.entry(id).or_insert_with(|| Partial {
+            chunks,
+            size,
+            crc32,
+            parts: vec![None; chunks as usize],
+        });
+        if (partial.chunks, partial.size, partial.crc32) != (chunks, size, crc32) {
+            // A new upload of the same id (a retried attempt): start over with it.
+            *partial = Partial { chunks, size, crc32, parts: vec![None; chunks as usize] };
+        }
+        partial.parts[index as usize] = Some(data.0);
+        if partial.parts.iter().any(Option::is_none) {
+            return Ok(false);
+        }
+        let partial = self.partial.remove(&id).expect("present");
+        let whole: Vec<u8> = partial.parts.into_iter().flatten().flatten().collect();
+        if whole.len() as u64 != size || checksum(&whole) != crc32 {
+            return Err(ChunkError::Corrupt(id));
+        }
+        write_atomic(&self.path(id), &whole).map_err(|e| ChunkError::Io(e.to_string()))?;
+        self.stored.insert(id, Stored { size, crc32 });
+        self.prune(id.episode);
+        Ok(true)
+    }
+
+    fn prune(&mut self, episode: u64) {
+        let ids: Vec<SnapshotId> = self.stored.keys().filter(|id| id.episode == episode).copied().collect();
+        for id in ids.iter().take(ids.len().saturating_sub(KEEP_PER_MEMBER)) {
+            self.stored.remove(id);
+            if let Err(e) = std::fs::remove_file(self.path(*id)) {
+                tracing::warn!(?id, error = %e, "could not remove an old snapshot");
+            }
+        }
+    }
+
+    /// Drops every snapshot of a finished run: nothing resumes or copies it any more.
+    pub fn remove_member(&mut self, episode: u64) {
+        self.partial.retain(|id, _| id.episode != episode);
+        let ids: Vec<SnapshotId> = self.stored.keys().filter(|id| id.episode == episode).copied().collect();
+        for id in ids {
+            self.stored.remove(&id);
+            if let Err(e) = std::fs::remove_file(self.path(id)) {
+                tracing::warn!(?id, error = %e, "could not remove a snapshot");
+            }
+        }
+    }
+
+    /// Chunk `index` of a stored snapshot, cut at this store's chunk size.
+    pub fn get(&self, id: SnapshotId, index: u32) -> Result<Option<SnapshotChunk>> {
+        let Some(stored) = self.stored.get(&id) else { return Ok(None) };
+        let chunks = stored.size.div_ceil(self.chunk_bytes as u64).max(1) as u32;
+        if index >= chunks {
+            return Ok(None);
+        }
+        let path = self.path(id);
+        let data = read_range(&path, index as u64 * self.chunk_bytes as u64, self.chunk_bytes)?;
+        Ok(Some(SnapshotChunk { id, index, chunks, size: stored.size, crc32: stored.crc32, data: Bytes(data) }))
+    }
+
+    /// The member's newest stored snapshot and its chunk count.
+    pub fn latest(&self, episode: u64) -> Option<(SnapshotId, u32)> {
+        self.stored
+            .iter()
+            .rev()
+            .find(|(id, _)| id.episode == episode)
+            .map(|(id, s)| (*id, s.size.div_ceil(self.chunk_bytes as u64).max(1) as u32))
+    }
+}
+
+fn parse_name(name: &str) -> Option<SnapshotId> {
+    let rest = name.strip_prefix("member-")?.strip_suffix(".bin")?;
+    let (episode, epoch) = rest.split_once("-epoch-")?;
+    Some(SnapshotId { episode: episode.parse().ok()?, epoch: epoch.parse().ok()? })
+}
+
+fn read_range(path: &Path, offset: u64, len: usize) -> Result<Vec<u8>> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    file.seek(SeekFrom::Start(offset)).map_err(|e| Error::io(path, e))?;
+    let mut data = Vec::with_capacity(len);
+    file.take(len as u64).read_to_end(&mut data).map_err(|e| Error::io(path, e))?;
+    Ok(data)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(population: u32) -> RunConfig {
+        let mut c = RunConfig::preset("smoke").unwrap();
+        c.pbt.population = population;
+        c.pbt.truncation = 0.2;
+        c.pbt.resample_probability = 0.0;
+        c.mbpo.n_epochs = 3;
+        c
+    }
+
+    fn report(p: &mut Population, member: u64, epoch: u32, ret: f32) -> PbtReply {
+        p.report(&PbtReport { episode: member, attempt: 7, epoch, eval_return: ret }).unwrap()
+    }
+
+    #[test]
+    fn the_bottom_fifth_copies_the_top_fifth_once_everyone_reported() {
+        let mut p = Population::new(&config(10), 1);
+        for m in 0..9 {
+            assert_eq!(report(&mut p, m, 0, m as f32), PbtReply::Wait { retry_after_ms: 250 });
+        }
+        let decided: Vec<PbtReply> = (0..10).rev().map(|m| report(&mut p, m, 0, m as f32)).collect();
+        let action = |m: u64| match decided[9 - m as usize] {
+            PbtReply::Go { action, .. } => action,
+            PbtReply::Wait { .. } => panic!("member {m} still waits"),
+        };
+        for m in [0u64, 1] {
+            let PbtAction::Exploit { from } = action(m) else { panic!("member {m} should exploit") };
+            assert!(from == 8 || from == 9);
+            assert_eq!(action(from), PbtAction::Upload, "the copied member stores its snapshot");
+            assert_eq!(p.knobs(m), Some(p.initial_knobs()[from as usize]));
+        }
+        for m in 2..8 {
+            assert_eq!(action(m), PbtAction::Continue);
+        }
+        // A report of the last epoch never waits and exchanges nothing.
+        assert!(matches!(report(&mut p, 3, 2, 1.0), PbtReply::Go { action: PbtAction::Continue, .. }));
+    }
+
+    #[test]
+    fn decisions_survive_a_restart_and_new_attempts_only_take_knobs() {
+        let c = config(3);
+        let mut p = Population::new(&c, 5);
+        report(&mut p, 0, 0, 1.0);
+        report(&mut p, 1, 0, 5.0);
+        let third = report(&mut p, 2, 0, 3.0);
+        let mut back = Population::from_json(&p.to_json(), &c).unwrap();
+        assert_eq!(report(&mut back, 2, 0, 3.0), third);
+        let PbtReply::Go { action, knobs, .. } = report(&mut back, 0, 0, 1.0) else { panic!() };
+        assert_eq!(action, PbtAction::Exploit { from: 1 });
+        let again = back.report(&PbtReport { episode: 0, attempt: 99, epoch: 0, eval_return: 2.0 }).unwrap();
+        assert_eq!(again, PbtReply::Go { epoch: 0, action: PbtAction::Continue, knobs });
+        assert_eq!(back.curves()[1], vec![5.0]);
+        assert!(Population::from_json(&p.to_json(), &config(4)).is_err());
+    }
+
+    #[test]
+    fn bad_reports_are_refused() {
+        let mut p = Population::new(&config(3), 0);
+        let bad = |episode, epoch, eval_return| PbtReport { episode, attempt: 1, epoch, eval_return };
+        assert_eq!(p.report(&bad(3, 0, 1.0)), Err(ReportError::UnknownMember(3)));
+        assert!(matches!(p.report(&bad(0, 3, 1.0)), Err(ReportError::BadEpoch { .. })));
+        assert!(matches!(p.report(&bad(0, 0, f32::NAN)), Err(ReportError::NonFinite(_))));
+    }
+
+    #[test]
+    fn drawn_knobs_stay_in_range_and_unscheduled_ones_keep_the_preset() {
+        let mut c = RunConfig::preset("paper-hopper").unwrap();
+        let mut rng = StdRng::seed_from_u64(3);
+        for _ in 0..200 {
+            let k = draw_knobs(&c, &mut rng);
+            assert!((0.01..=1.0).contains(&k.real_ratio));
+            assert!((1..=20).contains(&k.policy_updates) && (1..=15).contains(&k.rollout_length));
+            assert!(c.pbt.model_train_every.contains(&k.model_train_every));
+        }
+        c.hyper.controllers = vec![vec![Knob::Policy]];
+        let k = draw_knobs(&c, &mut rng);
+        assert_eq!((k.real_ratio, k.rollout_length, k.model_train_every), (0.05, 1, 250));
+        let mc = member_config(&c, &k);
+        assert_eq!((mc.mbpo.fixed.policy_updates, mc.mbpo.fixed.rollout_max), (k.policy_updates, 1));
+    }
+
+    #[test]
+    fn snapshots_are_assembled_checked_served_and_pruned() {
+        let dir = std::env::temp_dir().join(format!("autombpo-snapshots-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut store = SnapshotStore::open(&dir, 4).unwrap();
+        let bytes: Vec<u8> = (0..10).collect();
+        let crc32 = checksum(&bytes);
+        let id = SnapshotId { episode: 1, epoch: 0 };
+        let chunk = |index: u32, data: &[u8], crc32| SnapshotChunk {
+            id,
+            index,
+            chunks: 2,
+            size: 10,
+            crc32,
+            data: Bytes(data.to_vec()),
+        };
+        assert_eq!(store.put(chunk(1, &bytes[5..], crc32)), Ok(false));
+        assert_eq!(store.put(chunk(0, &bytes[..5], crc32)), Ok(true));
+        // Served at the store's own chunk size (4): three chunks.
+        let first = store.get(id, 0).unwrap().unwrap();
+        assert_eq!((first.chunks, first.size, first.crc32, first.data.0.clone()), (3, 10, crc32, vec![0, 1, 2, 3]));
+        assert_eq!(store.get(id, 2).unwrap().unwrap().data.0, vec![8, 9]);
+        assert!(store.get(id, 3).unwrap().is_none());
+        assert_eq!(store.latest(1), Some((id, 3)));
+        // A corrupted upload is refused and nothing is stored.
+        let bad = SnapshotId { episode: 2, epoch: 0 };
+        let mut c = chunk(0, &bytes, crc32 ^ 1);
+        c.id = bad;
+        c.chunks = 1;
+        assert_eq!(store.put(c), Err(ChunkError::Corrupt(bad)));
+        assert!(store.latest(2).is_none());
+        // Reopened, the store knows what is on disk; older snapshots of a member are pruned.
+        for epoch in 1..4 {
+            let mut c = chunk(0, &bytes, crc32);
+            c.id = SnapshotId { episode: 1, epoch };
+            c.chunks = 1;
+            assert_eq!(store.put(c), Ok(true));
+        }
+        let reopened = SnapshotStore::open(&dir, 4).unwrap();
+        assert_eq!(reopened.latest(1).map(|(id, _)| id.epoch), Some(3));
+        assert!(!reopened.contains(id) && reopened.contains(SnapshotId { episode: 1, epoch: 2 }));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

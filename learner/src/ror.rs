@@ -1,0 +1,326 @@
+//! RoR, the paper's second learned-schedule baseline (Lai et al. 2021, §5.1), after Dong et
+//! al.'s dynamical hyperparameter optimisation with deep reinforcement learning ("Dynamical
+//! Hyperparameter Optimization via Deep Reinforcement Learning in Tracking", TPAMI 2019):
+//! the hyperparameter schedule is learned with off-policy *value-based* RL — an action-value
+//! network, ε-greedy exploration, a replay memory and a target network — instead of AutoMBPO's
+//! on-policy PPO. The paper re-ran it on AutoMBPO's hyper-MDP with the same data budget; so does
+//! this learner: same states, actions, rewards, stages and episodes as the PPO learner, and the
+//! same number of minibatch steps per stage (`updates_per_episode` × episodes of the stage).
+//!
+//! Where Dong et al. and this hyper-MDP differ, the choices made here:
+//! - Their actions are continuous (normalised advantage functions); AutoMBPO's are a few
+//!   discrete moves per knob, so each head's network outputs one Q-value per move (the same
+//!   one-hidden-layer tanh networks as the PPO heads) and the heads of a controller learn
+//!   independently from the shared reward, each bootstrapping on its own greedy value
+//!   (action branching); a head's action is `argmax Q`.
+//! - TD target r + γ·max Q_target(s′, ·), γ = `learner.ror_gamma` (0.99), zero after the last
+//!   hyper-step; Huber loss; Adam at `learner.lr`; the target network is copied every
+//!   `learner.ror_target_every` steps.
+//! - The replay memory holds the transitions of every stage so far, up to `learner.ror_replay`
+//!   hyper-steps; hyper-steps the learner did not answer are merged into the preceding
+//!   transition (their rewards added), as their actions were not the controller's.
+//! - Exploration: the PPO schedule's ε, but never below `learner.ror_min_epsilon`, since a
+//!   value learner that never explores learns nothing about the moves it does not take
+//!   (the PyBullet presets run PPO with ε = 0).
+//! - Their heuristic warm start from a hand-made policy is not used: the paper's comparison
+//!   starts every learner from scratch.
+
+use std::collections::VecDeque;
+
+use autombpo_proto::config::{HyperConfig, LearnerConfig};
+use autombpo_proto::Trajectory;
+use rand::Rng;
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+
+use crate::controller::{build_nets, ControllerNet, HyperController, PpoStats};
+use crate::error::{Error, Result};
+
+/// One hyper-step of one controller, as replayed by RoR.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Transition {
+    pub controller: usize,
+    pub state: Vec<f32>,
+    pub heads: Vec<u32>,
+    pub reward: f32,
+    /// The next answered hyper-step's state; `None` after the last one.
+    pub next_state: Option<Vec<f32>>,
+}
+
+/// The transitions of finished hyper-episodes, per controller, unanswered steps merged.
+pub fn transitions_of(trajectories: &[&Trajectory], n_controllers: usize) -> Vec<Transition> {
+    let mut out = Vec::new();
+    for t in trajectories {
+        let answered: Vec<usize> = (0..t.steps.len())
+            .filter(|&i| t.steps[i].answered && t.steps[i].states.len() == n_controllers)
+            .filter(|&i| t.steps[i].actions.len() == n_controllers)
+            .collect();
+        for (k, &i) in answered.iter().enumerate() {
+            let next = answered.get(k + 1).copied();
+            let end = next.unwrap_or(t.steps.len());
+            let reward: f32 = t.steps[i..end].iter().map(|s| s.reward).sum();
+            for c in 0..n_controllers {
+                out.push(Transition {
+                    controller: c,
+                    state: t.steps[i].states[c].0.clone(),
+                    heads: t.steps[i].actions[c].heads.clone(),
+                    reward,
+                    next_state: next.map(|n| t.steps[n].states[c].0.clone()),
+                });
+            }
+        }
+    }
+    out
+}
+
+/// RoR's replay memory and target network.
+pub(crate) struct RorState {
+    target_vs: nn::VarStore,
+    target: Vec<ControllerNet>,
+    replay: VecDeque<Transition>,
+    capacity: usize,
+    gamma: f64,
+    target_every: u64,
+    steps: u64,
+}
+
+impl RorState {
+    pub(crate) fn new(online: &nn::VarStore, hyper: &HyperConfig, learner: &LearnerConfig) -> Result<Self> {
+        let mut target_vs = nn::VarStore::new(Device::Cpu);
+        let target = build_nets(&target_vs, hyper, learner);
+        target_vs.copy(online)?;
+        target_vs.freeze();
+        Ok(RorState {
+            target_vs,
+            target,
+            replay: VecDeque::new(),
+            capacity: learner.ror_replay as usize,
+            gamma: learner.ror_gamma as f64,
+            target_every: learner.ror_target_every.max(1) as u64,
+            steps: 0,
+        })
+    }
+
+    pub(crate) fn sync_target(&mut self, online: &nn::VarStore) -> Result<()> {
+        self.target_vs.copy(online)?;
+        Ok(())
+    }
+
+    pub(crate) fn replay_len(&self) -> usize {
+        self.replay.len()
+    }
+}
+
+impl HyperController {
+    /// Adds transitions to RoR's replay memory (a resumed learner refills it from disk).
+    pub fn remember(&mut self, transitions: Vec<Transition>) -> Result<()> {
+        self.check_transitions(&transitions)?;
+        let ror = self.ror.as_mut().ok_or_else(|| Error::Usage("this learner is not RoR".into()))?;
+        ror.replay.extend(transitions);
+        while ror.replay.len() > ror.capacity {
+            ror.replay.pop_front();
+        }
+        Ok(())
+    }
+
+    fn check_transitions(&self, transitions: &[Transition]) -> Result<()> {
+        for t in transitions {
+            let net = self.nets.get(t.controller).ok_or_else(|| Error::BadState("transition of unknown controller".into()))?;
+            let state_ok = t.state.len() == self.state_dim && t.next_state.as_ref().is_none_or(|s| s.len() == self.state_dim);
+            if !state_ok || t.heads.len() != net.heads.len() {
+                return Err(Error::BadState("transition shape does not match its controller".into()));
+            }
+            if t.heads.iter().zip(&net.n_actions).any(|(a, n)| i64::from(*a) >= *n) {
+                return Err(Error::BadState("transition action outside its head".into()));
+            }
+            if !t.reward.is_finite() || t.state.iter().chain(t.next_state.iter().flatten()).any(|x| !x.is_finite()) {
+                return Err(Error::BadState("transition is not finite".into()));
+            }
+        }
+        Ok(())
+    }
+
+    /// Remembers `transitions`, then `steps` TD minibatch steps of `minibatch` transitions drawn
+    /// from the whole replay memory; bumps the version. `loss` is the mean Huber TD loss.
+    pub fn td_update(&mut self, transitions: Vec<Transition>, steps: usize, minibatch: usize) -> Result<PpoStats> {
+        self.remember(transitions)?;
+        let mut stats = PpoStats { steps, ..PpoStats::default() };
+        let n = self.ror.as_ref().map_or(0, RorState::replay_len);
+        if n > 0 {
+            let minibatch = minibatch.clamp(1, n);
+            for _ in 0..steps {
+                let picks: Vec<usize> = (0..minibatch).map(|_| self.rng.random_range(0..n)).collect();
+                let loss = self.td_loss(&picks);
+                self.opt.zero_grad();
+                loss.backward();
+                self.opt.step();
+                stats.loss += loss.double_value(&[]) / steps as f64;
+                let ror = self.ror.as_mut().expect("checked by remember");
+                ror.steps += 1;
+                if ror.steps.is_multiple_of(ror.target_every) {
+                    ror.target_vs.copy(&self.vs)?;
+                }
+            }
+        }
+        self.version += 1;
+        Ok(stats)
+    }
+
+    fn td_loss(&self, picks: &[usize]) -> Tensor {
+        let ror = self.ror.as_ref().expect("RoR state");
+        let batch: Vec<&Transition> = picks.iter().map(|&i| &ror.replay[i]).collect();
+        let dim = self.state_dim as i64;
+        let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
+        for (c, net) in self.nets.iter().enumerate() {
+            let rows: Vec<&&Transition> = batch.iter().filter(|t| t.controller == c).collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let n = rows.len() as i64;
+            let zeros = vec![0.0f32; self.state_dim];
+            let states = Tensor::from_slice(&rows.iter().flat_map(|t| t.state.iter().copied()).collect::<Vec<_>>())
+                .reshape([n, dim]);
+            let next = Tensor::from_slice(
+                &rows.iter().flat_map(|t| t.next_state.as_ref().unwrap_or(&zeros).iter().copied()).collect::<Vec<_>>(),
+            )
+            .reshape([n, dim]);
+            let live = Tensor::from_slice(&rows.iter().map(|t| f32::from(t.next_state.is_some())).collect::<Vec<_>>());
+            let reward = Tensor::from_slice(&rows.iter().map(|t| t.reward).collect::<Vec<_>>());
+            for (h, head) in net.heads.iter().enumerate() {
+                let actions = Tensor::from_slice(&rows.iter().map(|t| t.heads[h] as i64).collect::<Vec<_>>());
+                let q = head.forward(&states).gather(1, &actions.unsqueeze(1), false).squeeze_dim(1);
+                let target = tch::no_grad(|| {
+                    let best_next = ror.target[c].heads[h].forward(&next).max_dim(1, false).0;
+                    &reward + best_next * &live * ror.gamma
+                });
+                let weight = n as f64 / batch.len() as f64;
+                loss += q.smooth_l1_loss(&target, tch::Reduction::Mean, 1.0) * weight;
+            }
+        }
+        loss
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use autombpo_proto::config::{Algorithm, Knob};
+    use autombpo_proto::{ControllerAction, F32s, HyperStep, RunConfig, RunMode};
+
+    fn ror_config() -> RunConfig {
+        let mut config = RunConfig::preset("paper-hopperbullet").unwrap();
+        config.hyper.controllers = vec![vec![Knob::Policy]];
+        config.hyper.feature_model_loss = false;
+        config.hyper.feature_progress = false;
+        config.learner.algorithm = Algorithm::Ror;
+        config.learner.ror_gamma = 0.9;
+        config
+    }
+
+    /// The toy hyper-MDP of the PPO test (6 steps, +1 for the head picking `step % 3`, −1
+    /// otherwise): RoR, exploring with ε = 0.1, must act optimally once trained.
+    #[test]
+    fn ror_learns_the_best_action_sequence_of_a_toy_hyper_mdp() {
+        let config = ror_config();
+        let dim = config.hyper.state_dim();
+        let mut controller = HyperController::new(&config.hyper, &config.learner, 7).unwrap();
+        let state_at = |t: usize| {
+            let mut s = vec![0.0f32; dim];
+            s[t % dim] = 1.0;
+            s
+        };
+        let play = |controller: &mut HyperController, epsilon: f32| {
+            let mut steps = Vec::new();
+            for t in 0..6 {
+                let action =
+                    controller.act_batch(&[vec![state_at(t)]], &[epsilon]).unwrap().remove(0).remove(0);
+                let reward = if action.heads[0] as usize == t % 3 { 1.0 } else { -1.0 };
+                steps.push(HyperStep {
+                    epoch: 0,
+                    env_steps: t as u64,
+                    states: vec![F32s(state_at(t))],
+                    actions: vec![action],
+                    answered: true,
+                    policy_version: 0,
+                    reward,
+                    real_ratio: 0.05,
+                    policy_updates: 20,
+                    rollout_length: 1,
+                    model_trained: false,
+                });
+            }
+            steps
+        };
+        let mut greedy_return = 0.0;
+        for _stage in 0..40 {
+            let episodes: Vec<Trajectory> = (0..8).map(|_| trajectory(play(&mut controller, 0.3))).collect();
+            let refs: Vec<&Trajectory> = episodes.iter().collect();
+            controller.td_update(transitions_of(&refs, 1), 30 * 8, 64).unwrap();
+            greedy_return = play(&mut controller, 0.0).iter().map(|s| s.reward).sum::<f32>();
+            if greedy_return >= 6.0 {
+                break;
+            }
+        }
+        assert_eq!(greedy_return, 6.0, "RoR's greedy schedule earns only {greedy_return} of 6");
+    }
+
+    fn trajectory(steps: Vec<HyperStep>) -> Trajectory {
+        Trajectory {
+            run: "t".into(),
+            episode: 0,
+            attempt: 0,
+            worker: "w".into(),
+            mode: RunMode::Train,
+            env: "HopperBullet".into(),
+            seed: 0,
+            complete: true,
+            steps,
+            epoch_returns: F32s::default(),
+            env_failovers: 0,
+            model_errors: F32s::default(),
+        }
+    }
+
+    #[test]
+    fn unanswered_steps_merge_into_the_previous_transition() {
+        let step = |answered: bool, reward: f32, x: f32| HyperStep {
+            epoch: 0,
+            env_steps: 0,
+            states: vec![F32s(vec![x])],
+            actions: vec![ControllerAction { heads: vec![1], logp: -1.0 }],
+            answered,
+            policy_version: 0,
+            reward,
+            real_ratio: 0.1,
+            policy_updates: 1,
+            rollout_length: 1,
+            model_trained: false,
+        };
+        let t = trajectory(vec![step(true, 1.0, 0.0), step(false, 2.0, 1.0), step(true, 4.0, 2.0)]);
+        let out = transitions_of(&[&t], 1);
+        assert_eq!(out.len(), 2);
+        assert_eq!((out[0].reward, out[0].next_state.clone()), (3.0, Some(vec![2.0])));
+        assert_eq!((out[1].reward, out[1].next_state.clone()), (4.0, None));
+    }
+
+    #[test]
+    fn malformed_transitions_are_refused() {
+        let config = ror_config();
+        let mut controller = HyperController::new(&config.hyper, &config.learner, 1).unwrap();
+        let dim = config.hyper.state_dim();
+        let good = Transition { controller: 0, state: vec![0.0; dim], heads: vec![1], reward: 1.0, next_state: None };
+        let bad = [
+            Transition { controller: 1, ..good.clone() },
+            Transition { heads: vec![3], ..good.clone() },
+            Transition { state: vec![0.0; dim + 1], ..good.clone() },
+            Transition { reward: f32::NAN, ..good.clone() },
+        ];
+        for t in bad {
+            assert!(controller.remember(vec![t]).is_err());
+        }
+        assert!(controller.remember(vec![good]).is_ok());
+        let ppo = RunConfig::preset("smoke").unwrap();
+        let mut ppo = HyperController::new(&ppo.hyper, &ppo.learner, 1).unwrap();
+        assert!(ppo.td_update(Vec::new(), 1, 1).is_err(), "a PPO learner has no replay memory");
+    }
+}

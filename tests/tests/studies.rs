@@ -1,0 +1,220 @@
+//! The paper's baselines and studies on the smoke preset, with the real binaries over loopback:
+//! PBT exchanging a snapshot, a controller transferred to another env, an ablation that shrinks
+//! the controller's input.
+
+use std::path::Path;
+use std::sync::Mutex;
+use std::time::Duration;
+
+use autombpo_proto::codec::decode_with_limit;
+use autombpo_proto::{SubmitRequest, Trajectory};
+use autombpo_tests::*;
+
+/// The studies each run a whole pipeline; one at a time keeps them inside their timeouts on
+/// two cores.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn args(items: &[&str]) -> Vec<String> {
+    items.iter().map(|s| s.to_string()).collect()
+}
+
+fn learner(logs: &Path, name: &str, command: &[&str], hub: &str, run: &str) -> Proc {
+    let mut a = args(command);
+    a.extend(args(&["--run", run, "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "2"]));
+    Proc::spawn(name, &bin("autombpo-learner"), &a, logs)
+}
+
+fn worker(logs: &Path, name: &str, hub: &str, run: &str, slots: u32) -> Proc {
+    let slots = slots.to_string();
+    let a = args(&[
+        "--run", run, "--id", name, "--connect", hub, "--zenoh-mode", "client", "--threads", &slots, "--slots", &slots,
+    ]);
+    Proc::spawn(name, &bin("autombpo-worker"), &a, logs)
+}
+
+fn finish(proc: &mut Proc, timeout: Duration) {
+    let status = proc.wait(timeout).unwrap_or_else(|| panic!("{} hung:\n{}", proc.name, proc.log_text()));
+    assert!(status.success(), "{} failed:\n{}", proc.name, proc.log_text());
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+fn trajectories(dir: &Path) -> Vec<Trajectory> {
+    std::fs::read_dir(dir.join("trajectories"))
+        .unwrap()
+        .map(|entry| {
+            let bytes = std::fs::read(entry.unwrap().path()).unwrap();
+            decode_with_limit::<SubmitRequest>(&bytes, 1 << 30).unwrap().trajectory
+        })
+        .collect()
+}
+
+/// Log text without terminal colour codes.
+fn plain(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for c in chars.by_ref() {
+                if c.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// The value of `field=` on a log line.
+fn field<'a>(line: &'a str, field: &str) -> Option<&'a str> {
+    let start = line.find(&format!(" {field}="))? + field.len() + 2;
+    line[start..].split_whitespace().next()
+}
+
+#[test]
+fn pbt_population_of_three_exchanges_a_snapshot_and_the_copy_continues_from_it() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    let logs = TempDir::new("pbt");
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envPbt", &hub, logs.path());
+    let run_dir = logs.path().join("pbt-run");
+    let dir = run_dir.to_string_lossy().into_owned();
+
+    let mut pbt =
+        learner(logs.path(), "pbt", &["pbt", "--preset", "smoke", "--population", "3", "--run-dir", &dir], &hub, "s1");
+    let mut w = worker(logs.path(), "w-pbt", &hub, "s1", 3);
+    finish(&mut w, Duration::from_secs(600));
+    finish(&mut pbt, Duration::from_secs(60));
+
+    let report = read_json(&run_dir.join("pbt.json"));
+    let members = report["members"].as_array().unwrap();
+    assert_eq!(members.len(), 3);
+    for m in members {
+        assert_eq!(m["returns"].as_array().unwrap().len(), 2, "a return per epoch: {m}");
+    }
+    assert_eq!(report["best_curve"].as_array().unwrap().len(), 2);
+    let exploit = report["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["action"].get("Exploit").is_some())
+        .unwrap_or_else(|| panic!("no exploit in {report}"))
+        .clone();
+    let from = exploit["action"]["Exploit"]["from"].as_u64().unwrap();
+    let epoch = exploit["epoch"].as_u64().unwrap();
+    assert_eq!(epoch, 0, "the only exchange of a two-epoch run follows epoch 0");
+
+    // The copied member's snapshot is on the learner's disk, whole.
+    let snapshot = std::fs::read(run_dir.join(format!("snapshots/member-{from}-epoch-0.bin"))).unwrap();
+    let stored_crc = crc32fast::hash(&snapshot);
+
+    // The receiving member continued from exactly that state: its own snapshot, taken right
+    // after the restore, has the same bytes (weights, optimisers, buffers, counters, rng).
+    let log = plain(&w.log_text());
+    let line = log.lines().find(|l| l.contains("copied a better member")).unwrap_or_else(|| panic!("no copy:\n{log}"));
+    assert_eq!(field(line, "from"), Some(from.to_string().as_str()), "{line}");
+    assert_eq!(field(line, "state_crc32"), Some(stored_crc.to_string().as_str()), "{line}");
+    assert_eq!(field(line, "identical"), Some("true"), "{line}");
+    // Exploration (200 steps) and one epoch (200 steps): the same buffer size as the source.
+    assert_eq!(field(line, "real"), Some("400"), "{line}");
+
+    // Every member handed in its whole run, and the population state persisted.
+    let mut episodes: Vec<u64> = trajectories(&run_dir).iter().filter(|t| t.complete).map(|t| t.episode).collect();
+    episodes.sort();
+    assert_eq!(episodes, vec![0, 1, 2]);
+    assert!(run_dir.join("pbt-state.json").is_file());
+}
+
+#[test]
+fn a_controller_trained_on_one_env_drives_mbpo_on_another() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    let logs = TempDir::new("transfer");
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envTransfer", &hub, logs.path());
+
+    // A controller trained (one short stage) on InvertedPendulum...
+    let source = smoke_run_dir(&logs.path().join("source"));
+    let src = source.to_string_lossy().into_owned();
+    let one_stage = ["--set", "learner.total_episodes=1", "--set", "learner.episodes_per_stage=1"];
+    let mut train_args = vec!["train", "--preset", "smoke", "--run-dir", &src];
+    train_args.extend(one_stage);
+    let mut train = learner(logs.path(), "train", &train_args, &hub, "s2");
+    let mut w = worker(logs.path(), "w-train", &hub, "s2", 1);
+    finish(&mut w, Duration::from_secs(300));
+    finish(&mut train, Duration::from_secs(60));
+    assert!(source.join("checkpoints/best.ot").is_file());
+
+    // ...evaluated on Pendulum, with a Pendulum baseline.
+    let target = logs.path().join("target");
+    std::fs::create_dir_all(&target).unwrap();
+    let baseline = target.join("pendulum-baseline.json");
+    std::fs::write(&baseline, r#"{"preset": "smoke", "env": "Pendulum-v1", "curve": [-1200.0, -1100.0], "runs": []}"#)
+        .unwrap();
+    let (tgt, base) = (target.join("eval").to_string_lossy().into_owned(), baseline.to_string_lossy().into_owned());
+    let controller = format!("{src}/best");
+    let eval_args = [
+        "eval", "--preset", "smoke", "--set", "env.name=Pendulum-v1", "--set", "mbpo.eval_epochs=2", "--controller",
+        &controller, "--seeds", "0", "--baseline", &base, "--run-dir", &tgt,
+    ];
+    let mut eval = learner(logs.path(), "eval", &eval_args, &hub, "s3");
+    let mut w = worker(logs.path(), "w-eval", &hub, "s3", 1);
+    finish(&mut w, Duration::from_secs(300));
+    finish(&mut eval, Duration::from_secs(60));
+    let report = read_json(&target.join("eval/eval.json"));
+    assert_eq!(report["env"], "Pendulum-v1");
+    let runs = report["controller_runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 1);
+    assert_eq!(runs[0]["returns"].as_array().unwrap().len(), 2);
+    assert_eq!(report["fixed_runs"].as_array().unwrap().len(), 1);
+    let controlled: Vec<Trajectory> =
+        trajectories(&target.join("eval")).into_iter().filter(|t| t.mode == autombpo_proto::RunMode::Eval).collect();
+    assert!(controlled.iter().any(|t| t.steps.iter().any(|s| s.answered)), "the transferred controller answered");
+}
+
+#[test]
+fn an_ablation_schedules_one_knob_on_a_reduced_state() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    let logs = TempDir::new("ablation");
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envAblation", &hub, logs.path());
+    let run_dir = smoke_run_dir(&logs.path().join("run"));
+    let dir = run_dir.to_string_lossy().into_owned();
+    // AutoMBPO-SA without N_real and the model loss, scheduling G alone, starting from G = 3.
+    let train_args = [
+        "train", "--preset", "smoke", "--run-dir", &dir, "--set", "learner.total_episodes=1", "--set",
+        "learner.episodes_per_stage=1", "--set", r#"hyper.controllers=[["policy"]]"#, "--set",
+        "hyper.feature_progress=false", "--set", "hyper.feature_model_loss=false", "--set",
+        "hyper.initial_policy_updates=3",
+    ];
+    let mut train = learner(logs.path(), "train", &train_args, &hub, "s4");
+    let mut w = worker(logs.path(), "w-ablation", &hub, "s4", 1);
+    finish(&mut w, Duration::from_secs(300));
+    finish(&mut train, Duration::from_secs(60));
+
+    let log = plain(&train.log_text());
+    let line = log.lines().find(|l| l.contains("hyper-controller built")).unwrap_or_else(|| panic!("{log}"));
+    assert_eq!(field(line, "state_dim"), Some("6"), "{line}");
+    assert_eq!(field(line, "heads"), Some("[[3]]"), "{line}");
+    let t = trajectories(&run_dir).into_iter().find(|t| t.complete).expect("a complete episode");
+    assert!(!t.steps.is_empty());
+    for step in &t.steps {
+        assert_eq!(step.states.len(), 1, "one controller");
+        assert_eq!(step.states[0].len(), 6, "the reduced hyper-state");
+        assert_eq!(step.actions[0].heads.len(), 1, "one head: G");
+        // β, which no controller schedules here, stays at the preset's initial value.
+        assert_eq!(step.real_ratio, 0.5);
+    }
+    // The first action moves G by at most one from its initial 3.
+    assert!((2..=4).contains(&t.steps[0].policy_updates), "{:?}", t.steps[0]);
+}

@@ -143,14 +143,24 @@ impl Coordinator {
                 let first = stage as u64 * per;
                 let last = (first + per).min(c.learner.total_episodes as u64);
                 for episode in first..last {
-                    let spec = Spec { mode: RunMode::Train, seed: self.seed_base + episode, n_epochs: c.mbpo.n_epochs, knobs: None };
+                    let spec = Spec {
+                        mode: RunMode::Train,
+                        seed: self.seed_base + episode,
+                        n_epochs: c.mbpo.n_epochs,
+                        knobs: None,
+                    };
                     self.specs.insert(episode, spec);
                 }
             }
             Plan::Baseline { runs } => {
                 self.epsilon = 0.0;
                 for episode in 0..*runs as u64 {
-                    let spec = Spec { mode: RunMode::Fixed, seed: self.seed_base + episode, n_epochs: c.mbpo.n_epochs, knobs: None };
+                    let spec = Spec {
+                        mode: RunMode::Fixed,
+                        seed: self.seed_base + episode,
+                        n_epochs: c.mbpo.n_epochs,
+                        knobs: None,
+                    };
                     self.specs.insert(episode, spec);
                 }
             }
@@ -159,7 +169,8 @@ impl Coordinator {
                 for (i, seed) in seeds.iter().enumerate() {
                     let n_epochs = c.mbpo.eval_epochs;
                     self.specs.insert(2 * i as u64, Spec { mode: RunMode::Eval, seed: *seed, n_epochs, knobs: None });
-                    self.specs.insert(2 * i as u64 + 1, Spec { mode: RunMode::Fixed, seed: *seed, n_epochs, knobs: None });
+                    self.specs
+                        .insert(2 * i as u64 + 1, Spec { mode: RunMode::Fixed, seed: *seed, n_epochs, knobs: None });
                 }
             }
             Plan::Pbt { initial } => {

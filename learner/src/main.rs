@@ -44,6 +44,10 @@ enum Command {
         /// Number of plain-MBPO runs to average (default: the preset's).
         #[arg(long)]
         runs: Option<u32>,
+        /// Continue the baseline of --run-dir: finished runs count, unfinished ones go on from
+        /// their snapshots (with mbpo.checkpoint_every set).
+        #[arg(long)]
+        resume: bool,
     },
     /// Run MBPO with a trained controller and with the fixed schedule on the same seeds.
     Eval {
@@ -210,7 +214,7 @@ async fn main() -> anyhow::Result<()> {
             settings.controller = controller.map(|p| resolve_controller(&p));
             settings
         }
-        Command::Baseline { run, runs } => {
+        Command::Baseline { run, runs, resume } => {
             let mut settings = run.settings(Plan::Baseline { runs: 1 })?;
             let runs = runs.unwrap_or(settings.config.learner.baseline_runs);
             if runs == 0 {
@@ -220,6 +224,7 @@ async fn main() -> anyhow::Result<()> {
             // The baseline's own episodes live apart from the training run's.
             settings.baseline = Some(settings.run_dir.join("baseline.json"));
             settings.run_dir = settings.run_dir.join("baseline");
+            settings.resume = resume;
             settings
         }
         Command::Eval { run, controller, seeds, baseline } => {

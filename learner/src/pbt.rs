@@ -99,8 +99,7 @@ impl Population {
 
     /// A population saved by [`Population::to_json`], for `config`.
     pub fn from_json(text: &str, config: &RunConfig) -> Result<Self> {
-        let mut p: Population =
-            serde_json::from_str(text).map_err(|e| Error::Corrupt(format!("pbt state: {e}")))?;
+        let mut p: Population = serde_json::from_str(text).map_err(|e| Error::Corrupt(format!("pbt state: {e}")))?;
         if p.initial.len() != config.pbt.population as usize || p.n_epochs != config.mbpo.n_epochs {
             return Err(Error::Corrupt("pbt state is for another population size or run length".into()));
         }

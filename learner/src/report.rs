@@ -336,7 +336,9 @@ fn curves_of(value: &serde_json::Value) -> Vec<Vec<f32>> {
 
 fn read_json(path: &Path) -> Result<Option<serde_json::Value>> {
     match std::fs::read_to_string(path) {
-        Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| Error::Corrupt(format!("{}: {e}", path.display()))),
+        Ok(text) => {
+            serde_json::from_str(&text).map(Some).map_err(|e| Error::Corrupt(format!("{}: {e}", path.display())))
+        }
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(Error::io(path, e)),
     }
@@ -344,7 +346,10 @@ fn read_json(path: &Path) -> Result<Option<serde_json::Value>> {
 
 /// A PBT run's curves: the population's best member at each epoch, and every member.
 fn pbt_curves(label: &str, pbt: &serde_json::Value) -> Vec<Curves> {
-    let best: Vec<f32> = pbt["best_curve"].as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).map(|x| x as f32).collect()).unwrap_or_default();
+    let best: Vec<f32> = pbt["best_curve"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_f64()).map(|x| x as f32).collect())
+        .unwrap_or_default();
     vec![
         Curves { label: format!("{label} (best member)"), runs: vec![best] },
         Curves { label: format!("{label} (members)"), runs: curves_of(&pbt["members"]) },
@@ -372,7 +377,10 @@ pub fn comparison_curves(label: &str, dir: &Path) -> Result<Vec<Curves>> {
     };
     let sets: Vec<Curves> = sets.into_iter().filter(|c| !c.runs.is_empty()).collect();
     if sets.is_empty() {
-        return Err(Error::Usage(format!("{} has no learning curves (no pbt.json, eval.json or finished stage)", dir.display())));
+        return Err(Error::Usage(format!(
+            "{} has no learning curves (no pbt.json, eval.json or finished stage)",
+            dir.display()
+        )));
     }
     Ok(sets)
 }
@@ -493,10 +501,14 @@ pub fn render(run_dir: &Path, out: Option<&Path>, compare: &[(String, PathBuf)])
         .map(|(t, df, p)| format!("{t:.3} | {df:.1} | {p:.4}"))
         .unwrap_or_else(|| "- | - | - (needs ≥ 2 runs on each side)".into());
     md.push_str(&format!("| {env} | {} | {} | {} | {} | {test} |\n", fmt_mean(&a), a.len(), fmt_mean(&b), b.len()));
-    md.push_str("\n## Every curve (final-epoch return)\n\n| curve | runs | epochs | mean | std |\n|---|---|---|---|---|\n");
+    md.push_str(
+        "\n## Every curve (final-epoch return)\n\n| curve | runs | epochs | mean | std |\n|---|---|---|---|---|\n",
+    );
     for set in &sets {
         let finals = set.finals();
-        let (mean, std) = mean_var(&finals).map(|(m, v)| (format!("{m:.1}"), format!("{:.1}", v.sqrt()))).unwrap_or(("-".into(), "-".into()));
+        let (mean, std) = mean_var(&finals)
+            .map(|(m, v)| (format!("{m:.1}"), format!("{:.1}", v.sqrt())))
+            .unwrap_or(("-".into(), "-".into()));
         let epochs = set.runs.iter().map(Vec::len).min().unwrap_or(0);
         md.push_str(&format!("| {} | {} | {epochs} | {mean} | {std} |\n", set.label, set.runs.len()));
     }

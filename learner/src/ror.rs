@@ -125,8 +125,12 @@ impl HyperController {
 
     fn check_transitions(&self, transitions: &[Transition]) -> Result<()> {
         for t in transitions {
-            let net = self.nets.get(t.controller).ok_or_else(|| Error::BadState("transition of unknown controller".into()))?;
-            let state_ok = t.state.len() == self.state_dim && t.next_state.as_ref().is_none_or(|s| s.len() == self.state_dim);
+            let net = self
+                .nets
+                .get(t.controller)
+                .ok_or_else(|| Error::BadState("transition of unknown controller".into()))?;
+            let state_ok =
+                t.state.len() == self.state_dim && t.next_state.as_ref().is_none_or(|s| s.len() == self.state_dim);
             if !state_ok || t.heads.len() != net.heads.len() {
                 return Err(Error::BadState("transition shape does not match its controller".into()));
             }
@@ -232,8 +236,7 @@ mod tests {
         let play = |controller: &mut HyperController, epsilon: f32| {
             let mut steps = Vec::new();
             for t in 0..6 {
-                let action =
-                    controller.act_batch(&[vec![state_at(t)]], &[epsilon]).unwrap().remove(0).remove(0);
+                let action = controller.act_batch(&[vec![state_at(t)]], &[epsilon]).unwrap().remove(0).remove(0);
                 let reward = if action.heads[0] as usize == t % 3 { 1.0 } else { -1.0 };
                 steps.push(HyperStep {
                     epoch: 0,

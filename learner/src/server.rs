@@ -26,8 +26,8 @@ use crate::coordinator::{Coordinator, Plan, Verdict};
 use crate::error::{Error, Result};
 use crate::pbt::{ChunkError, Population, SnapshotStore};
 use crate::ror::{transitions_of, Transition};
-use autombpo_proto::config::Algorithm;
 use crate::store::{read_baseline, write_atomic, Baseline, RunDir, RunState, StageRecord};
+use autombpo_proto::config::Algorithm;
 
 /// Everything the learner process needs, resolved from the CLI.
 #[derive(Debug, Clone)]
@@ -148,14 +148,8 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
         _ => None,
     };
     let snapshots = SnapshotStore::open(&dir.root().join("snapshots"), config.pbt.chunk_bytes as usize)?;
-    let mut coordinator = Coordinator::new(
-        &settings.run,
-        config.clone(),
-        plan,
-        baseline,
-        settings.seed,
-        run_state.stage,
-    );
+    let mut coordinator =
+        Coordinator::new(&settings.run, config.clone(), plan, baseline, settings.seed, run_state.stage);
     if settings.resume {
         coordinator.restore_issued(&dir.read_assignments()?);
         let restored = coordinator.restore(dir.load_trajectories()?);
@@ -494,7 +488,11 @@ async fn handle_snapshot(ctx: &Arc<Ctx>, query: Query) {
     if let SnapshotRequest::Put { attempt, chunk } = &request {
         if !shared.coordinator.is_live(chunk.id.episode, *attempt) {
             drop(guard);
-            return reply_error(&query, ErrorCode::NotAssigned, format!("member {} is not running here", chunk.id.episode));
+            return reply_error(
+                &query,
+                ErrorCode::NotAssigned,
+                format!("member {} is not running here", chunk.id.episode),
+            );
         }
     }
     let store = &mut shared.snapshots;

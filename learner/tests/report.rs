@@ -39,7 +39,9 @@ fn report_renders_every_plot_and_the_summary() {
     }
     let summary = std::fs::read_to_string(&report.summary).unwrap();
     assert!(summary.contains("| 1 | [2, 3] |") && summary.contains("Welch"), "{summary}");
-    for row in ["| PBT (best member) | 1 | 2 | 60.0 |", "| PBT (members) | 2 | 2 | 55.0 |", "| RoR (eval) | 1 | 2 | 41.0 |"] {
+    for row in
+        ["| PBT (best member) | 1 | 2 | 60.0 |", "| PBT (members) | 2 | 2 | 55.0 |", "| RoR (eval) | 1 | 2 | 41.0 |"]
+    {
         assert!(summary.contains(row), "{row} missing:\n{summary}");
     }
     let svg = std::fs::read_to_string(out.join("learning_curves.svg")).unwrap();

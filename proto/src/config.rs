@@ -655,11 +655,15 @@ impl RunConfig {
         check(p.truncation > 0.0 && p.truncation <= 0.5, "pbt.truncation", "must be in (0, 0.5]")?;
         check((0.0..=1.0).contains(&p.resample_probability), "pbt.resample_probability", "must be in [0, 1]")?;
         check(
-            in_ratio(p.real_ratio_range[0]) && in_ratio(p.real_ratio_range[1]) && p.real_ratio_range[0] <= p.real_ratio_range[1],
+            in_ratio(p.real_ratio_range[0])
+                && in_ratio(p.real_ratio_range[1])
+                && p.real_ratio_range[0] <= p.real_ratio_range[1],
             "pbt.real_ratio_range",
             "needs 0 < lo <= hi <= 1",
         )?;
-        for (name, [lo, hi]) in [("pbt.policy_updates_range", p.policy_updates_range), ("pbt.rollout_range", p.rollout_range)] {
+        for (name, [lo, hi]) in
+            [("pbt.policy_updates_range", p.policy_updates_range), ("pbt.rollout_range", p.rollout_range)]
+        {
             check(lo >= 1 && lo <= hi, name, "needs 1 <= lo <= hi")?;
         }
         check(

@@ -352,12 +352,17 @@ pub enum SnapshotRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum SnapshotReply {
     /// A chunk was stored; `complete` once every chunk is in and the checksum matched.
-    Stored { complete: bool },
+    Stored {
+        complete: bool,
+    },
     Chunk(SnapshotChunk),
     /// No such (complete) snapshot yet.
     Missing,
     /// The newest complete snapshot of the member asked about.
-    Found { id: SnapshotId, chunks: u32 },
+    Found {
+        id: SnapshotId,
+        chunks: u32,
+    },
 }
 
 // ---- env servers ----------------------------------------------------------

@@ -150,6 +150,10 @@ fn decode_everything(bytes: &[u8]) {
     let _ = decode::<EnvStatusRequest>(bytes);
     let _ = decode::<EnvStatusReply>(bytes);
     let _ = decode_reply::<EnvStepReply>(bytes);
+    let _ = decode::<PbtReport>(bytes);
+    let _ = decode::<PbtReply>(bytes);
+    let _ = decode::<SnapshotRequest>(bytes);
+    let _ = decode::<SnapshotReply>(bytes);
 }
 
 /// Each family's frames: every truncation, garbage tail, wrong version and
@@ -168,5 +172,5 @@ fn every_family_refuses_truncated_oversized_and_garbage_frames() {
         assert!(matches!((s.reencode)(&version), Err(DecodeError::VersionMismatch { .. })), "{}", s.name);
         assert!(matches!(decode_with_limit::<ErrorReply>(&s.frame, 3), Err(DecodeError::TooLarge { .. })));
     }
-    assert_eq!(KINDS.len(), 19);
+    assert_eq!(KINDS.len(), 23);
 }

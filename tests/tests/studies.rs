@@ -27,7 +27,18 @@ fn learner(logs: &Path, name: &str, command: &[&str], hub: &str, run: &str) -> P
 fn worker(logs: &Path, name: &str, hub: &str, run: &str, slots: u32) -> Proc {
     let slots = slots.to_string();
     let a = args(&[
-        "--run", run, "--id", name, "--connect", hub, "--zenoh-mode", "client", "--threads", &slots, "--slots", &slots,
+        "--run",
+        run,
+        "--id",
+        name,
+        "--connect",
+        hub,
+        "--zenoh-mode",
+        "client",
+        "--threads",
+        &slots,
+        "--slots",
+        &slots,
     ]);
     Proc::spawn(name, &bin("autombpo-worker"), &a, logs)
 }
@@ -162,8 +173,21 @@ fn a_controller_trained_on_one_env_drives_mbpo_on_another() {
     let (tgt, base) = (target.join("eval").to_string_lossy().into_owned(), baseline.to_string_lossy().into_owned());
     let controller = format!("{src}/best");
     let eval_args = [
-        "eval", "--preset", "smoke", "--set", "env.name=Pendulum-v1", "--set", "mbpo.eval_epochs=2", "--controller",
-        &controller, "--seeds", "0", "--baseline", &base, "--run-dir", &tgt,
+        "eval",
+        "--preset",
+        "smoke",
+        "--set",
+        "env.name=Pendulum-v1",
+        "--set",
+        "mbpo.eval_epochs=2",
+        "--controller",
+        &controller,
+        "--seeds",
+        "0",
+        "--baseline",
+        &base,
+        "--run-dir",
+        &tgt,
     ];
     let mut eval = learner(logs.path(), "eval", &eval_args, &hub, "s3");
     let mut w = worker(logs.path(), "w-eval", &hub, "s3", 1);
@@ -192,9 +216,22 @@ fn an_ablation_schedules_one_knob_on_a_reduced_state() {
     let dir = run_dir.to_string_lossy().into_owned();
     // AutoMBPO-SA without N_real and the model loss, scheduling G alone, starting from G = 3.
     let train_args = [
-        "train", "--preset", "smoke", "--run-dir", &dir, "--set", "learner.total_episodes=1", "--set",
-        "learner.episodes_per_stage=1", "--set", r#"hyper.controllers=[["policy"]]"#, "--set",
-        "hyper.feature_progress=false", "--set", "hyper.feature_model_loss=false", "--set",
+        "train",
+        "--preset",
+        "smoke",
+        "--run-dir",
+        &dir,
+        "--set",
+        "learner.total_episodes=1",
+        "--set",
+        "learner.episodes_per_stage=1",
+        "--set",
+        r#"hyper.controllers=[["policy"]]"#,
+        "--set",
+        "hyper.feature_progress=false",
+        "--set",
+        "hyper.feature_model_loss=false",
+        "--set",
         "hyper.initial_policy_updates=3",
     ];
     let mut train = learner(logs.path(), "train", &train_args, &hub, "s4");
@@ -217,4 +254,49 @@ fn an_ablation_schedules_one_knob_on_a_reduced_state() {
     }
     // The first action moves G by at most one from its initial 3.
     assert!((2..=4).contains(&t.steps[0].policy_updates), "{:?}", t.steps[0]);
+}
+
+#[test]
+fn a_long_plain_mbpo_run_resumes_from_its_snapshot_after_its_worker_dies() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    let logs = TempDir::new("checkpoint");
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envCkpt", &hub, logs.path());
+    let run_dir = logs.path().join("run");
+    let dir = run_dir.to_string_lossy().into_owned();
+    let baseline_args = [
+        "baseline",
+        "--preset",
+        "smoke",
+        "--runs",
+        "1",
+        "--run-dir",
+        &dir,
+        "--set",
+        "mbpo.n_epochs=4",
+        "--set",
+        "mbpo.checkpoint_every=1",
+    ];
+    let mut base = learner(logs.path(), "baseline", &baseline_args, &hub, "s5");
+    let mut first = worker(logs.path(), "w-first", &hub, "s5", 1);
+    let snapshots = run_dir.join("baseline/snapshots");
+    let stored = |epoch: u32| snapshots.join(format!("member-0-epoch-{epoch}.bin")).is_file();
+    wait_until(Duration::from_secs(300), "the second epoch's snapshot", || stored(1));
+    first.kill();
+    let mut second = worker(logs.path(), "w-second", &hub, "s5", 1);
+    finish(&mut second, Duration::from_secs(300));
+    finish(&mut base, Duration::from_secs(60));
+
+    let log = plain(&second.log_text());
+    let line = log.lines().find(|l| l.contains("resumed from the run's snapshot")).unwrap_or_else(|| panic!("{log}"));
+    let epoch: u32 = field(line, "epoch").unwrap().parse().unwrap();
+    assert!((2..4).contains(&epoch), "resumed at epoch {epoch}: {line}");
+    let baseline = read_json(&run_dir.join("baseline.json"));
+    assert_eq!(baseline["curve"].as_array().unwrap().len(), 4, "the whole curve, epochs before the crash included");
+    let counted: Vec<Trajectory> = trajectories(&run_dir.join("baseline")).into_iter().filter(|t| t.complete).collect();
+    assert_eq!(counted.len(), 1);
+    assert_eq!(counted[0].epoch_returns.len(), 4);
+    assert!(!stored(3) && std::fs::read_dir(&snapshots).unwrap().next().is_none(), "a finished run's snapshots go");
 }

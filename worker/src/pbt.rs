@@ -92,15 +92,20 @@ impl SnapshotLink {
     /// Stores `bytes` as snapshot `id`, chunk by chunk.
     pub fn upload(&self, id: SnapshotId, attempt: u64, bytes: &[u8]) -> Result<(), TransferError> {
         let crc32 = checksum(bytes);
-        let pieces: Vec<&[u8]> = if bytes.is_empty() { vec![&[]] } else { bytes.chunks(self.chunk_bytes.max(1)).collect() };
+        let pieces: Vec<&[u8]> =
+            if bytes.is_empty() { vec![&[]] } else { bytes.chunks(self.chunk_bytes.max(1)).collect() };
         let chunks = pieces.len() as u32;
         for (index, piece) in pieces.into_iter().enumerate() {
             let index = index as u32;
-            let chunk = SnapshotChunk { id, index, chunks, size: bytes.len() as u64, crc32, data: Bytes(piece.to_vec()) };
+            let chunk =
+                SnapshotChunk { id, index, chunks, size: bytes.len() as u64, crc32, data: Bytes(piece.to_vec()) };
             match self.ask(&SnapshotRequest::Put { attempt, chunk }, id, index)? {
                 SnapshotReply::Stored { complete } => {
                     if index + 1 == chunks && !complete {
-                        return Err(TransferError::Corrupt { id, reason: "the learner did not accept the whole".into() });
+                        return Err(TransferError::Corrupt {
+                            id,
+                            reason: "the learner did not accept the whole".into(),
+                        });
                     }
                 }
                 other => return Err(TransferError::Unexpected(format!("{other:?}"))),
@@ -145,10 +150,14 @@ impl SnapshotLink {
         bytes.extend_from_slice(&first.data.0);
         for index in 1..chunks {
             match self.ask(&SnapshotRequest::Get { id, index }, id, index)? {
-                SnapshotReply::Chunk(c) if c.index == index && c.chunks == chunks && c.crc32 == crc32 && c.size == size => {
+                SnapshotReply::Chunk(c)
+                    if c.index == index && c.chunks == chunks && c.crc32 == crc32 && c.size == size =>
+                {
                     bytes.extend_from_slice(&c.data.0)
                 }
-                SnapshotReply::Chunk(c) => return Err(corrupt(format!("chunk {index} answered as {} of {}", c.index, c.chunks))),
+                SnapshotReply::Chunk(c) => {
+                    return Err(corrupt(format!("chunk {index} answered as {} of {}", c.index, c.chunks)))
+                }
                 SnapshotReply::Missing => return Err(corrupt(format!("chunk {index} vanished"))),
                 other => return Err(TransferError::Unexpected(format!("{other:?}"))),
             }
@@ -195,7 +204,10 @@ pub fn put_knobs(state: &mut AgentState, knobs: &PbtKnobs) {
 pub fn knobs_of(state: &AgentState) -> mbpo::Result<PbtKnobs> {
     let small = |name: &str| -> mbpo::Result<u32> {
         let v = state.int(name)?;
-        u32::try_from(v).ok().filter(|&v| v >= 1).ok_or_else(|| mbpo::Error::invalid(name, format!("{v} in the snapshot")))
+        u32::try_from(v)
+            .ok()
+            .filter(|&v| v >= 1)
+            .ok_or_else(|| mbpo::Error::invalid(name, format!("{v} in the snapshot")))
     };
     Ok(PbtKnobs {
         real_ratio: state.float("pbt.real_ratio")? as f32,
@@ -368,7 +380,9 @@ impl PbtScheduler {
             match query::<_, PbtReply>(&link.session, &self.pbt_key, &report, self.timeout) {
                 Ok(PbtReply::Go { epoch: e, action, knobs }) if e == epoch => return Ok((action, knobs)),
                 Ok(PbtReply::Go { epoch: e, .. }) => {
-                    return Err(scheduler_error(TransferError::Unexpected(format!("decision for epoch {e}, not {epoch}"))))
+                    return Err(scheduler_error(TransferError::Unexpected(format!(
+                        "decision for epoch {e}, not {epoch}"
+                    ))))
                 }
                 Ok(PbtReply::Wait { retry_after_ms }) => {
                     std::thread::sleep(Duration::from_millis(retry_after_ms.clamp(20, 5000) as u64))
@@ -433,9 +447,11 @@ impl Scheduler for PbtScheduler {
                         self.log.exploits += 1;
                         // The restored state, taken again: equal to the copied bytes when
                         // every part of the member (weights, buffers, counters, rng) came over.
+                        // Only the seed differs: it names the member (its evaluation seeds).
                         let mut again = agent.snapshot()?;
                         put_knobs(&mut again, &next);
                         put_history(&mut again, &history_of(&copied));
+                        again.put_int("agent.seed".into(), copied.int("agent.seed")?);
                         let state_crc32 = checksum(&again.to_bytes());
                         info!(
                             epoch = stats.epoch,

@@ -298,7 +298,13 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
                 tags,
                 fresh: config.hyper.hyper_step as usize,
                 model_errors: Vec::new(),
-                checkpoints: pbt::Checkpoints::new(snapshots, a.episode, a.attempt, config.mbpo.checkpoint_every, history.clone()),
+                checkpoints: pbt::Checkpoints::new(
+                    snapshots,
+                    a.episode,
+                    a.attempt,
+                    config.mbpo.checkpoint_every,
+                    history.clone(),
+                ),
             };
             let summary =
                 mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, first_epoch, a.n_epochs, &ctx.stop);
@@ -364,7 +370,9 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
         seed: a.seed,
         complete: summary.complete,
         steps,
-        epoch_returns: F32s(history.iter().copied().chain(summary.epochs.iter().map(|e| e.eval_return as f32)).collect()),
+        epoch_returns: F32s(
+            history.iter().copied().chain(summary.epochs.iter().map(|e| e.eval_return as f32)).collect(),
+        ),
         env_failovers: summary.failovers.max(client.failovers()),
         model_errors: F32s(model_errors),
     }))

@@ -207,7 +207,8 @@ impl Agent {
     pub fn restore(&mut self, state: &AgentState) -> Result<()> {
         Error::check_dim("snapshot obs_dim", self.obs_dim, to_usize("obs_dim", state.int("agent.obs_dim")?)?)?;
         Error::check_dim("snapshot act_dim", self.act_dim, to_usize("act_dim", state.int("agent.act_dim")?)?)?;
-        let rng = Rng::from_state(state.words("agent.rng")?).ok_or_else(|| Error::invalid("snapshot", "bad rng state"))?;
+        let rng =
+            Rng::from_state(state.words("agent.rng")?).ok_or_else(|| Error::invalid("snapshot", "bad rng state"))?;
         let rollout_length = u32::try_from(state.int("agent.rollout_length")?)
             .ok()
             .filter(|&k| k >= 1)
@@ -234,7 +235,8 @@ impl Agent {
         let mut rng_for_copy = Rng::new(0);
         let mut sac = Sac::new(&self.config.sac, self.obs_dim, self.act_dim, &mut rng_for_copy, self.device)?;
         sac.load_state(state)?;
-        let mut model = TransitionModel::new(self.obs_dim, self.act_dim, &self.config.model, &mut rng_for_copy, self.device)?;
+        let mut model =
+            TransitionModel::new(self.obs_dim, self.act_dim, &self.config.model, &mut rng_for_copy, self.device)?;
         model.load_state(state)?;
         self.sac = sac;
         self.model = model;

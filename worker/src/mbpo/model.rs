@@ -100,7 +100,15 @@ impl TransitionModel {
         let elites = state
             .words("model.elites")?
             .iter()
-            .map(|&e| to_usize("model.elites", e as i64).and_then(|e| if e < members { Ok(e) } else { Err(Error::invalid("snapshot", format!("elite {e} of {members} members"))) }))
+            .map(|&e| {
+                to_usize("model.elites", e as i64).and_then(|e| {
+                    if e < members {
+                        Ok(e)
+                    } else {
+                        Err(Error::invalid("snapshot", format!("elite {e} of {members} members")))
+                    }
+                })
+            })
             .collect::<Result<Vec<_>>>()?;
         if elites.is_empty() {
             return Err(Error::invalid("snapshot", "no elites"));

@@ -204,7 +204,8 @@ impl Adam {
 
     pub(crate) fn load_state(&mut self, prefix: &str, state: &AgentState) -> Result<()> {
         let steps = state.int(&format!("{prefix}.steps"))?;
-        self.steps = i32::try_from(steps).map_err(|_| Error::invalid("snapshot", format!("{prefix}.steps is {steps}")))?;
+        self.steps =
+            i32::try_from(steps).map_err(|_| Error::invalid("snapshot", format!("{prefix}.steps is {steps}")))?;
         for (i, (m, v)) in self.exp_avg.iter().zip(&self.exp_avg_sq).enumerate() {
             state.copy_into(&format!("{prefix}.exp_avg.{i}"), m)?;
             state.copy_into(&format!("{prefix}.exp_avg_sq.{i}"), v)?;

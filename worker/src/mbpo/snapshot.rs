@@ -55,7 +55,10 @@ impl AgentState {
         let state: AgentState =
             decode_blob(bytes, "agent_state").map_err(|e| Error::invalid("snapshot", e.to_string()))?;
         if state.format != STATE_FORMAT {
-            return Err(Error::invalid("snapshot", format!("format {} (this worker reads {STATE_FORMAT})", state.format)));
+            return Err(Error::invalid(
+                "snapshot",
+                format!("format {} (this worker reads {STATE_FORMAT})", state.format),
+            ));
         }
         Ok(state)
     }
@@ -87,7 +90,10 @@ impl AgentState {
         let stored = self.stored(name)?;
         let n: i64 = stored.shape.iter().product();
         if n < 0 || n as usize != stored.values.len() {
-            return Err(Error::invalid("snapshot", format!("tensor {name}: shape {:?} and {} values", stored.shape, stored.values.len())));
+            return Err(Error::invalid(
+                "snapshot",
+                format!("tensor {name}: shape {:?} and {} values", stored.shape, stored.values.len()),
+            ));
         }
         Ok(Tensor::from_slice(stored.values.as_slice()).view(stored.shape.as_slice()).to_kind(KIND).to_device(device))
     }

@@ -5,7 +5,7 @@ VENV := $(ROOT)/.venv
 export LIBTORCH_USE_PYTORCH := 1
 export PATH := $(VENV)/bin:$(PATH)
 
-.PHONY: setup demo test test-rust test-python lint bench
+.PHONY: setup demo test test-rust test-python lint bench bench-learning
 
 setup:
 	@scripts/setup.sh
@@ -27,3 +27,7 @@ test-python:
 
 bench: setup
 	@scripts/bench.sh
+
+# Long (hours) and resumable: plain MBPO against the published learning curves.
+bench-learning: setup
+	@scripts/bench_learning.sh

@@ -1,25 +1,36 @@
 #!/usr/bin/env bash
-# The benchmarks that exist so far, interleaved with their peers where they
-# have one, on this machine; raw JSON lines go to bench-results/<time>.jsonl.
-# (Writing BENCHMARKS.md from them, the end-to-end epoch against mbrl-lib and
-# the learning curves are still to come: issue 9.)
+# make bench: every figure of DESIGN.md §8 measured on this machine in one run, each side by
+# side with its peer (interleaved where a figure has rounds), then the `make bench` section of
+# BENCHMARKS.md rewritten from the raw JSON lines (kept in bench-results/<time>.jsonl).
+# BENCH_THREADS (default 1) is the thread count both sides of every figure get.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
+THREADS="${BENCH_THREADS:-1}"
 cargo build --release --quiet -p autombpo-worker -p autombpo-learner
-out="bench-results/$(date +%Y%m%d-%H%M%S).jsonl"
+stamp="$(date +%Y%m%d-%H%M%S)"
+out="bench-results/$stamp.jsonl"
 mkdir -p bench-results
+machine="$(nproc) cores, $(awk '/MemTotal/ {printf "%.0f GiB", $2 / 1048576}' /proc/meminfo), load $(cut -d' ' -f1 /proc/loadavg) at start"
+started=$(date +%s)
 
 # The mbrl-lib peer lives in its own venv, made here when missing.
-if [ ! -x .bench-venv/bin/python ] || ! .bench-venv/bin/python -c "import mbrl" 2>/dev/null; then
-    python3 -m venv .bench-venv
+# mujoco 2.3.3: the newest that loads gymnasium 0.26.3's Hopper-v4 XML (the epoch peer's env).
+if [ ! -x .bench-venv/bin/python ] || ! .bench-venv/bin/python -c "import mbrl, mujoco" 2>/dev/null; then
+    [ -x .bench-venv/bin/python ] || python3 -m venv .bench-venv
     .bench-venv/bin/pip install --quiet torch==2.13.0 numpy
     .bench-venv/bin/pip install --quiet --no-deps mbrl==0.2.0
     .bench-venv/bin/pip install --quiet hydra-core==1.3.2 omegaconf==2.3.0 termcolor tqdm imageio gymnasium==0.26.3
+    .bench-venv/bin/pip install --quiet mujoco==2.3.3
 fi
 echo "bench: MBPO hot loops against mbrl-lib"
-python3 worker/tests/bench_peer/compare.py --threads 1 --rounds 3 | tee -a "$out"
+python3 worker/tests/bench_peer/compare.py --threads "$THREADS" --rounds 3 | tee -a "$out"
+
+echo "bench: one paper-hopper MBPO epoch end to end (this project, through Zenoh and the env server)"
+scripts/bench_epoch.sh "$THREADS" 7471 "bench-results/$stamp-epoch" | tee -a "$out"
+echo "bench: the same epoch with mbrl-lib (in-process env)"
+.bench-venv/bin/python worker/tests/bench_peer/mbpo_epoch_peer.py --threads "$THREADS" | grep '^{' | tee -a "$out"
 
 echo "bench: env stepping through the env server against an in-process loop"
 port=17701
@@ -33,6 +44,6 @@ kill $server; wait $server 2>/dev/null || true
 echo "bench: learner action latency, 256 simulated workers"
 RUST_LOG=error target/release/autombpo-learner bench-act --workers 256 --requests 30 | tee -a "$out"
 
-echo "bench: peak memory of a paper-hopper worker at k = 15"
-cargo test --release --quiet -p autombpo-worker --test memory -- --ignored --nocapture 2>&1 | grep -i "rss" | tee -a "$out"
-echo "bench: results in $out"
+python3 scripts/bench_table.py "$out" BENCHMARKS.md "$machine, $THREADS thread(s) a side, $(( $(date +%s) - started )) s in all" \
+    "BENCH_THREADS=$THREADS make bench"
+echo "bench: results in $out; BENCHMARKS.md updated"

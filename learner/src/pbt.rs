@@ -31,7 +31,10 @@ use crate::error::{Error, Result};
 use crate::store::write_atomic;
 
 /// Largest snapshot accepted (a paper-size Humanoid member is well below this).
-pub const MAX_SNAPSHOT_BYTES: u64 = 8 << 30;
+pub const MAX_SNAPSHOT_BYTES: u64 = 4 << 30;
+/// Smallest chunk an uploader cuts (`pbt.chunk_bytes` is validated against it), which bounds
+/// the chunk count a header may claim.
+const MIN_CHUNK_BYTES: u64 = 1024;
 /// Snapshots kept per member (the newest ones).
 const KEEP_PER_MEMBER: usize = 2;
 
@@ -314,12 +317,20 @@ impl SnapshotStore {
     /// Takes one uploaded chunk; `Ok(true)` once the snapshot is whole, checked and on disk.
     pub fn put(&mut self, chunk: SnapshotChunk) -> std::result::Result<bool, ChunkError> {
         let SnapshotChunk { id, index, chunks, size, crc32, data } = chunk;
-        if chunks == 0 || index >= chunks || size > MAX_SNAPSHOT_BYTES || data.0.len() as u64 > size {
+        let most_chunks = size.div_ceil(MIN_CHUNK_BYTES).max(1);
+        if chunks == 0
+            || index >= chunks
+            || u64::from(chunks) > most_chunks
+            || size > MAX_SNAPSHOT_BYTES
+            || data.0.len() as u64 > size
+        {
             return Err(ChunkError::Header(format!("chunk {index} of {chunks}, {} of {size} bytes", data.0.len())));
         }
         if self.stored.get(&id).is_some_and(|s| s.size == size && s.crc32 == crc32) {
             return Ok(true);
         }
+        // A member uploads one snapshot at a time: a new one abandons any older partial one.
+        self.partial.retain(|other, _| other.episode != id.episode || *other == id);
         let partial = self.partial.entry(id).or_insert_with(|| Partial {
             chunks,
             size,
@@ -492,24 +503,25 @@ mod tests {
     fn snapshots_are_assembled_checked_served_and_pruned() {
         let dir = std::env::temp_dir().join(format!("autombpo-snapshots-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let mut store = SnapshotStore::open(&dir, 4).unwrap();
-        let bytes: Vec<u8> = (0..10).collect();
+        let mut store = SnapshotStore::open(&dir, 1024).unwrap();
+        let bytes: Vec<u8> = (0..3000u32).map(|i| (i % 251) as u8).collect();
         let crc32 = checksum(&bytes);
         let id = SnapshotId { episode: 1, epoch: 0 };
         let chunk = |index: u32, data: &[u8], crc32| SnapshotChunk {
             id,
             index,
             chunks: 2,
-            size: 10,
+            size: 3000,
             crc32,
             data: Bytes(data.to_vec()),
         };
-        assert_eq!(store.put(chunk(1, &bytes[5..], crc32)), Ok(false));
-        assert_eq!(store.put(chunk(0, &bytes[..5], crc32)), Ok(true));
-        // Served at the store's own chunk size (4): three chunks.
+        assert_eq!(store.put(chunk(1, &bytes[1500..], crc32)), Ok(false));
+        assert_eq!(store.put(chunk(0, &bytes[..1500], crc32)), Ok(true));
+        // Served at the store's own chunk size (1024): three chunks.
         let first = store.get(id, 0).unwrap().unwrap();
-        assert_eq!((first.chunks, first.size, first.crc32, first.data.0.clone()), (3, 10, crc32, vec![0, 1, 2, 3]));
-        assert_eq!(store.get(id, 2).unwrap().unwrap().data.0, vec![8, 9]);
+        assert_eq!((first.chunks, first.size, first.crc32), (3, 3000, crc32));
+        assert_eq!(first.data.0, bytes[..1024]);
+        assert_eq!(store.get(id, 2).unwrap().unwrap().data.0, bytes[2048..]);
         assert!(store.get(id, 3).unwrap().is_none());
         assert_eq!(store.latest(1), Some((id, 3)));
         // A corrupted upload is refused and nothing is stored.
@@ -519,6 +531,13 @@ mod tests {
         c.chunks = 1;
         assert_eq!(store.put(c), Err(ChunkError::Corrupt(bad)));
         assert!(store.latest(2).is_none());
+        // Headers that would make the store allocate for chunks that cannot exist are refused.
+        let mut forged = chunk(0, &bytes, crc32);
+        forged.chunks = u32::MAX;
+        assert!(matches!(store.put(forged), Err(ChunkError::Header(_))));
+        let mut huge = chunk(0, &bytes, crc32);
+        huge.size = MAX_SNAPSHOT_BYTES + 1;
+        assert!(matches!(store.put(huge), Err(ChunkError::Header(_))));
         // Reopened, the store knows what is on disk; older snapshots of a member are pruned.
         for epoch in 1..4 {
             let mut c = chunk(0, &bytes, crc32);
@@ -526,7 +545,7 @@ mod tests {
             c.chunks = 1;
             assert_eq!(store.put(c), Ok(true));
         }
-        let reopened = SnapshotStore::open(&dir, 4).unwrap();
+        let reopened = SnapshotStore::open(&dir, 1024).unwrap();
         assert_eq!(reopened.latest(1).map(|(id, _)| id.epoch), Some(3));
         assert!(!reopened.contains(id) && reopened.contains(SnapshotId { episode: 1, epoch: 2 }));
         std::fs::remove_dir_all(&dir).unwrap();

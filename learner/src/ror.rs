@@ -47,24 +47,28 @@ pub struct Transition {
     pub next_state: Option<Vec<f32>>,
 }
 
-/// The transitions of finished hyper-episodes, per controller, unanswered steps merged.
+/// The transitions of finished hyper-episodes, per controller: from one decision of the
+/// controller to its next, with the rewards in between summed. Hyper-steps the learner did not
+/// answer, and those where the controller's action had no effect (a rollout-only controller
+/// between epoch starts: recorded with no heads), are not decisions of that controller.
 pub fn transitions_of(trajectories: &[&Trajectory], n_controllers: usize) -> Vec<Transition> {
     let mut out = Vec::new();
     for t in trajectories {
-        let answered: Vec<usize> = (0..t.steps.len())
-            .filter(|&i| t.steps[i].answered && t.steps[i].states.len() == n_controllers)
-            .filter(|&i| t.steps[i].actions.len() == n_controllers)
-            .collect();
-        for (k, &i) in answered.iter().enumerate() {
-            let next = answered.get(k + 1).copied();
-            let end = next.unwrap_or(t.steps.len());
-            let reward: f32 = t.steps[i..end].iter().map(|s| s.reward).sum();
-            for c in 0..n_controllers {
+        let well_formed = |s: &autombpo_proto::HyperStep| {
+            s.answered && s.states.len() == n_controllers && s.actions.len() == n_controllers
+        };
+        for c in 0..n_controllers {
+            let decisions: Vec<usize> = (0..t.steps.len())
+                .filter(|&i| well_formed(&t.steps[i]) && !t.steps[i].actions[c].heads.is_empty())
+                .collect();
+            for (k, &i) in decisions.iter().enumerate() {
+                let next = decisions.get(k + 1).copied();
+                let end = next.unwrap_or(t.steps.len());
                 out.push(Transition {
                     controller: c,
                     state: t.steps[i].states[c].0.clone(),
                     heads: t.steps[i].actions[c].heads.clone(),
-                    reward,
+                    reward: t.steps[i..end].iter().map(|s| s.reward).sum(),
                     next_state: next.map(|n| t.steps[n].states[c].0.clone()),
                 });
             }
@@ -304,6 +308,21 @@ mod tests {
         assert_eq!(out.len(), 2);
         assert_eq!((out[0].reward, out[0].next_state.clone()), (3.0, Some(vec![2.0])));
         assert_eq!((out[1].reward, out[1].next_state.clone()), (4.0, None));
+        // Two controllers, the second acting only at the first and last steps (inert between).
+        let two = |heads: Vec<u32>, reward: f32, x: f32| HyperStep {
+            states: vec![F32s(vec![x]), F32s(vec![x])],
+            actions: vec![ControllerAction { heads: vec![0], logp: -1.0 }, ControllerAction { heads, logp: -1.0 }],
+            ..step(true, reward, x)
+        };
+        let t = trajectory(vec![two(vec![1], 1.0, 0.0), two(vec![], 2.0, 1.0), two(vec![2], 4.0, 2.0)]);
+        let out = transitions_of(&[&t], 2);
+        let second: Vec<&Transition> = out.iter().filter(|t| t.controller == 1).collect();
+        assert_eq!(out.iter().filter(|t| t.controller == 0).count(), 3);
+        assert_eq!(second.len(), 2);
+        assert_eq!(
+            (second[0].reward, second[0].next_state.clone(), second[0].heads.clone()),
+            (3.0, Some(vec![2.0]), vec![1])
+        );
     }
 
     #[test]

@@ -63,6 +63,8 @@ struct Shared {
     population: Option<Population>,
     /// Workers' snapshots: PBT exchanges and checkpoints of long runs.
     snapshots: SnapshotStore,
+    /// When PBT last warned that members wait for members no slot has taken.
+    starved_warning: Option<std::time::Instant>,
     run_state: RunState,
     workers: BTreeSet<String>,
     stage_running: bool,
@@ -171,6 +173,7 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
             coordinator,
             population,
             snapshots,
+            starved_warning: None,
             run_state,
             workers: BTreeSet::new(),
             stage_running: false,
@@ -465,7 +468,17 @@ async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
             );
         }
         let Some(population) = shared.population.as_mut() else { return not_pbt(&query) };
-        population.report(&report).map(|reply| (reply, population.to_json()))
+        let outcome = population.report(&report).map(|reply| (reply, population.to_json()));
+        let (pending, running, _) = shared.coordinator.counts();
+        let waiting = matches!(outcome, Ok((PbtReply::Wait { .. }, _)));
+        if waiting && pending > 0 && shared.starved_warning.is_none_or(|t| t.elapsed() > Duration::from_secs(30)) {
+            shared.starved_warning = Some(std::time::Instant::now());
+            warn!(
+                pending,
+                running, "PBT members wait for members no worker slot has taken: give the run one slot per member"
+            );
+        }
+        outcome
     };
     match outcome {
         Ok((reply, state)) => {
@@ -569,12 +582,26 @@ fn maybe_finish_stage(ctx: &Arc<Ctx>) {
     let ctx = ctx.clone();
     tokio::spawn(async move {
         if let Err(e) = finish_stage(&ctx).await {
-            warn!(error = %e, "stage end failed; it is retried at the next submission or restart");
+            warn!(error = %e, "stage end failed; retrying in {STAGE_RETRY:?}");
+            tokio::time::sleep(STAGE_RETRY).await;
         }
         lock(&ctx).stage_running = false;
         maybe_finish_stage(&ctx);
     });
 }
+
+/// Whether a recorded decision fits controller `c` of this run (a malformed trajectory must not
+/// stop the run's training; its bad steps are left out).
+fn fits_controller(config: &RunConfig, c: usize, state: &[f32], heads: &[u32]) -> bool {
+    let Some(knobs) = config.hyper.controllers.get(c) else { return false };
+    state.len() == config.hyper.state_dim()
+        && state.iter().all(|x| x.is_finite())
+        && heads.len() == knobs.len()
+        && heads.iter().zip(knobs).all(|(&h, k)| (h as usize) < k.n_actions())
+}
+
+/// A stage end that failed (a full disk, say) is retried after this long.
+const STAGE_RETRY: Duration = Duration::from_secs(5);
 
 fn start_linger(ctx: &Arc<Ctx>) {
     let ctx = ctx.clone();
@@ -659,11 +686,17 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
             let minibatch = config.learner.minibatch_size as usize;
             stats = match config.learner.algorithm {
                 Algorithm::Ppo => {
-                    let samples = samples_of(&refs, n_controllers);
+                    let mut samples = samples_of(&refs, n_controllers);
+                    samples.retain(|s| fits_controller(config, s.controller, &s.state, &s.heads));
                     call_policy(ctx, |done| PolicyMsg::Update { samples, steps, minibatch, done }).await?
                 }
                 Algorithm::Ror => {
-                    let transitions = transitions_of(&refs, n_controllers);
+                    let mut transitions = transitions_of(&refs, n_controllers);
+                    transitions.retain(|t| {
+                        fits_controller(config, t.controller, &t.state, &t.heads)
+                            && t.next_state.as_ref().is_none_or(|s| fits_controller(config, t.controller, s, &t.heads))
+                            && t.reward.is_finite()
+                    });
                     call_policy(ctx, |done| PolicyMsg::TdUpdate { transitions, steps, minibatch, done }).await?
                 }
             };

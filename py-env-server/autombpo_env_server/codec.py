@@ -515,10 +515,32 @@ class EnvResetReply(Message):
     obs: np.ndarray
 
 
+# The step messages are decoded/encoded once per env per step, so they have hand-fused
+# fast paths (one struct call instead of one per field).  Each handles only the well-formed,
+# common case and otherwise defers to the generic layout code, which produces the errors;
+# test_codec checks both paths give the same bytes and the same errors.
+_STEP_HEAD = struct.Struct("<QQ")  # u64 handle, u64 F32s byte length
+_STEP_TAIL = struct.Struct("<f??")  # reward, terminated, truncated
+_F4 = np.dtype("<f4")
+
+
 @_message(Kind.EnvStepRequest, [("handle", U64), ("action", F32S)])
 class EnvStepRequest(Message):
     handle: int
     action: np.ndarray
+
+    @classmethod
+    def _read_body(cls, r: _Reader) -> EnvStepRequest:
+        pos = r.pos
+        if r.end - pos >= _STEP_HEAD.size:
+            handle, nbytes = _STEP_HEAD.unpack_from(r.buf, pos)
+            start = pos + _STEP_HEAD.size
+            if nbytes % 4 == 0 and nbytes <= r.end - start:
+                r.pos = start + nbytes
+                if nbytes == 0:
+                    return cls(handle, _F32s._EMPTY)
+                return cls(handle, np.frombuffer(r.buf, dtype=_F4, count=nbytes // 4, offset=start))
+        return super()._read_body(r)  # type: ignore[return-value]
 
 
 @_message(
@@ -531,6 +553,23 @@ class EnvStepReply(Message):
     reward: float
     terminated: bool
     truncated: bool
+
+    def _write_body(self, out: bytearray) -> None:
+        obs, handle, reward = self.obs, self.handle, self.reward
+        if type(handle) is int and type(reward) is float and type(obs) is np.ndarray and obs.dtype == _F4 and obs.ndim == 1:
+            b = obs.tobytes()
+            try:
+                # Both packed before anything is appended, so a failure leaves `out` untouched.
+                head = _STEP_HEAD.pack(handle, len(b))
+                tail = _STEP_TAIL.pack(reward, self.terminated, self.truncated)
+            except (struct.error, OverflowError):
+                pass  # out of range: the generic path raises the EncodeError
+            else:
+                out += head
+                out += b
+                out += tail
+                return
+        super()._write_body(out)
 
 
 @_message(Kind.EnvStepManyRequest, [("steps", _Vec(_Struct(EnvStepRequest)))])

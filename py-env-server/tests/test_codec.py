@@ -277,3 +277,55 @@ def test_encode_rejects_values_that_do_not_fit():
         EnvStepManyReply([EnvCloseReply(1)]).encode()
     with pytest.raises(EncodeError):
         EnvMakeRequest("c", b"bytes", None).encode()
+
+
+def _outcome(read, cls, buf):
+    """What reading one ``cls`` body from ``buf`` gives: the fields and the end offset, or the error."""
+    r = codec._Reader(buf, 0)
+    try:
+        msg = read(cls, r)
+    except DecodeError as e:
+        return ("error", e.code, e.message)
+    return ("ok", msg.handle, msg.action.tobytes(), msg.action.dtype.str, r.pos)
+
+
+def test_step_request_fast_decode_matches_the_generic_layout():
+    generic = codec.Message._read_body.__func__
+    fast = EnvStepRequest._read_body.__func__
+    rng = np.random.default_rng(7)
+    bodies = [EnvStepRequest(h, a).encode()[codec.HEADER_SIZE :] for h, a in [(0, f32s()), (U64_MAX, f32s(1, -2, np.nan))]]
+    bodies += [b[:n] for b in list(bodies) for n in range(len(bodies[0]) + 13)]
+    bodies += [struct.pack("<QQ", 1, n) + b"\x00" * k for n in (1, 3, 4, 8, U64_MAX) for k in (0, 4, 8)]
+    for _ in range(2000):
+        f = bytearray(bodies[int(rng.integers(2))] + rng.bytes(int(rng.integers(0, 6))))
+        f[int(rng.integers(len(f)))] = int(rng.integers(256))
+        bodies.append(bytes(f))
+    for body in bodies:
+        assert _outcome(fast, EnvStepRequest, body) == _outcome(generic, EnvStepRequest, body), body.hex()
+    # The fast path is the one decode() takes, and it keeps the zero-copy read-only view.
+    action = decode(EnvStepRequest(1, f32s(0.5, 2)).encode()).action
+    assert action.base is not None and not action.flags.writeable
+
+
+def test_step_reply_fast_encode_matches_the_generic_layout():
+    generic = codec.Message._write_body
+    replies = [
+        EnvStepReply(0, f32s(), 0.0, False, False),
+        EnvStepReply(U64_MAX, f32s(*range(11)), -1.5, True, False),
+        EnvStepReply(3, f32s(np.nan, np.inf), np.nan, np.bool_(True), np.bool_(True)),
+        EnvStepReply(3, f32s(1.0), 3.4e38, 1, 0),
+        EnvStepReply(4, np.arange(6, dtype=np.float32)[::2], -np.inf, False, True),  # not contiguous
+        EnvStepReply(5, np.arange(3, dtype=np.float64), 1.0, False, False),  # not float32: generic path
+        EnvStepReply(np.uint64(6), [1.0, 2.0], np.float32(0.5), False, False),  # not the common types
+    ]
+    for msg in replies:
+        fast_out, generic_out = bytearray(), bytearray()
+        msg._write_body(fast_out)
+        generic(msg, generic_out)
+        assert fast_out == generic_out, msg
+    for bad in (EnvStepReply(-1, f32s(), 0.0, False, False), EnvStepReply(2**64, f32s(), 0.0, False, False), EnvStepReply(1, f32s(), 1e300, False, False)):
+        out = bytearray()
+        with pytest.raises(EncodeError):
+            bad._write_body(out)
+        with pytest.raises(EncodeError):
+            generic(bad, bytearray())

@@ -300,3 +300,45 @@ fn a_long_plain_mbpo_run_resumes_from_its_snapshot_after_its_worker_dies() {
     assert_eq!(counted[0].epoch_returns.len(), 4);
     assert!(!stored(3) && std::fs::read_dir(&snapshots).unwrap().next().is_none(), "a finished run's snapshots go");
 }
+
+#[test]
+fn ror_learns_the_schedule_on_the_same_hyper_mdp_and_resumes_with_its_replay() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    let logs = TempDir::new("ror");
+    let port = free_port();
+    let _hub = router(port);
+    let hub = endpoint(port);
+    let _env = spawn_env_server("envRor", &hub, logs.path());
+    let run_dir = smoke_run_dir(&logs.path().join("run"));
+    let dir = run_dir.to_string_lossy().into_owned();
+    let ror = [
+        "--set",
+        r#"learner.algorithm="ror""#,
+        "--set",
+        "learner.total_episodes=2",
+        "--set",
+        "learner.episodes_per_stage=1",
+    ];
+    let mut first_args = vec!["train", "--preset", "smoke", "--run-dir", &dir];
+    first_args.extend(ror);
+    let mut first = learner(logs.path(), "ror1", &first_args, &hub, "s6");
+    let mut w = worker(logs.path(), "w-ror", &hub, "s6", 1);
+    let stages = || std::fs::read_to_string(run_dir.join("stages.jsonl")).unwrap_or_default().lines().count();
+    wait_until(Duration::from_secs(300), "RoR's first stage", || stages() == 1);
+    first.kill();
+    let mut second = learner(logs.path(), "ror2", &["train", "--resume", &dir], &hub, "s6");
+    finish(&mut w, Duration::from_secs(300));
+    finish(&mut second, Duration::from_secs(60));
+
+    let log = plain(&second.log_text());
+    let line = log.lines().find(|l| l.contains("RoR replay memory refilled")).unwrap_or_else(|| panic!("{log}"));
+    assert_eq!(field(line, "episodes"), Some("1"), "{line}");
+    assert_eq!(stages(), 2);
+    let state = read_json(&run_dir.join("state.json"));
+    assert_eq!((state["finished"].as_bool(), state["policy_version"].as_u64()), (Some(true), Some(2)));
+    let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    assert!(config.contains(r#"algorithm = "ror""#), "the resumed run is still RoR:\n{config}");
+    // The first episode ran before the restart: the value learner answered every hyper-step.
+    let first_episode = trajectories(&run_dir).into_iter().find(|t| t.complete && t.episode == 0).unwrap();
+    assert!(first_episode.steps.iter().all(|s| s.answered));
+}

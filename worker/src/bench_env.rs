@@ -8,11 +8,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use autombpo_proto::{EnvStatusReply, EnvStatusRequest};
 use serde::Serialize;
 
 use crate::env_client::{EnvClient, RemoteEnv, RemoteEnvSet};
 use crate::mbpo::{Env, EnvSet};
-use crate::net::open_session;
+use crate::net::{open_session, query};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchEnvArgs {
@@ -40,6 +41,18 @@ struct Figure {
     env: String,
     steps_per_sec: f64,
     ratio_to_in_process: f64,
+    /// Time per step beyond the in-process loop's, in µs: what the server path adds.
+    added_us_per_step: f64,
+    rounds: usize,
+}
+
+/// The floor under every figure: one status query (a 4-byte request, a
+/// ~40-byte reply, no env work) through the same session and server.
+#[derive(Debug, Serialize)]
+struct RoundTrip {
+    figure: &'static str,
+    env: String,
+    us_per_query: f64,
     rounds: usize,
 }
 
@@ -108,6 +121,15 @@ fn many(set: &mut RemoteEnvSet, steps: usize) -> anyhow::Result<f64> {
     Ok((calls * n) as f64 / started.elapsed().as_secs_f64())
 }
 
+fn round_trip(session: &zenoh::Session, server: &str, queries: usize) -> anyhow::Result<f64> {
+    let key = autombpo_proto::keys::env::status(server);
+    let started = Instant::now();
+    for _ in 0..queries {
+        query::<_, EnvStatusReply>(session, &key, &EnvStatusRequest {}, Duration::from_secs(10))?;
+    }
+    Ok(started.elapsed().as_secs_f64() * 1e6 / queries as f64)
+}
+
 fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
     xs.get(xs.len() / 2).copied().unwrap_or(f64::NAN)
@@ -120,9 +142,11 @@ pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
     for name in &args.envs {
         let mut env = RemoteEnv::make(Arc::clone(&client), name)?;
         let mut set = RemoteEnvSet::make(Arc::clone(&client), name, args.many, &env.spec().clone())?;
-        let (mut local, mut one, mut batch) = (Vec::new(), Vec::new(), Vec::new());
+        let server = env.server().context("env not placed")?.to_string();
+        let (mut local, mut one, mut batch, mut trip) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..args.rounds {
             local.push(in_process(&args.python, name, args.steps)?);
+            trip.push(round_trip(&session, &server, args.steps)?);
             one.push(single(&mut env, args.steps)?);
             batch.push(many(&mut set, args.steps)?);
         }
@@ -137,10 +161,18 @@ pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
                 env: name.clone(),
                 steps_per_sec: rate,
                 ratio_to_in_process: rate / reference,
+                added_us_per_step: 1e6 / rate - 1e6 / reference,
                 rounds: args.rounds,
             };
             println!("{}", serde_json::to_string(&figure)?);
         }
+        let trip = RoundTrip {
+            figure: "status_round_trip",
+            env: name.clone(),
+            us_per_query: median(trip),
+            rounds: args.rounds,
+        };
+        println!("{}", serde_json::to_string(&trip)?);
     }
     let _ = session.close();
     Ok(())

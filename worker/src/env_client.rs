@@ -16,7 +16,7 @@ use tracing::{info, warn};
 use zenoh::Wait;
 
 use crate::mbpo::{Env, EnvSet, EnvSpec, Error, Result, Transition};
-use crate::net::{query, QueryError};
+use crate::net::{query, send, QueryError};
 
 /// Shared by all remote envs of a worker slot.
 pub struct EnvClient {
@@ -333,15 +333,26 @@ impl EnvSet for RemoteEnvSet {
             self.client.failovers.fetch_add(1, Ordering::Relaxed);
         }
         let server = self.server.clone().unwrap_or_default();
+        let key = keys::env::reset(&server);
+        // All resets go out before any reply is read: one round trip for the set
+        // rather than one per env (each env has its own handle and seed, so the
+        // order the server runs them in does not matter).
+        let sent: std::result::Result<Vec<_>, QueryError> = self
+            .handles
+            .iter()
+            .enumerate()
+            .map(|(i, &handle)| {
+                let request = EnvResetRequest { handle, seed: seed.map(|s| s.wrapping_add(i as u64)) };
+                send::<_, EnvResetReply>(&self.client.session, &key, &request, self.client.timeout)
+            })
+            .collect();
+        let pending = match sent {
+            Ok(pending) => pending,
+            Err(e) => return Err(self.lose(e)),
+        };
         let mut out = Vec::with_capacity(self.n);
-        for (i, handle) in self.handles.clone().into_iter().enumerate() {
-            let request = EnvResetRequest { handle, seed: seed.map(|s| s.wrapping_add(i as u64)) };
-            match query::<_, EnvResetReply>(
-                &self.client.session,
-                &keys::env::reset(&server),
-                &request,
-                self.client.timeout,
-            ) {
+        for p in pending {
+            match p.wait() {
                 Ok(reply) => {
                     self.spec.check_obs(&reply.obs.0)?;
                     out.push(reply.obs.0);

@@ -333,6 +333,13 @@ pub fn epoch_record(record: MetricsRecord, stats: &EpochStats) -> MetricsRecord 
         .value("perf/sac_updates_per_sec", stats.sac_updates_per_sec)
         .value("perf/env_steps_per_sec", stats.env_steps_per_sec)
         .value("perf/epoch_seconds", stats.seconds)
+        .value("perf/scheduler_seconds", stats.time.scheduler)
+        .value("perf/model_training_seconds", stats.time.model_training)
+        .value("perf/rollout_seconds", stats.time.rollouts)
+        .value("perf/acting_seconds", stats.time.acting)
+        .value("perf/env_seconds", stats.time.env)
+        .value("perf/sac_seconds", stats.time.sac)
+        .value("perf/evaluation_seconds", stats.time.evaluation)
         .value("charts/failovers", stats.failovers as f64);
     if let Some(loss) = stats.model_loss {
         record = record.value("losses/model", loss);

@@ -3,11 +3,13 @@
 //! The MBPO loop is synchronous (libtorch on the calling thread), so the
 //! worker talks to Zenoh through its blocking API.
 
+use std::marker::PhantomData;
 use std::time::Duration;
 
 use autombpo_proto::codec::{self, Message};
 use autombpo_proto::connect::ZenohArgs;
 use autombpo_proto::ErrorReply;
+use zenoh::query::ConsolidationMode;
 use zenoh::Wait;
 
 /// Why a query produced no usable reply.
@@ -33,6 +35,57 @@ impl QueryError {
     }
 }
 
+/// A query on the wire whose reply has not been read yet: several can be in
+/// flight at once, so a caller with many envs on one server pays one round
+/// trip instead of one per env.
+pub struct Pending<R> {
+    key: String,
+    timeout: Duration,
+    replies: zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
+    reply: PhantomData<fn() -> R>,
+}
+
+/// Sends `request` to `key` without waiting; [`Pending::wait`] reads the reply.
+pub fn send<Q: Message, R: Message>(
+    session: &zenoh::Session,
+    key: &str,
+    request: &Q,
+    timeout: Duration,
+) -> Result<Pending<R>, QueryError> {
+    let replies = session
+        .get(key)
+        .payload(codec::encode(request))
+        // Every key here has one queryable answering once. The default (`Latest`)
+        // consolidation holds that reply back until the query is finalised, which
+        // costs an extra message and wakeup per query; `None` hands it over as
+        // soon as it arrives.
+        .consolidation(ConsolidationMode::None)
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| QueryError::Zenoh { key: key.into(), message: e.to_string() })?;
+    Ok(Pending { key: key.into(), timeout, replies, reply: PhantomData })
+}
+
+impl<R: Message> Pending<R> {
+    /// Blocks for the first reply and decodes it as `R` (or its error reply).
+    pub fn wait(self) -> Result<R, QueryError> {
+        let Pending { key, timeout, replies, .. } = self;
+        let reply = match replies.recv() {
+            Ok(reply) => reply,
+            Err(_) => return Err(QueryError::NoReply { key, timeout }),
+        };
+        let sample = match reply.result() {
+            Ok(sample) => sample,
+            Err(e) => return Err(QueryError::Zenoh { key, message: format!("{e:?}") }),
+        };
+        match codec::decode_reply::<R>(&sample.payload().to_bytes()) {
+            Ok(Ok(message)) => Ok(message),
+            Ok(Err(reply)) => Err(QueryError::Refused { key, reply }),
+            Err(e) => Err(QueryError::Decode { key, message: e.to_string() }),
+        }
+    }
+}
+
 /// Sends `request` to `key` and decodes the first reply as `R` (or its error reply).
 pub fn query<Q: Message, R: Message>(
     session: &zenoh::Session,
@@ -40,19 +93,7 @@ pub fn query<Q: Message, R: Message>(
     request: &Q,
     timeout: Duration,
 ) -> Result<R, QueryError> {
-    let replies = session
-        .get(key)
-        .payload(codec::encode(request))
-        .timeout(timeout)
-        .wait()
-        .map_err(|e| QueryError::Zenoh { key: key.into(), message: e.to_string() })?;
-    let reply = replies.recv().map_err(|_| QueryError::NoReply { key: key.into(), timeout })?;
-    let sample = reply.result().map_err(|e| QueryError::Zenoh { key: key.into(), message: format!("{e:?}") })?;
-    match codec::decode_reply::<R>(&sample.payload().to_bytes()) {
-        Ok(Ok(message)) => Ok(message),
-        Ok(Err(reply)) => Err(QueryError::Refused { key: key.into(), reply }),
-        Err(e) => Err(QueryError::Decode { key: key.into(), message: e.to_string() }),
-    }
+    send(session, key, request, timeout)?.wait()
 }
 
 /// Opens a session from the shared connection arguments.

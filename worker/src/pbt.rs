@@ -146,7 +146,8 @@ impl SnapshotLink {
         if chunks == 0 || first.index != 0 || size > usize::MAX as u64 {
             return Err(corrupt(format!("chunk header: index {} of {chunks}, {size} bytes", first.index)));
         }
-        let mut bytes = Vec::with_capacity(size.min(1 << 32) as usize);
+        // The announced size is the peer's word: grow towards it rather than trusting it.
+        let mut bytes = Vec::with_capacity(size.min(64 << 20) as usize);
         bytes.extend_from_slice(&first.data.0);
         for index in 1..chunks {
             match self.ask(&SnapshotRequest::Get { id, index }, id, index)? {

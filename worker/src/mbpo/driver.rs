@@ -104,6 +104,22 @@ pub struct EpochStats {
     /// Lost envs recovered from this epoch (training and evaluation).
     pub failovers: u32,
     pub seconds: f64,
+    /// Where the epoch's time went (seconds): the scheduler (hyper-state, controller queries),
+    /// model training, model rollouts, acting, real env steps (the env server round trips
+    /// included), SAC updates, evaluation.
+    pub time: EpochTime,
+}
+
+/// Seconds spent in each part of an epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EpochTime {
+    pub scheduler: f64,
+    pub model_training: f64,
+    pub rollouts: f64,
+    pub acting: f64,
+    pub env: f64,
+    pub sac: f64,
+    pub evaluation: f64,
 }
 
 /// Decides the knobs during a run. Called from the driver's thread, between real steps.
@@ -192,6 +208,7 @@ struct Tally {
     episodes: u32,
     episode_returns: f64,
     failovers: u32,
+    time: EpochTime,
 }
 
 /// The real-env side of a run: the env, its episode, counters.
@@ -328,23 +345,34 @@ pub fn run_from(
                 n_epochs,
                 epoch_length: mbpo.epoch_length,
             };
+            let mut clock = Instant::now();
+            let mut lap = |slot: &mut f64| {
+                let now = Instant::now();
+                *slot += (now - clock).as_secs_f64();
+                clock = now;
+            };
             let decision = scheduler.before_step(&ctx, agent, &mut knobs)?;
             knobs.check()?;
             if t == 0 {
                 agent.set_rollout_length(knobs.rollout_length)?;
             }
+            lap(&mut tally.time.scheduler);
             if decision.train_model {
                 match agent.train_model() {
                     Ok(_) => tally.model_trainings += 1,
                     Err(Error::NotEnoughData { have, .. }) => tracing::debug!(have, "too little real data to train on"),
                     Err(e) => return Err(e),
                 }
+                lap(&mut tally.time.model_training);
             }
             if t.is_multiple_of(mbpo.rollout_every) && agent.model_trained() {
                 tally.rollout_transitions += agent.rollout()?.transitions as u64;
+                lap(&mut tally.time.rollouts);
             }
             let (action, logp) = agent.act(&real.episode.obs)?;
+            lap(&mut tally.time.acting);
             real.step(agent, &action, logp, &mut tally)?;
+            lap(&mut tally.time.env);
             let update_start = Instant::now();
             for _ in 0..knobs.policy_updates {
                 let s = agent.update_policy(knobs.real_ratio)?;
@@ -355,10 +383,13 @@ pub fn run_from(
             }
             tally.update_secs += update_start.elapsed().as_secs_f64();
         }
+        tally.time.sac = tally.update_secs;
         let train_secs = epoch_start.elapsed().as_secs_f64();
         let eval_seed = seed.wrapping_add(1 + epoch as u64 * 1000);
         let mut eval_failovers = 0;
+        let eval_start = Instant::now();
         let eval_return = evaluate(agent, eval_envs, eval_episodes, eval_seed, &mut eval_failovers)?;
+        tally.time.evaluation = eval_start.elapsed().as_secs_f64();
         tally.failovers += eval_failovers;
         real.failovers += eval_failovers;
         let per_update = |x: f64| x / tally.updates.max(1) as f64;
@@ -381,6 +412,7 @@ pub fn run_from(
             train_return: (tally.episodes > 0).then(|| tally.episode_returns / tally.episodes as f64),
             failovers: tally.failovers,
             seconds: epoch_start.elapsed().as_secs_f64(),
+            time: tally.time,
         };
         tracing::info!(
             epoch,
@@ -396,6 +428,7 @@ pub fn run_from(
             sac_updates_per_sec = stats.sac_updates_per_sec,
             env_steps_per_sec = stats.env_steps_per_sec,
             seconds = stats.seconds,
+            time = ?stats.time,
             "epoch done"
         );
         scheduler.after_epoch(epoch, eval_return, &stats)?;

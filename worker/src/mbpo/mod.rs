@@ -28,7 +28,9 @@ pub mod trainer;
 
 pub use agent::Agent;
 pub use compute::Compute;
-pub use driver::{run, run_from, EpochStats, FixedScheduler, Knobs, RunSummary, Scheduler, StepContext, StepDecision};
+pub use driver::{
+    run, run_from, EpochStats, EpochTime, FixedScheduler, Knobs, RunSummary, Scheduler, StepContext, StepDecision,
+};
 pub use env::{Env, EnvSet, EnvSpec, LocalEnvSet, Transition};
 pub use error::{Error, Result};
 pub use snapshot::AgentState;

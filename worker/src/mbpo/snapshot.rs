@@ -89,13 +89,16 @@ impl AgentState {
     pub fn tensor(&self, name: &str, device: Device) -> Result<Tensor> {
         let stored = self.stored(name)?;
         let n: i64 = stored.shape.iter().product();
-        if n < 0 || n as usize != stored.values.len() {
+        if stored.shape.iter().any(|&d| d < 0) || n as usize != stored.values.len() {
             return Err(Error::invalid(
                 "snapshot",
                 format!("tensor {name}: shape {:?} and {} values", stored.shape, stored.values.len()),
             ));
         }
-        Ok(Tensor::from_slice(stored.values.as_slice()).view(stored.shape.as_slice()).to_kind(KIND).to_device(device))
+        Ok(Tensor::from_slice(stored.values.as_slice())
+            .f_view(stored.shape.as_slice())?
+            .f_to_kind(KIND)?
+            .f_to_device(device)?)
     }
 
     /// Copies the stored tensor `name` into `into`, which must have the stored shape.
@@ -161,6 +164,11 @@ mod tests {
         assert!(back.copy_into("w", &other).unwrap_err().to_string().contains("shape"));
         assert!(back.int("missing").is_err());
         assert!(AgentState::from_bytes(&[1, 2, 3]).is_err());
+        let mut forged = s.clone();
+        forged.tensors.get_mut("w").unwrap().shape = vec![-2, -3];
+        assert!(forged.tensor("w", Device::Cpu).is_err(), "negative dims are an error, not a panic");
+        forged.tensors.get_mut("w").unwrap().shape = vec![4, 2];
+        assert!(forged.tensor("w", Device::Cpu).is_err());
         let mut future = s.clone();
         future.format = STATE_FORMAT + 1;
         assert!(AgentState::from_bytes(&future.to_bytes()).unwrap_err().to_string().contains("format"));

@@ -1,0 +1,110 @@
+"""Writes the `make bench` section of BENCHMARKS.md from one run's JSON lines.
+
+    python3 scripts/bench_table.py RESULTS.jsonl BENCHMARKS.md "MACHINE" "COMMAND"
+
+The section sits between `<!-- make-bench:begin -->` and `<!-- make-bench:end -->` and is
+replaced whole on every run; the rest of the file is left as it is.
+"""
+
+import datetime
+import json
+import re
+import sys
+
+HOT_LOOPS = {
+    "sac-update": "SAC update (batch 256, 256×256)",
+    "ensemble-train": "ensemble training step (7×4×200, batch 256)",
+    "rollout": "rollout of 100 000 states, k = 1",
+}
+
+
+def fmt_ratio(ratio, target, higher_is_better=True):
+    ok = ratio >= target if higher_is_better else ratio <= target
+    text = f"{ratio:.2f}×"
+    return text if ok else f"**{text}** (misses)"
+
+
+def main():
+    results, path, machine, command = sys.argv[1:5]
+    lines = [json.loads(l) for l in open(results) if l.startswith("{")]
+    rows = []
+    extra = []
+    for r in lines:
+        fig = r.get("figure")
+        if fig in HOT_LOOPS:
+            rows.append((HOT_LOOPS[fig], f"{r['rust_ms']:.2f} ms", f"{r['mbrl_ms']:.2f} ms (mbrl-lib)",
+                         fmt_ratio(r["rust_speedup"], 1.5), "≥ 1.5×"))
+    epoch = {r["side"]: r for r in lines if r.get("figure") == "mbpo_epoch"}
+    if "rust" in epoch:
+        ours = epoch["rust"]
+        peer = epoch.get("mbrl")
+        peer_text = f"{peer['epoch_seconds']:.1f} s (mbrl-lib, in-process env)" if peer else "not measured"
+        ratio = fmt_ratio(peer["epoch_seconds"] / ours["epoch_seconds"], 1.5) if peer else "-"
+        rows.append(("paper-hopper MBPO epoch, end to end", f"{ours['epoch_seconds']:.1f} s", peer_text, ratio, "≥ 1.5×"))
+    envs = {}
+    for r in lines:
+        if "steps_per_sec" in r and "env" in r:
+            envs.setdefault(r["env"], {})[r["figure"]] = r
+    for env, figs in envs.items():
+        ref = figs.get("in_process_python")
+        for fig, r in figs.items():
+            if fig == "in_process_python":
+                continue
+            target = 0.9 if fig.startswith("server_step_many") else None
+            ratio = f"{r['ratio_to_in_process']:.2f}×"
+            if target is not None:
+                ratio = fmt_ratio(r["ratio_to_in_process"], target)
+            label = "one step per query" if fig == "server_step" else f"step-many ({fig.rsplit('_', 1)[-1]} envs)"
+            rows.append((f"{env} env steps/s through the env server, {label}", f"{r['steps_per_sec']:.0f}/s",
+                         f"{ref['steps_per_sec']:.0f}/s (in-process Python loop)" if ref else "-", ratio,
+                         "≥ 0.9×" if target else "-"))
+    for r in lines:
+        if r.get("figure") == "learner_act_latency":
+            ok = r["p99_ms"] < 5.0
+            p99 = f"{r['p99_ms']:.2f} ms" if ok else f"**{r['p99_ms']:.2f} ms** (misses)"
+            rows.append((f"learner act latency, {r['workers']} simulated workers every {r['interval_ms']:.0f} ms",
+                         f"p50 {r['p50_ms']:.2f} ms, p99 {p99}", "-", "-", "p99 < 5 ms"))
+    if "rust" in epoch:
+        ours = epoch["rust"]
+        parts = ours.get("parts", {})
+        total = ours["epoch_seconds"]
+        extra.append("\n### Where one paper-hopper epoch's time goes (this project)\n")
+        extra.append("| part | seconds | share |\n| --- | --- | --- |")
+        for name, secs in sorted(parts.items(), key=lambda kv: -kv[1]):
+            extra.append(f"| {name.replace('_seconds', '').replace('_', ' ')} | {secs:.1f} | {100 * secs / total:.0f} % |")
+        if "mbrl" in epoch and epoch["mbrl"].get("parts"):
+            extra.append("\nmbrl-lib's epoch, same parts: " + ", ".join(
+                f"{k.replace('_seconds', '').replace('_', ' ')} {v:.1f} s" for k, v in epoch["mbrl"]["parts"].items()))
+        mem = ours.get("peak_rss_mib", {})
+        if mem:
+            extra.append("\n### Peak resident memory of each process (same epoch)\n")
+            extra.append("| process | peak RSS |\n| --- | --- |")
+            for name, mib in mem.items():
+                extra.append(f"| {name.replace('_', ' ')} | {mib} MiB |")
+    day = datetime.date.today().isoformat()
+    section = [
+        "<!-- make-bench:begin -->",
+        "## `make bench` (one interleaved run)",
+        "",
+        f"`{command}`, {day}, {machine}. Every row's two sides ran in this one run, alternating where",
+        "a figure has rounds; ratios are the peer's time over this project's (higher is better).",
+        "",
+        "| figure | this project | peer | ratio | target |",
+        "| --- | --- | --- | --- | --- |",
+        *[f"| {' | '.join(row)} |" for row in rows],
+        *extra,
+        "<!-- make-bench:end -->",
+    ]
+    text = open(path).read()
+    block = "\n".join(section) + "\n"
+    pattern = re.compile(r"<!-- make-bench:begin -->.*?<!-- make-bench:end -->\n?", re.S)
+    if pattern.search(text):
+        text = pattern.sub(lambda _: block, text)
+    else:
+        head, sep, rest = text.partition("\n## ")
+        text = head.rstrip("\n") + "\n\n" + block + ("\n## " + rest if sep else "")
+    open(path, "w").write(text)
+
+
+if __name__ == "__main__":
+    main()

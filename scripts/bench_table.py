@@ -33,14 +33,16 @@ def main():
         fig = r.get("figure")
         if fig in HOT_LOOPS:
             rows.append((HOT_LOOPS[fig], f"{r['rust_ms']:.2f} ms", f"{r['mbrl_ms']:.2f} ms (mbrl-lib)",
-                         fmt_ratio(r["rust_speedup"], 1.5), "≥ 1.5×"))
+                         fmt_ratio(r["rust_speedup"], 1.5), "≥ 1.5×",
+                         f"`compare.py --threads {r['threads']} --rounds {r['rounds']}`"))
     epoch = {r["side"]: r for r in lines if r.get("figure") == "mbpo_epoch"}
     if "rust" in epoch:
         ours = epoch["rust"]
         peer = epoch.get("mbrl")
         peer_text = f"{peer['epoch_seconds']:.1f} s (mbrl-lib, in-process env)" if peer else "not measured"
         ratio = fmt_ratio(peer["epoch_seconds"] / ours["epoch_seconds"], 1.5) if peer else "-"
-        rows.append(("paper-hopper MBPO epoch, end to end", f"{ours['epoch_seconds']:.1f} s", peer_text, ratio, "≥ 1.5×"))
+        rows.append(("paper-hopper MBPO epoch, end to end", f"{ours['epoch_seconds']:.1f} s", peer_text, ratio, "≥ 1.5×",
+                     f"`scripts/bench_epoch.sh {ours['threads']}`, `mbpo_epoch_peer.py --threads {ours['threads']}`"))
     envs = {}
     for r in lines:
         if "steps_per_sec" in r and "env" in r:
@@ -57,13 +59,14 @@ def main():
             label = "one step per query" if fig == "server_step" else f"step-many ({fig.rsplit('_', 1)[-1]} envs)"
             rows.append((f"{env} env steps/s through the env server, {label}", f"{r['steps_per_sec']:.0f}/s",
                          f"{ref['steps_per_sec']:.0f}/s (in-process Python loop)" if ref else "-", ratio,
-                         "≥ 0.9×" if target else "-"))
+                         "≥ 0.9×" if target else "-", f"`autombpo-worker bench-env --rounds {r.get('rounds', '?')}`"))
     for r in lines:
         if r.get("figure") == "learner_act_latency":
             ok = r["p99_ms"] < 5.0
             p99 = f"{r['p99_ms']:.2f} ms" if ok else f"**{r['p99_ms']:.2f} ms** (misses)"
             rows.append((f"learner act latency, {r['workers']} simulated workers every {r['interval_ms']:.0f} ms",
-                         f"p50 {r['p50_ms']:.2f} ms, p99 {p99}", "-", "-", "p99 < 5 ms"))
+                         f"p50 {r['p50_ms']:.2f} ms, p99 {p99}", "-", "-", "p99 < 5 ms",
+                         f"`autombpo-learner bench-act --workers {r['workers']} --requests {r['requests']}`"))
     if "rust" in epoch:
         ours = epoch["rust"]
         parts = ours.get("parts", {})
@@ -82,16 +85,18 @@ def main():
             for name, mib in mem.items():
                 extra.append(f"| {name.replace('_', ' ')} | {mib} MiB |")
     day = datetime.date.today().isoformat()
+    short_machine = machine.split(",")[0] + ", " + machine.split(",")[2].strip() if machine.count(",") >= 2 else machine
     section = [
         "<!-- make-bench:begin -->",
         "## `make bench` (one interleaved run)",
         "",
         f"`{command}`, {day}, {machine}. Every row's two sides ran in this one run, alternating where",
         "a figure has rounds; ratios are the peer's time over this project's (higher is better).",
+        "Commands are relative to the repository root (`worker/tests/bench_peer/` for the Python peers).",
         "",
-        "| figure | this project | peer | ratio | target |",
-        "| --- | --- | --- | --- | --- |",
-        *[f"| {' | '.join(row)} |" for row in rows],
+        "| figure | this project | peer | ratio | target | machine | date | command |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        *[f"| {' | '.join(row[:5])} | {short_machine} | {day} | {row[5]} |" for row in rows],
         *extra,
         "<!-- make-bench:end -->",
     ]

@@ -71,7 +71,7 @@ for line in open(path):
         epoch = r["values"]
 if epoch is None:
     sys.exit("bench_epoch: no epoch record from the worker (see the logs)")
-parts = {k.split("/")[1]: round(v, 3) for k, v in epoch.items() if k.startswith("perf/") and k.endswith("_seconds")}
+parts = {k.split("/")[1]: round(v, 3) for k, v in epoch.items() if k.startswith("perf/") and k.endswith("_seconds") and k != "perf/eta_seconds"}
 print(json.dumps({
     "figure": "mbpo_epoch", "side": "rust", "threads": threads,
     "epoch_seconds": parts.pop("epoch_seconds"), "parts": parts,

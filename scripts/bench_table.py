@@ -61,15 +61,21 @@ def main():
                          f"{ref['steps_per_sec']:.0f}/s (in-process Python loop)" if ref else "-", ratio,
                          "≥ 0.9×" if target else "-", f"`autombpo-worker bench-env --rounds {r.get('rounds', '?')}`"))
     for r in lines:
+        if r.get("figure") == "status_round_trip":
+            us = r["us_per_query"]
+            text = f"{us:.0f} µs" if us <= 160 else f"**{us:.0f} µs** (above)"
+            rows.append((f"bare query/reply to the env server ({r['env']} session, 4-byte status)", text, "-", "-",
+                         "115–160 µs (DESIGN §8)", f"`autombpo-worker bench-env --rounds {r['rounds']}`"))
+    for r in lines:
         if r.get("figure") == "learner_act_latency":
             ok = r["p99_ms"] < 5.0
             p99 = f"{r['p99_ms']:.2f} ms" if ok else f"**{r['p99_ms']:.2f} ms** (misses)"
             rows.append((f"learner act latency, {r['workers']} simulated workers every {r['interval_ms']:.0f} ms",
                          f"p50 {r['p50_ms']:.2f} ms, p99 {p99}", "-", "-", "p99 < 5 ms",
-                         f"`autombpo-learner bench-act --workers {r['workers']} --requests {r['requests']}`"))
+                         f"`autombpo-learner bench-act --workers {r['workers']}` ({r['requests']} answers)"))
     if "rust" in epoch:
         ours = epoch["rust"]
-        parts = ours.get("parts", {})
+        parts = {k: v for k, v in ours.get("parts", {}).items() if k != "eta_seconds"}
         total = ours["epoch_seconds"]
         extra.append("\n### Where one paper-hopper epoch's time goes (this project)\n")
         extra.append("| part | seconds | share |\n| --- | --- | --- |")

@@ -182,3 +182,77 @@ pub fn smoke_run_dir(dir: &Path) -> PathBuf {
     std::fs::write(dir.join("baseline.json"), baseline).expect("baseline.json");
     dir.to_path_buf()
 }
+
+pub fn args(items: &[&str]) -> Vec<String> {
+    items.iter().map(|s| s.to_string()).collect()
+}
+
+/// The learner running `command` (train, baseline, pbt, ...) as a client of the test's router.
+pub fn learner(logs: &Path, name: &str, command: &[&str], hub: &str, run: &str) -> Proc {
+    let mut a = args(command);
+    a.extend(args(&["--run", run, "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "2"]));
+    Proc::spawn(name, &bin("autombpo-learner"), &a, logs)
+}
+
+/// A worker with `slots` MBPO instances, one libtorch thread each.
+pub fn worker(logs: &Path, name: &str, hub: &str, run: &str, slots: u32) -> Proc {
+    let slots = slots.to_string();
+    let a = args(&[
+        "--run",
+        run,
+        "--id",
+        name,
+        "--connect",
+        hub,
+        "--zenoh-mode",
+        "client",
+        "--threads",
+        &slots,
+        "--slots",
+        &slots,
+    ]);
+    Proc::spawn(name, &bin("autombpo-worker"), &a, logs)
+}
+
+/// Waits for `proc` to exit successfully, showing its log otherwise.
+pub fn finish(proc: &mut Proc, timeout: Duration) {
+    let status = proc.wait(timeout).unwrap_or_else(|| panic!("{} hung:\n{}", proc.name, proc.log_text()));
+    assert!(status.success(), "{} failed:\n{}", proc.name, proc.log_text());
+}
+
+/// The trajectories a learner persisted in `dir`, with their file names.
+pub fn trajectories(dir: &Path) -> Vec<(String, autombpo_proto::Trajectory)> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir.join("trajectories")).expect("trajectories dir") {
+        let path = entry.expect("dir entry").path();
+        let bytes = std::fs::read(&path).expect("trajectory file");
+        let request: autombpo_proto::SubmitRequest =
+            autombpo_proto::codec::decode_with_limit(&bytes, 1 << 30).expect("a persisted trajectory decodes");
+        out.push((path.file_name().unwrap_or_default().to_string_lossy().into_owned(), request.trajectory));
+    }
+    out
+}
+
+/// Log text without terminal colour codes.
+pub fn plain(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for c in chars.by_ref() {
+                if c.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// The value of `field=` on a log line.
+pub fn log_field<'a>(line: &'a str, field: &str) -> Option<&'a str> {
+    let start = line.find(&format!(" {field}="))? + field.len() + 2;
+    line[start..].split_whitespace().next()
+}

@@ -5,40 +5,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
 
-use autombpo_proto::codec::decode_with_limit;
-use autombpo_proto::{SubmitRequest, Trajectory};
 use autombpo_tests::*;
-
-fn args(items: &[&str]) -> Vec<String> {
-    items.iter().map(|s| s.to_string()).collect()
-}
-
-fn learner(logs: &Path, name: &str, command: &[&str], hub: &str, run: &str) -> Proc {
-    let mut a = args(command);
-    a.extend(args(&["--run", run, "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "2"]));
-    Proc::spawn(name, &bin("autombpo-learner"), &a, logs)
-}
-
-fn worker(logs: &Path, name: &str, hub: &str, run: &str) -> Proc {
-    let a = args(&["--run", run, "--id", name, "--connect", hub, "--zenoh-mode", "client", "--threads", "1"]);
-    Proc::spawn(name, &bin("autombpo-worker"), &a, logs)
-}
-
-fn finish(proc: &mut Proc, timeout: Duration) {
-    let status = proc.wait(timeout).unwrap_or_else(|| panic!("{} hung:\n{}", proc.name, proc.log_text()));
-    assert!(status.success(), "{} failed:\n{}", proc.name, proc.log_text());
-}
-
-fn trajectories(dir: &Path) -> Vec<(String, Trajectory)> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir(dir.join("trajectories")).unwrap() {
-        let path = entry.unwrap().path();
-        let bytes = std::fs::read(&path).unwrap();
-        let request: SubmitRequest = decode_with_limit(&bytes, 1 << 30).unwrap();
-        out.push((path.file_name().unwrap().to_string_lossy().into_owned(), request.trajectory));
-    }
-    out
-}
 
 fn stage_episodes(dir: &Path) -> Vec<Vec<u64>> {
     std::fs::read_to_string(dir.join("stages.jsonl"))
@@ -82,7 +49,7 @@ fn baseline_then_two_training_stages_leave_checkpoints_logs_and_trajectories() {
     assert!(train_without.log_text().contains("autombpo-learner baseline"), "{}", train_without.log_text());
 
     let mut base = learner(logs.path(), "baseline", &["baseline", "--preset", "smoke", "--run-dir", &dir], &hub, "p1");
-    let mut w = worker(logs.path(), "w-base", &hub, "p1");
+    let mut w = worker(logs.path(), "w-base", &hub, "p1", 1);
     finish(&mut w, Duration::from_secs(300));
     finish(&mut base, Duration::from_secs(60));
     let baseline: serde_json::Value =
@@ -90,7 +57,7 @@ fn baseline_then_two_training_stages_leave_checkpoints_logs_and_trajectories() {
     assert_eq!(baseline["curve"].as_array().unwrap().len(), 2, "one value per epoch");
 
     let mut train = learner(logs.path(), "train", &["train", "--preset", "smoke", "--run-dir", &dir], &hub, "p1");
-    let mut w = worker(logs.path(), "w-train", &hub, "p1");
+    let mut w = worker(logs.path(), "w-train", &hub, "p1", 1);
     finish(&mut w, Duration::from_secs(600));
     finish(&mut train, Duration::from_secs(60));
 
@@ -116,7 +83,7 @@ fn a_killed_learner_resumes_and_counts_every_episode_once() {
     let dir = run_dir.to_string_lossy().into_owned();
 
     let mut first = learner(logs.path(), "learner1", &["train", "--preset", "smoke", "--run-dir", &dir], &hub, "p2");
-    let mut w = worker(logs.path(), "w-resume", &hub, "p2");
+    let mut w = worker(logs.path(), "w-resume", &hub, "p2", 1);
     wait_until(Duration::from_secs(300), "the first stage", || stage_episodes(&run_dir).len() == 1);
     first.kill();
     let mut second = learner(logs.path(), "learner2", &["train", "--resume", &dir], &hub, "p2");

@@ -6,101 +6,50 @@ use std::path::Path;
 use std::sync::Mutex;
 use std::time::Duration;
 
-use autombpo_proto::codec::decode_with_limit;
-use autombpo_proto::{SubmitRequest, Trajectory};
+use autombpo_proto::Trajectory;
 use autombpo_tests::*;
 
 /// The studies each run a whole pipeline; one at a time keeps them inside their timeouts on
 /// two cores.
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
-fn args(items: &[&str]) -> Vec<String> {
-    items.iter().map(|s| s.to_string()).collect()
-}
-
-fn learner(logs: &Path, name: &str, command: &[&str], hub: &str, run: &str) -> Proc {
-    let mut a = args(command);
-    a.extend(args(&["--run", run, "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "2"]));
-    Proc::spawn(name, &bin("autombpo-learner"), &a, logs)
-}
-
-fn worker(logs: &Path, name: &str, hub: &str, run: &str, slots: u32) -> Proc {
-    let slots = slots.to_string();
-    let a = args(&[
-        "--run",
-        run,
-        "--id",
-        name,
-        "--connect",
-        hub,
-        "--zenoh-mode",
-        "client",
-        "--threads",
-        &slots,
-        "--slots",
-        &slots,
-    ]);
-    Proc::spawn(name, &bin("autombpo-worker"), &a, logs)
-}
-
-fn finish(proc: &mut Proc, timeout: Duration) {
-    let status = proc.wait(timeout).unwrap_or_else(|| panic!("{} hung:\n{}", proc.name, proc.log_text()));
-    assert!(status.success(), "{} failed:\n{}", proc.name, proc.log_text());
-}
-
 fn read_json(path: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_str(&text).unwrap()
 }
 
-fn trajectories(dir: &Path) -> Vec<Trajectory> {
-    std::fs::read_dir(dir.join("trajectories"))
-        .unwrap()
-        .map(|entry| {
-            let bytes = std::fs::read(entry.unwrap().path()).unwrap();
-            decode_with_limit::<SubmitRequest>(&bytes, 1 << 30).unwrap().trajectory
-        })
-        .collect()
+/// One study's router, env server and scratch dir (fields drop in this order: processes first).
+struct Rig {
+    _env: Proc,
+    _router: zenoh::Session,
+    hub: String,
+    logs: TempDir,
 }
 
-/// Log text without terminal colour codes.
-fn plain(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    let mut chars = text.chars();
-    while let Some(c) = chars.next() {
-        if c == '\u{1b}' {
-            for c in chars.by_ref() {
-                if c.is_ascii_alphabetic() {
-                    break;
-                }
-            }
-        } else {
-            out.push(c);
-        }
-    }
-    out
+fn rig(tag: &str) -> Rig {
+    let logs = TempDir::new(tag);
+    let port = free_port();
+    let router = router(port);
+    let hub = endpoint(port);
+    let env = spawn_env_server(&format!("env-{tag}"), &hub, logs.path());
+    Rig { _env: env, _router: router, hub, logs }
 }
 
-/// The value of `field=` on a log line.
-fn field<'a>(line: &'a str, field: &str) -> Option<&'a str> {
-    let start = line.find(&format!(" {field}="))? + field.len() + 2;
-    line[start..].split_whitespace().next()
+fn persisted(dir: &Path) -> Vec<Trajectory> {
+    trajectories(dir).into_iter().map(|(_, t)| t).collect()
 }
 
 #[test]
 fn pbt_population_of_three_exchanges_a_snapshot_and_the_copy_continues_from_it() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
-    let logs = TempDir::new("pbt");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envPbt", &hub, logs.path());
+    let rig = rig("pbt");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = logs.path().join("pbt-run");
     let dir = run_dir.to_string_lossy().into_owned();
 
     let mut pbt =
-        learner(logs.path(), "pbt", &["pbt", "--preset", "smoke", "--population", "3", "--run-dir", &dir], &hub, "s1");
-    let mut w = worker(logs.path(), "w-pbt", &hub, "s1", 3);
+        learner(logs.path(), "pbt", &["pbt", "--preset", "smoke", "--population", "3", "--run-dir", &dir], hub, "s1");
+    let mut w = worker(logs.path(), "w-pbt", hub, "s1", 3);
     finish(&mut w, Duration::from_secs(600));
     finish(&mut pbt, Duration::from_secs(60));
 
@@ -130,14 +79,14 @@ fn pbt_population_of_three_exchanges_a_snapshot_and_the_copy_continues_from_it()
     // after the restore, has the same bytes (weights, optimisers, buffers, counters, rng).
     let log = plain(&w.log_text());
     let line = log.lines().find(|l| l.contains("copied a better member")).unwrap_or_else(|| panic!("no copy:\n{log}"));
-    assert_eq!(field(line, "from"), Some(from.to_string().as_str()), "{line}");
-    assert_eq!(field(line, "state_crc32"), Some(stored_crc.to_string().as_str()), "{line}");
-    assert_eq!(field(line, "identical"), Some("true"), "{line}");
+    assert_eq!(log_field(line, "from"), Some(from.to_string().as_str()), "{line}");
+    assert_eq!(log_field(line, "state_crc32"), Some(stored_crc.to_string().as_str()), "{line}");
+    assert_eq!(log_field(line, "identical"), Some("true"), "{line}");
     // Exploration (200 steps) and one epoch (200 steps): the same buffer size as the source.
-    assert_eq!(field(line, "real"), Some("400"), "{line}");
+    assert_eq!(log_field(line, "real"), Some("400"), "{line}");
 
     // Every member handed in its whole run, and the population state persisted.
-    let mut episodes: Vec<u64> = trajectories(&run_dir).iter().filter(|t| t.complete).map(|t| t.episode).collect();
+    let mut episodes: Vec<u64> = persisted(&run_dir).iter().filter(|t| t.complete).map(|t| t.episode).collect();
     episodes.sort();
     assert_eq!(episodes, vec![0, 1, 2]);
     assert!(run_dir.join("pbt-state.json").is_file());
@@ -146,11 +95,8 @@ fn pbt_population_of_three_exchanges_a_snapshot_and_the_copy_continues_from_it()
 #[test]
 fn a_controller_trained_on_one_env_drives_mbpo_on_another() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
-    let logs = TempDir::new("transfer");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envTransfer", &hub, logs.path());
+    let rig = rig("transfer");
+    let (logs, hub) = (&rig.logs, &rig.hub);
 
     // A controller trained (one short stage) on InvertedPendulum...
     let source = smoke_run_dir(&logs.path().join("source"));
@@ -158,8 +104,8 @@ fn a_controller_trained_on_one_env_drives_mbpo_on_another() {
     let one_stage = ["--set", "learner.total_episodes=1", "--set", "learner.episodes_per_stage=1"];
     let mut train_args = vec!["train", "--preset", "smoke", "--run-dir", &src];
     train_args.extend(one_stage);
-    let mut train = learner(logs.path(), "train", &train_args, &hub, "s2");
-    let mut w = worker(logs.path(), "w-train", &hub, "s2", 1);
+    let mut train = learner(logs.path(), "train", &train_args, hub, "s2");
+    let mut w = worker(logs.path(), "w-train", hub, "s2", 1);
     finish(&mut w, Duration::from_secs(300));
     finish(&mut train, Duration::from_secs(60));
     assert!(source.join("checkpoints/best.ot").is_file());
@@ -189,8 +135,8 @@ fn a_controller_trained_on_one_env_drives_mbpo_on_another() {
         "--run-dir",
         &tgt,
     ];
-    let mut eval = learner(logs.path(), "eval", &eval_args, &hub, "s3");
-    let mut w = worker(logs.path(), "w-eval", &hub, "s3", 1);
+    let mut eval = learner(logs.path(), "eval", &eval_args, hub, "s3");
+    let mut w = worker(logs.path(), "w-eval", hub, "s3", 1);
     finish(&mut w, Duration::from_secs(300));
     finish(&mut eval, Duration::from_secs(60));
     let report = read_json(&target.join("eval/eval.json"));
@@ -200,18 +146,15 @@ fn a_controller_trained_on_one_env_drives_mbpo_on_another() {
     assert_eq!(runs[0]["returns"].as_array().unwrap().len(), 2);
     assert_eq!(report["fixed_runs"].as_array().unwrap().len(), 1);
     let controlled: Vec<Trajectory> =
-        trajectories(&target.join("eval")).into_iter().filter(|t| t.mode == autombpo_proto::RunMode::Eval).collect();
+        persisted(&target.join("eval")).into_iter().filter(|t| t.mode == autombpo_proto::RunMode::Eval).collect();
     assert!(controlled.iter().any(|t| t.steps.iter().any(|s| s.answered)), "the transferred controller answered");
 }
 
 #[test]
 fn an_ablation_schedules_one_knob_on_a_reduced_state() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
-    let logs = TempDir::new("ablation");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envAblation", &hub, logs.path());
+    let rig = rig("ablation");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = smoke_run_dir(&logs.path().join("run"));
     let dir = run_dir.to_string_lossy().into_owned();
     // AutoMBPO-SA without N_real and the model loss, scheduling G alone, starting from G = 3.
@@ -234,16 +177,16 @@ fn an_ablation_schedules_one_knob_on_a_reduced_state() {
         "--set",
         "hyper.initial_policy_updates=3",
     ];
-    let mut train = learner(logs.path(), "train", &train_args, &hub, "s4");
-    let mut w = worker(logs.path(), "w-ablation", &hub, "s4", 1);
+    let mut train = learner(logs.path(), "train", &train_args, hub, "s4");
+    let mut w = worker(logs.path(), "w-ablation", hub, "s4", 1);
     finish(&mut w, Duration::from_secs(300));
     finish(&mut train, Duration::from_secs(60));
 
     let log = plain(&train.log_text());
     let line = log.lines().find(|l| l.contains("hyper-controller built")).unwrap_or_else(|| panic!("{log}"));
-    assert_eq!(field(line, "state_dim"), Some("6"), "{line}");
-    assert_eq!(field(line, "heads"), Some("[[3]]"), "{line}");
-    let t = trajectories(&run_dir).into_iter().find(|t| t.complete).expect("a complete episode");
+    assert_eq!(log_field(line, "state_dim"), Some("6"), "{line}");
+    assert_eq!(log_field(line, "heads"), Some("[[3]]"), "{line}");
+    let t = persisted(&run_dir).into_iter().find(|t| t.complete).expect("a complete episode");
     assert!(!t.steps.is_empty());
     for step in &t.steps {
         assert_eq!(step.states.len(), 1, "one controller");
@@ -259,11 +202,8 @@ fn an_ablation_schedules_one_knob_on_a_reduced_state() {
 #[test]
 fn a_long_plain_mbpo_run_resumes_from_its_snapshot_after_its_worker_dies() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
-    let logs = TempDir::new("checkpoint");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envCkpt", &hub, logs.path());
+    let rig = rig("checkpoint");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = logs.path().join("run");
     let dir = run_dir.to_string_lossy().into_owned();
     let baseline_args = [
@@ -279,23 +219,23 @@ fn a_long_plain_mbpo_run_resumes_from_its_snapshot_after_its_worker_dies() {
         "--set",
         "mbpo.checkpoint_every=1",
     ];
-    let mut base = learner(logs.path(), "baseline", &baseline_args, &hub, "s5");
-    let mut first = worker(logs.path(), "w-first", &hub, "s5", 1);
+    let mut base = learner(logs.path(), "baseline", &baseline_args, hub, "s5");
+    let mut first = worker(logs.path(), "w-first", hub, "s5", 1);
     let snapshots = run_dir.join("baseline/snapshots");
     let stored = |epoch: u32| snapshots.join(format!("member-0-epoch-{epoch}.bin")).is_file();
     wait_until(Duration::from_secs(300), "the second epoch's snapshot", || stored(1));
     first.kill();
-    let mut second = worker(logs.path(), "w-second", &hub, "s5", 1);
+    let mut second = worker(logs.path(), "w-second", hub, "s5", 1);
     finish(&mut second, Duration::from_secs(300));
     finish(&mut base, Duration::from_secs(60));
 
     let log = plain(&second.log_text());
     let line = log.lines().find(|l| l.contains("resumed from the run's snapshot")).unwrap_or_else(|| panic!("{log}"));
-    let epoch: u32 = field(line, "epoch").unwrap().parse().unwrap();
+    let epoch: u32 = log_field(line, "epoch").unwrap().parse().unwrap();
     assert!((2..4).contains(&epoch), "resumed at epoch {epoch}: {line}");
     let baseline = read_json(&run_dir.join("baseline.json"));
     assert_eq!(baseline["curve"].as_array().unwrap().len(), 4, "the whole curve, epochs before the crash included");
-    let counted: Vec<Trajectory> = trajectories(&run_dir.join("baseline")).into_iter().filter(|t| t.complete).collect();
+    let counted: Vec<Trajectory> = persisted(&run_dir.join("baseline")).into_iter().filter(|t| t.complete).collect();
     assert_eq!(counted.len(), 1);
     assert_eq!(counted[0].epoch_returns.len(), 4);
     assert!(!stored(3) && std::fs::read_dir(&snapshots).unwrap().next().is_none(), "a finished run's snapshots go");
@@ -304,11 +244,8 @@ fn a_long_plain_mbpo_run_resumes_from_its_snapshot_after_its_worker_dies() {
 #[test]
 fn ror_learns_the_schedule_on_the_same_hyper_mdp_and_resumes_with_its_replay() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
-    let logs = TempDir::new("ror");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envRor", &hub, logs.path());
+    let rig = rig("ror");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = smoke_run_dir(&logs.path().join("run"));
     let dir = run_dir.to_string_lossy().into_owned();
     let ror = [
@@ -321,24 +258,24 @@ fn ror_learns_the_schedule_on_the_same_hyper_mdp_and_resumes_with_its_replay() {
     ];
     let mut first_args = vec!["train", "--preset", "smoke", "--run-dir", &dir];
     first_args.extend(ror);
-    let mut first = learner(logs.path(), "ror1", &first_args, &hub, "s6");
-    let mut w = worker(logs.path(), "w-ror", &hub, "s6", 1);
+    let mut first = learner(logs.path(), "ror1", &first_args, hub, "s6");
+    let mut w = worker(logs.path(), "w-ror", hub, "s6", 1);
     let stages = || std::fs::read_to_string(run_dir.join("stages.jsonl")).unwrap_or_default().lines().count();
     wait_until(Duration::from_secs(300), "RoR's first stage", || stages() == 1);
     first.kill();
-    let mut second = learner(logs.path(), "ror2", &["train", "--resume", &dir], &hub, "s6");
+    let mut second = learner(logs.path(), "ror2", &["train", "--resume", &dir], hub, "s6");
     finish(&mut w, Duration::from_secs(300));
     finish(&mut second, Duration::from_secs(60));
 
     let log = plain(&second.log_text());
     let line = log.lines().find(|l| l.contains("RoR replay memory refilled")).unwrap_or_else(|| panic!("{log}"));
-    assert_eq!(field(line, "episodes"), Some("1"), "{line}");
+    assert_eq!(log_field(line, "episodes"), Some("1"), "{line}");
     assert_eq!(stages(), 2);
     let state = read_json(&run_dir.join("state.json"));
     assert_eq!((state["finished"].as_bool(), state["policy_version"].as_u64()), (Some(true), Some(2)));
     let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
     assert!(config.contains(r#"algorithm = "ror""#), "the resumed run is still RoR:\n{config}");
     // The first episode ran before the restart: the value learner answered every hyper-step.
-    let first_episode = trajectories(&run_dir).into_iter().find(|t| t.complete && t.episode == 0).unwrap();
+    let first_episode = persisted(&run_dir).into_iter().find(|t| t.complete && t.episode == 0).unwrap();
     assert!(first_episode.steps.iter().all(|s| s.answered));
 }

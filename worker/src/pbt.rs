@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use autombpo_proto::config::RunConfig;
 use autombpo_proto::{
-    Bytes, ErrorCode, PbtAction, PbtKnobs, PbtReply, PbtReport, SnapshotChunk, SnapshotId, SnapshotReply,
+    Assignment, Bytes, ErrorCode, PbtAction, PbtKnobs, PbtReply, PbtReport, SnapshotChunk, SnapshotId, SnapshotReply,
     SnapshotRequest,
 };
 use tracing::{info, warn};
@@ -332,30 +332,28 @@ pub struct PbtScheduler {
 }
 
 impl PbtScheduler {
-    #[allow(clippy::too_many_arguments)]
+    /// The scheduler of member `a` (its episode), starting from `knobs`.
     pub fn new(
         knobs: PbtKnobs,
-        episode: u64,
-        attempt: u64,
-        n_epochs: u32,
+        a: &Assignment,
         pbt_key: String,
         timeout: Duration,
         snapshots: Checkpoints,
         sink: MetricsSink,
         tags: Vec<(String, String)>,
-        fresh: usize,
     ) -> Self {
         PbtScheduler {
             knobs,
-            episode,
-            attempt,
-            n_epochs,
+            episode: a.episode,
+            attempt: a.attempt,
+            n_epochs: a.n_epochs,
             pbt_key,
             timeout,
             snapshots,
             sink,
             tags,
-            fresh,
+            // Model error on the freshest τ transitions, as the other modes record it.
+            fresh: a.config.hyper.hyper_step as usize,
             model_errors: Vec::new(),
             log: MemberLog::default(),
         }

@@ -330,18 +330,8 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
                 None => pbt::assigned_knobs(config),
             };
             let checkpoints = pbt::Checkpoints::new(snapshots, a.episode, a.attempt, 0, history.clone());
-            let mut scheduler = PbtScheduler::new(
-                knobs,
-                a.episode,
-                a.attempt,
-                a.n_epochs,
-                ctx.keys.pbt(),
-                ctx.settings.act_timeout,
-                checkpoints,
-                sink,
-                tags,
-                config.hyper.hyper_step as usize,
-            );
+            let mut scheduler =
+                PbtScheduler::new(knobs, a, ctx.keys.pbt(), ctx.settings.act_timeout, checkpoints, sink, tags);
             let summary =
                 mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, first_epoch, a.n_epochs, &ctx.stop);
             info!(episode = a.episode, log = ?scheduler.log, "member done");

@@ -5,40 +5,14 @@ mod common;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use autombpo_proto::config::{FixedSchedule, RunConfig};
+use autombpo_proto::config::RunConfig;
 use autombpo_worker::mbpo::agent::pool_capacity;
 use autombpo_worker::mbpo::Env;
 use autombpo_worker::mbpo::{
     driver, Agent, Compute, EnvSpec, EpochStats, Error, FixedScheduler, Knobs, LocalEnvSet, Result, Scheduler,
     StepContext, StepDecision, Transition,
 };
-use common::{pendulum_config, Pendulum};
-
-/// A small, fast configuration.
-fn tiny() -> RunConfig {
-    let mut c = pendulum_config();
-    c.env.eval_episodes = 2;
-    c.sac.hidden = vec![16, 16];
-    c.sac.batch_size = 32;
-    c.model.hidden = 16;
-    c.model.max_train_epochs = 3;
-    c.mbpo.epoch_length = 40;
-    c.mbpo.init_exploration_steps = 60;
-    c.mbpo.rollout_every = 20;
-    c.mbpo.rollout_batch_size = 50;
-    c.mbpo.fixed_model_train_every = 40;
-    c.mbpo.fixed = FixedSchedule {
-        real_ratio: 0.5,
-        policy_updates: 1,
-        rollout_epoch_start: 1,
-        rollout_epoch_end: 4,
-        rollout_min: 1,
-        rollout_max: 4,
-    };
-    c.hyper.value_loss_batch = 1000;
-    c.hyper.policy_shift_window = 100;
-    c
-}
+use common::{tiny_config as tiny, Pendulum};
 
 fn agent(config: &RunConfig, seed: u64) -> Agent {
     Agent::new(config, 3, 1, "Pendulum-v1", Compute::cpu(1), seed).unwrap()

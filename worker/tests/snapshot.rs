@@ -5,23 +5,11 @@ mod common;
 
 use autombpo_proto::config::{FixedSchedule, RunConfig};
 use autombpo_worker::mbpo::{Agent, AgentState, Compute, Env};
-use common::{pendulum_config, Pendulum};
+use common::{tiny_config, Pendulum};
 
 fn tiny() -> RunConfig {
-    let mut c = pendulum_config();
-    c.sac.hidden = vec![16, 16];
-    c.sac.batch_size = 32;
-    c.model.hidden = 16;
-    c.model.max_train_epochs = 3;
-    c.mbpo.rollout_batch_size = 50;
-    c.mbpo.fixed = FixedSchedule {
-        real_ratio: 0.5,
-        policy_updates: 1,
-        rollout_epoch_start: 0,
-        rollout_epoch_end: 1,
-        rollout_min: 2,
-        rollout_max: 2,
-    };
+    let mut c = tiny_config();
+    c.mbpo.fixed = FixedSchedule { rollout_min: 2, rollout_max: 2, ..c.mbpo.fixed };
     c
 }
 

@@ -537,25 +537,33 @@ pub fn reference_curve(csv: &Path, env: &str) -> Result<Vec<f32>> {
         }
     }
     points.sort_by_key(|p| p.0);
+    if points.is_empty() {
+        return Err(Error::Usage(format!("{} has no curve for {env}", csv.display())));
+    }
     if points.iter().enumerate().any(|(i, p)| p.0 != i) {
         return Err(Error::Corrupt(format!("{}: the epochs of {env} are not 0, 1, 2, ...", csv.display())));
     }
     Ok(points.into_iter().map(|p| p.1).collect())
 }
 
-/// The learning curves of the plain-MBPO runs in `dir` (a baseline run dir), per finished or
-/// unfinished run: complete runs give every epoch, a run still going gives none.
-fn fixed_runs(dir: &Path) -> Result<Vec<Vec<f32>>> {
+/// The learning curves of the plain-MBPO runs in `dir` (a baseline run dir), one per seed: the
+/// finished run, else the longest part handed in by a stopped one; and how many are unfinished.
+fn fixed_runs(dir: &Path) -> Result<(Vec<Vec<f32>>, usize)> {
+    if !dir.join("trajectories").is_dir() {
+        return Err(Error::Usage(format!("{} is not a run dir (no trajectories/)", dir.display())));
+    }
     let run = RunDir::open(dir)?;
-    let mut runs: Vec<(u64, Vec<f32>)> = run
+    let mut runs: Vec<(u64, bool, Vec<f32>)> = run
         .load_trajectories()?
         .into_iter()
-        .filter(|t| t.complete && t.mode == RunMode::Fixed)
-        .map(|t| (t.seed, t.epoch_returns.0))
+        .filter(|t| t.mode == RunMode::Fixed && !t.epoch_returns.is_empty())
+        .map(|t| (t.seed, t.complete, t.epoch_returns.0))
         .collect();
-    runs.sort_by_key(|r| r.0);
+    // Per seed: complete first, then the longest.
+    runs.sort_by(|a, b| a.0.cmp(&b.0).then(b.1.cmp(&a.1)).then(b.2.len().cmp(&a.2.len())));
     runs.dedup_by_key(|r| r.0);
-    Ok(runs.into_iter().map(|r| r.1).collect())
+    let unfinished = runs.iter().filter(|r| !r.1).count();
+    Ok((runs.into_iter().map(|r| r.2).collect(), unfinished))
 }
 
 /// Plain MBPO on this system against the published curve: a plot per env and a markdown table of
@@ -567,7 +575,8 @@ pub fn learning_report(runs: &[(String, PathBuf)], reference: &Path, out: &Path)
     let mut plots = Vec::new();
     for (env, dir) in runs {
         let reference_curve = reference_curve(reference, env)?;
-        let ours = Curves { label: "this MBPO".into(), runs: fixed_runs(dir)? };
+        let (runs, unfinished) = fixed_runs(dir)?;
+        let ours = Curves { label: "this MBPO".into(), runs };
         let published = Curves { label: "published MBPO".into(), runs: vec![reference_curve.clone()] };
         let stats = ours.mean_std();
         let name = format!("learning_{}", env.to_lowercase());
@@ -575,7 +584,8 @@ pub fn learning_report(runs: &[(String, PathBuf)], reference: &Path, out: &Path)
         let sets = [ours.clone(), published];
         plots.extend(both!(out, name, (900, 540), |root| draw_curves(&root, &title, &sets)));
         md.push_str(&format!(
-            "### {env}\n\n{} finished run(s) in `{}`; plot `{name}.png`.\n\n",
+            "### {env}\n\n{} run(s) in `{}`, {unfinished} of them unfinished (the epochs handed in so far; \
+             the same command continues them); plot `{name}.png`.\n\n",
             ours.runs.len(),
             dir.display()
         ));

@@ -50,3 +50,21 @@ fn report_renders_every_plot_and_the_summary() {
     std::fs::remove_dir_all(others).unwrap();
     std::fs::remove_dir_all(out).unwrap();
 }
+
+#[test]
+fn learning_report_sets_plain_mbpo_beside_the_published_curve() {
+    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/smoke-run/baseline");
+    let out = std::env::temp_dir().join(format!("autombpo-learning-{}", std::process::id()));
+    std::fs::create_dir_all(&out).unwrap();
+    let csv = out.join("reference.csv");
+    std::fs::write(&csv, "# made up\nenv,epoch,return\nInvertedPendulum-v5,0,10\nInvertedPendulum-v5,1,1000\n")
+        .unwrap();
+    let runs = vec![("InvertedPendulum-v5".to_string(), fixture)];
+    let (markdown, plots) = autombpo_learner::report::learning_report(&runs, &csv, &out).unwrap();
+    assert!(markdown.contains("| epoch | this MBPO (mean ± std) | published | gap | ratio |"), "{markdown}");
+    assert!(markdown.contains("| 0 |") && markdown.contains("| 1 |") && markdown.contains("| 1000.0 |"), "{markdown}");
+    assert!(plots.iter().any(|p| p.ends_with("learning_invertedpendulum-v5.png")), "{plots:?}");
+    let missing = vec![("Ant".to_string(), PathBuf::from("nowhere"))];
+    assert!(autombpo_learner::report::learning_report(&missing, &csv, &out).is_err(), "no reference curve for Ant");
+    std::fs::remove_dir_all(out).unwrap();
+}

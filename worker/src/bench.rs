@@ -84,9 +84,6 @@ pub struct BenchArgs {
     /// libtorch intra-op threads.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Flush denormal floats to zero on the timing thread (the worker's --flush-denormals).
-    #[arg(long)]
-    pub flush_denormals: bool,
     /// cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -101,9 +98,6 @@ pub struct BenchArgs {
 /// Runs the requested figures, printing one JSON line each.
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let compute = Compute::new(&args.device, args.threads)?;
-    if args.flush_denormals {
-        crate::mbpo::compute::flush_denormals();
-    }
     compute.apply();
     let mut rng = Rng::new(0);
     for &figure in &args.figures {

@@ -43,10 +43,6 @@ struct Cli {
     /// Stop after this many episodes per slot (0: until the run is over).
     #[arg(long, default_value_t = 0)]
     max_episodes: u32,
-    /// Beyond the paper's setup: flush denormal floats to zero in the slots' threads (faster
-    /// long runs; see BENCHMARKS.md).
-    #[arg(long)]
-    flush_denormals: bool,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -87,7 +83,6 @@ fn main() -> anyhow::Result<()> {
         act_timeout: Duration::from_millis(cli.act_timeout_ms),
         act_tries: cli.act_tries,
         max_episodes: cli.max_episodes,
-        flush_denormals: cli.flush_denormals,
     };
     let stop = Arc::new(AtomicBool::new(false));
     // SIGTERM / SIGINT: stop at the next real step and hand in what was done.

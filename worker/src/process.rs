@@ -41,8 +41,6 @@ pub struct WorkerSettings {
     pub act_tries: u32,
     /// Stop after this many episodes per slot (0: until the learner says the run is over).
     pub max_episodes: u32,
-    /// Flush denormal floats to zero in each slot's thread ([`mbpo::compute::flush_denormals`]).
-    pub flush_denormals: bool,
 }
 
 struct Ctx {
@@ -95,9 +93,6 @@ fn sleep_unless_stopped(ctx: &Ctx, d: Duration) {
 }
 
 fn slot_loop(ctx: &Ctx, slot: u32) {
-    if ctx.settings.flush_denormals && !mbpo::compute::flush_denormals() {
-        warn!("flushing denormals is not supported on this CPU architecture");
-    }
     let mut episodes = 0;
     while !stopped(ctx) {
         let Some(assignment) = next_assignment(ctx, slot) else { break };

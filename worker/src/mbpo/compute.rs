@@ -37,33 +37,6 @@ impl Compute {
     }
 }
 
-/// Beyond the faithful path (PyTorch keeps denormals by default): makes the calling thread's
-/// floating point flush denormal results and inputs to zero (x86 FTZ and DAZ). After many
-/// thousand updates some Adam second moments fall into the denormal range, where every
-/// elementwise op on them is many times slower; flushing them changes values only below
-/// 1.2e-38. libtorch runs every op on the calling thread with one intra-op thread; with more,
-/// its pool threads keep their own setting. Returns whether the setting was applied.
-pub fn flush_denormals() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        const FTZ: u32 = 1 << 15;
-        const DAZ: u32 = 1 << 6;
-        let mut csr: u32 = 0;
-        // SAFETY: stmxcsr/ldmxcsr read and write only the thread's SSE control register; the
-        // bits set are the documented flush-to-zero and denormals-are-zero flags.
-        unsafe {
-            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack, preserves_flags));
-            csr |= FTZ | DAZ;
-            std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags, readonly));
-        }
-        true
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 impl Default for Compute {
     fn default() -> Self {
         Compute::cpu(0)
@@ -110,22 +83,6 @@ fn parse_device(s: &str) -> Result<Device> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::Tensor;
-
-    #[test]
-    fn flushing_denormals_zeroes_them_on_this_thread() {
-        let tiny = Tensor::from_slice(&[1e-39f32, 1.0]);
-        let before: Vec<f32> = Vec::try_from(&tiny * 0.5).unwrap();
-        assert!(before[0] > 0.0, "denormals survive by default");
-        std::thread::spawn(move || {
-            if flush_denormals() {
-                let after: Vec<f32> = Vec::try_from(&tiny * 0.5).unwrap();
-                assert_eq!(after, vec![0.0, 0.5]);
-            }
-        })
-        .join()
-        .unwrap();
-    }
 
     #[test]
     fn parses_devices() {

@@ -11,7 +11,8 @@
 
 use std::path::{Path, PathBuf};
 
-use autombpo_proto::{RunMode, Trajectory};
+use autombpo_proto::config::Algorithm;
+use autombpo_proto::{RunConfig, RunMode, Trajectory};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -401,6 +402,11 @@ pub fn render(run_dir: &Path, out: Option<&Path>, compare: &[(String, PathBuf)])
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
 
+    // A run's controller is AutoMBPO's PPO or RoR's value learner (its resolved config says).
+    let method = match dir.read_config().ok().and_then(|t| RunConfig::resolve("paper-hopper", Some(&t), &[]).ok()) {
+        Some(c) if c.learner.algorithm == Algorithm::Ror => "RoR",
+        _ => "AutoMBPO",
+    };
     let last_stage_episodes: Vec<u64> = stages.last().map(|s| s.episodes.clone()).unwrap_or_default();
     let controller_runs: Vec<&Trajectory> = trajectories
         .iter()
@@ -410,7 +416,7 @@ pub fn render(run_dir: &Path, out: Option<&Path>, compare: &[(String, PathBuf)])
         })
         .collect();
     let mut controller = Curves {
-        label: "AutoMBPO (last stage)".into(),
+        label: format!("{method} (last stage)"),
         runs: controller_runs.iter().map(|t| t.epoch_returns.0.clone()).collect(),
     };
     let mut fixed =
@@ -427,7 +433,7 @@ pub fn render(run_dir: &Path, out: Option<&Path>, compare: &[(String, PathBuf)])
                 })
                 .unwrap_or_default()
         };
-        controller = Curves { label: "AutoMBPO (eval)".into(), runs: runs("controller_runs") };
+        controller = Curves { label: format!("{method} (eval)"), runs: runs("controller_runs") };
         fixed = Curves { label: "MBPO (same seeds)".into(), runs: runs("fixed_runs") };
     }
     let env = baseline
@@ -463,10 +469,7 @@ pub fn render(run_dir: &Path, out: Option<&Path>, compare: &[(String, PathBuf)])
         vec![]
     };
     let errors: Vec<(String, Vec<f32>)> = [
-        (
-            "AutoMBPO".to_string(),
-            controller_runs.iter().flat_map(|t| t.model_errors.0.iter().copied()).collect::<Vec<_>>(),
-        ),
+        (method.to_string(), controller_runs.iter().flat_map(|t| t.model_errors.0.iter().copied()).collect::<Vec<_>>()),
         ("MBPO".to_string(), baseline_runs.iter().flat_map(|t| t.model_errors.0.iter().copied()).collect()),
     ]
     .into_iter()

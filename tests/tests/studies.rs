@@ -275,6 +275,11 @@ fn ror_learns_the_schedule_on_the_same_hyper_mdp_and_resumes_with_its_replay() {
     assert_eq!((state["finished"].as_bool(), state["policy_version"].as_u64()), (Some(true), Some(2)));
     let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
     assert!(config.contains(r#"algorithm = "ror""#), "the resumed run is still RoR:\n{config}");
+    // Its report names the method.
+    let mut report = Proc::spawn("report", &bin("autombpo-learner"), &args(&["report", &dir]), logs.path());
+    finish(&mut report, Duration::from_secs(60));
+    let summary = std::fs::read_to_string(run_dir.join("report/summary.md")).unwrap();
+    assert!(summary.contains("| RoR (last stage) |"), "{summary}");
     // The first episode ran before the restart: the value learner answered every hyper-step.
     let first_episode = persisted(&run_dir).into_iter().find(|t| t.complete && t.episode == 0).unwrap();
     assert!(first_episode.steps.iter().all(|s| s.answered));

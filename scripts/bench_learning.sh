@@ -103,6 +103,8 @@ table="$("$BIN/autombpo-learner" learning-report "${report_args[@]}" --reference
     echo "$table"
     echo "<!-- bench-learning:end -->"
 } >"$OUT/section.md"
+# Paths in the section are relative to the repository root.
+sed -i "s|$ROOT/||g" "$OUT/section.md"
 python3 - "$ROOT/BENCHMARKS.md" "$OUT/section.md" <<'EOF'
 import re, sys
 path, section = sys.argv[1], open(sys.argv[2]).read().strip() + "\n"

@@ -27,23 +27,10 @@ OUT="$ROOT/bench-results/learning"
 cargo build --release --quiet -p autombpo-learner -p autombpo-worker
 mkdir -p "$OUT"
 
-pids=()
-stop_all() {
-    for pid in "${pids[@]}"; do kill -TERM "$pid" 2>/dev/null || true; done
-    for pid in "${pids[@]}"; do wait "$pid" 2>/dev/null || true; done
-    pids=()
-}
+source "$ROOT/scripts/procs.sh"
 trap 'echo; echo "bench-learning: stopped; run it again to continue"; stop_all; exit 130' INT TERM
 trap stop_all EXIT
 
-wait_for_port() {
-    for _ in $(seq 1 300); do
-        (exec 3<>"/dev/tcp/127.0.0.1/$PORT") 2>/dev/null && return 0
-        sleep 0.1
-    done
-    echo "bench-learning: the learner did not open $ENDPOINT" >&2
-    exit 1
-}
 
 env_of() {
     case "$1" in
@@ -77,7 +64,7 @@ for preset in $PRESETS; do
         --zenoh-mode router --listen "$ENDPOINT" >>"$logs/learner.log" 2>&1 &
     learner=$!
     pids+=("$learner")
-    wait_for_port
+    wait_for_port "$PORT" 300 "bench-learning: the learner did not open $ENDPOINT"
     autombpo-env-server --connect "$ENDPOINT" --mode client --id "bench-env" >>"$logs/env.log" 2>&1 &
     pids+=($!)
     "$BIN/autombpo-worker" --run "$run" --id bench-worker --connect "$ENDPOINT" --zenoh-mode client \

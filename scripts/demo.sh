@@ -15,12 +15,7 @@ BIN="$ROOT/target/debug"
 LOGS="$RUN_DIR/logs"
 mkdir -p "$LOGS"
 
-pids=()
-stop_all() {
-    for pid in "${pids[@]}"; do kill -TERM "$pid" 2>/dev/null || true; done
-    for pid in "${pids[@]}"; do wait "$pid" 2>/dev/null || true; done
-    pids=()
-}
+source "$ROOT/scripts/procs.sh"
 interrupted() {
     echo
     echo "demo: stopping all processes; run 'make demo' again to resume from the last stage"
@@ -30,14 +25,6 @@ interrupted() {
 trap interrupted INT TERM
 trap stop_all EXIT
 
-wait_for_port() {
-    for _ in $(seq 1 100); do
-        (exec 3<>"/dev/tcp/127.0.0.1/$PORT") 2>/dev/null && return 0
-        sleep 0.1
-    done
-    echo "demo: the learner did not open $ENDPOINT (see $LOGS)" >&2
-    exit 1
-}
 
 # One phase: the learner with the given arguments, plus an env server and a worker.
 phase() {
@@ -45,7 +32,7 @@ phase() {
     "$BIN/autombpo-learner" "$@" --run "$RUN" --zenoh-mode router --listen "$ENDPOINT" >"$LOGS/learner-$name.log" 2>&1 &
     local learner=$!
     pids+=("$learner")
-    wait_for_port
+    wait_for_port "$PORT" 100 "demo: the learner did not open $ENDPOINT (see $LOGS)"
     "$ROOT/.venv/bin/autombpo-env-server" --connect "$ENDPOINT" --mode client --id "demo-env" >"$LOGS/env-$name.log" 2>&1 &
     pids+=($!)
     "$BIN/autombpo-worker" --run "$RUN" --id demo-worker --connect "$ENDPOINT" --zenoh-mode client >"$LOGS/worker-$name.log" 2>&1 &

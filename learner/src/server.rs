@@ -468,7 +468,11 @@ async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
             );
         }
         let Some(population) = shared.population.as_mut() else { return not_pbt(&query) };
-        let outcome = population.report(&report).map(|reply| (reply, population.to_json()));
+        // Only a decision changes what must survive a restart; a Wait is not worth a write.
+        let outcome = population.report(&report).map(|reply| {
+            let state = matches!(reply, PbtReply::Go { .. }).then(|| population.to_json());
+            (reply, state)
+        });
         let (pending, running, _) = shared.coordinator.counts();
         let waiting = matches!(outcome, Ok((PbtReply::Wait { .. }, _)));
         if waiting && pending > 0 && shared.starved_warning.is_none_or(|t| t.elapsed() > Duration::from_secs(30)) {
@@ -482,7 +486,7 @@ async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
     };
     match outcome {
         Ok((reply, state)) => {
-            if matches!(reply, PbtReply::Go { .. }) {
+            if let Some(state) = state {
                 // Decisions are persisted before any member acts on them.
                 if let Err(e) = write_atomic(&pbt_state_path(&ctx.dir), state.as_bytes()) {
                     return reply_error(&query, ErrorCode::Unavailable, format!("could not persist the decision: {e}"));

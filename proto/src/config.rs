@@ -144,7 +144,8 @@ pub struct ModelConfig {
     pub lr: f64,
     pub holdout_ratio: f32,
     pub batch_size: u32,
-    /// Stop after this many epochs without holdout improvement.
+    /// Stop once more than this many epochs in a row improved no member's holdout loss (the MBPO
+    /// code's `max_epochs_since_update`: with 5, the sixth epoch without improvement stops).
     pub patience: u32,
     /// Upper bound on training epochs per model training (0 = none).
     pub max_train_epochs: u32,
@@ -286,7 +287,9 @@ impl Default for RunConfig {
 
 impl Default for EnvConfig {
     fn default() -> Self {
-        Self { name: "Hopper".into(), eval_episodes: 5 }
+        // The AutoMBPO code evaluates 10 episodes an epoch (softlearning's RLAlgorithm fixes
+        // `_eval_n_episodes = 10` whatever the config says).
+        Self { name: "Hopper".into(), eval_episodes: 10 }
     }
 }
 

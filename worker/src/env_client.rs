@@ -15,8 +15,8 @@ use autombpo_proto::*;
 use tracing::{info, warn};
 use zenoh::Wait;
 
-use crate::mbpo::{Env, EnvSet, EnvSpec, Error, Result, Transition};
-use crate::net::{query, send, QueryError};
+use crate::mbpo::{Env, EnvSet, EnvSpec, Error, InFlight, Result, StepTicket, Transition};
+use crate::net::{query, send, Pending, QueryError};
 
 /// Shared by all remote envs of a worker slot.
 pub struct EnvClient {
@@ -260,7 +260,8 @@ impl Drop for RemoteEnv {
     }
 }
 
-/// Evaluation envs, all on one server, stepped with one step-many query.
+/// Evaluation envs, all on one server, stepped with step-many queries (one per group of envs
+/// in flight).
 pub struct RemoteEnvSet {
     client: Arc<EnvClient>,
     name: String,
@@ -268,12 +269,21 @@ pub struct RemoteEnvSet {
     n: usize,
     server: Option<String>,
     handles: Vec<u64>,
+    /// Step-many queries sent, with the number of envs each steps.
+    in_flight: InFlight<(Pending<EnvStepManyReply>, usize)>,
 }
 
 impl RemoteEnvSet {
     pub fn make(client: Arc<EnvClient>, name: &str, n: usize, spec: &EnvSpec) -> Result<Self> {
-        let mut set =
-            Self { client, name: name.into(), spec: spec.clone(), n: n.max(1), server: None, handles: vec![] };
+        let mut set = Self {
+            client,
+            name: name.into(),
+            spec: spec.clone(),
+            n: n.max(1),
+            server: None,
+            handles: vec![],
+            in_flight: InFlight::default(),
+        };
         set.place(&[])?;
         Ok(set)
     }
@@ -310,9 +320,11 @@ impl RemoteEnvSet {
     fn lose(&mut self, e: QueryError) -> Error {
         let err = lost_or_error(e);
         if matches!(err, Error::EnvLost(_)) {
-            // Forget the handles: the server is gone or no longer knows them.
+            // Forget the handles and the steps in flight: the server is gone or no longer
+            // knows them.
             self.server = None;
             self.handles.clear();
+            self.in_flight.clear();
         }
         err
     }
@@ -332,25 +344,30 @@ impl EnvSet for RemoteEnvSet {
             self.place(&[])?;
             self.client.failovers.fetch_add(1, Ordering::Relaxed);
         }
-        let server = self.server.clone().unwrap_or_default();
+        let ids: Vec<usize> = (0..self.n).collect();
+        self.reset_some(&ids, seed)
+    }
+
+    fn reset_some(&mut self, ids: &[usize], seed: Option<u64>) -> Result<Vec<Vec<f32>>> {
+        let server = self.server.clone().ok_or_else(|| Error::EnvLost("eval envs not placed".into()))?;
         let key = keys::env::reset(&server);
-        // All resets go out before any reply is read: one round trip for the set
-        // rather than one per env (each env has its own handle and seed, so the
-        // order the server runs them in does not matter).
-        let sent: std::result::Result<Vec<_>, QueryError> = self
-            .handles
+        let mut requests = Vec::with_capacity(ids.len());
+        for &id in ids {
+            let handle = *self.handles.get(id).ok_or(Error::Dim { what: "env id", expected: self.n, got: id })?;
+            requests.push(EnvResetRequest { handle, seed: seed.map(|s| s.wrapping_add(id as u64)) });
+        }
+        // All resets go out before any reply is read: one round trip for the set rather than
+        // one per env (each env has its own handle and seed, so the order the server runs them
+        // in does not matter).
+        let sent: std::result::Result<Vec<_>, QueryError> = requests
             .iter()
-            .enumerate()
-            .map(|(i, &handle)| {
-                let request = EnvResetRequest { handle, seed: seed.map(|s| s.wrapping_add(i as u64)) };
-                send::<_, EnvResetReply>(&self.client.session, &key, &request, self.client.timeout)
-            })
+            .map(|request| send::<_, EnvResetReply>(&self.client.session, &key, request, self.client.timeout))
             .collect();
         let pending = match sent {
             Ok(pending) => pending,
             Err(e) => return Err(self.lose(e)),
         };
-        let mut out = Vec::with_capacity(self.n);
+        let mut out = Vec::with_capacity(ids.len());
         for p in pending {
             match p.wait() {
                 Ok(reply) => {
@@ -363,7 +380,7 @@ impl EnvSet for RemoteEnvSet {
         Ok(out)
     }
 
-    fn step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<Vec<Transition>> {
+    fn send_step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<StepTicket> {
         let act_dim = self.spec.act_dim;
         if ids.len() * act_dim != actions.len() {
             return Err(Error::Dim { what: "step_many actions", expected: ids.len() * act_dim, got: actions.len() });
@@ -375,13 +392,20 @@ impl EnvSet for RemoteEnvSet {
             steps.push(EnvStepRequest { handle, action: F32s(action.to_vec()) });
         }
         let request = EnvStepManyRequest { steps };
-        let reply: EnvStepManyReply =
-            match query(&self.client.session, &keys::env::step_many(&server), &request, self.client.timeout) {
-                Ok(reply) => reply,
-                Err(e) => return Err(self.lose(e)),
-            };
-        if reply.results.len() != ids.len() {
-            return Err(Error::Env(format!("step_many answered {} of {} envs", reply.results.len(), ids.len())));
+        match send(&self.client.session, &keys::env::step_many(&server), &request, self.client.timeout) {
+            Ok(pending) => Ok(self.in_flight.insert((pending, ids.len()))),
+            Err(e) => Err(self.lose(e)),
+        }
+    }
+
+    fn collect_step_many(&mut self, ticket: StepTicket) -> Result<Vec<Transition>> {
+        let (pending, sent) = self.in_flight.take(ticket)?;
+        let reply = match pending.wait() {
+            Ok(reply) => reply,
+            Err(e) => return Err(self.lose(e)),
+        };
+        if reply.results.len() != sent {
+            return Err(Error::Env(format!("step_many answered {} of {} envs", reply.results.len(), sent)));
         }
         reply
             .results

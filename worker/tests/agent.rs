@@ -230,3 +230,55 @@ fn hyper_state_measurements() {
     let mixed = a.value_loss(0.05).unwrap();
     assert!(mixed.is_finite() && mixed >= 0.0);
 }
+
+/// Pendulum whose episodes end after a length drawn from the reset seed (19–73 steps), so that
+/// evaluation envs finish at different times.
+struct Uneven {
+    inner: Pendulum,
+    len: u32,
+    t: u32,
+}
+
+impl Env for Uneven {
+    fn spec(&self) -> &EnvSpec {
+        self.inner.spec()
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f32>> {
+        if let Some(seed) = seed {
+            self.len = 19 + (seed % 7) as u32 * 9;
+        }
+        self.t = 0;
+        self.inner.reset(seed)
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<Transition> {
+        let mut t = self.inner.step(action)?;
+        self.t += 1;
+        t.truncated = self.t >= self.len;
+        Ok(t)
+    }
+}
+
+#[test]
+fn evaluation_in_groups_gives_each_episode_its_own_return() {
+    let mut config = tiny();
+    config.env.eval_episodes = 5;
+    let eval_return = |envs: usize| {
+        let mut a = agent(&config, 4);
+        let mut scheduler = FixedScheduler::new(&config.mbpo);
+        let mut eval =
+            LocalEnvSet::new((0..envs).map(|_| Uneven { inner: Pendulum::new(), len: 0, t: 0 }).collect()).unwrap();
+        let summary =
+            driver::run(&mut a, &mut Pendulum::new(), &mut eval, &mut scheduler, 1, &AtomicBool::new(false)).unwrap();
+        summary.epochs[0].eval_return
+    };
+    // Five envs run as two groups with a step each in flight; one env runs the same five
+    // seeds one episode at a time.
+    // (The policy's batched matmul rounds differently for other batch sizes: equal to 1e-6.)
+    let grouped = eval_return(5);
+    assert!(grouped.is_finite());
+    for alone in [eval_return(1), eval_return(3)] {
+        assert!((grouped - alone).abs() <= 1e-6 * grouped.abs(), "{grouped} grouped, {alone} alone");
+    }
+}

@@ -2,9 +2,10 @@
 //! on all real data with a random holdout split, the normaliser fitted on the training split,
 //! each member on its own bootstrap of the training split reshuffled every epoch, minibatches
 //! over the whole split; after each epoch the holdout MSE of every member, a member's weights
-//! kept when it improves by more than 1% relative, training stopped after `patience` epochs in
-//! which no member improved (or at the epoch cap); at the end each member gets its best
-//! weights back and the elites are the members with the lowest holdout MSE.
+//! kept when it improves by more than 1% relative, training stopped once more than `patience`
+//! epochs in a row improved no member (the MBPO code's `epochs_since_update >
+//! max_epochs_since_update`; or at the epoch cap); at the end each member gets its best weights
+//! back and the elites are the members with the lowest holdout MSE.
 
 use std::time::Instant;
 
@@ -136,7 +137,7 @@ impl Trainer {
             }
             since_improved = if improved { 0 } else { since_improved + 1 };
             tracing::trace!(epoch = epochs, train_loss, holdout = ?mse, "model epoch");
-            if since_improved >= self.patience || (self.max_epochs > 0 && epochs >= self.max_epochs) {
+            if since_improved > self.patience || (self.max_epochs > 0 && epochs >= self.max_epochs) {
                 break train_loss;
             }
         };

@@ -12,7 +12,8 @@ Timed: one epoch of ``--epoch-steps`` (1000) real steps, in the Rust driver's or
 
 1. every 250 steps from ``t = 0`` (``mbpo.fixed_model_train_every``): train the model to
    convergence, ``mbrl.util.common.train_model_and_save_model_and_data`` with a
-   ``ModelTrainer`` (holdout 0.2, batch 256, patience 5, no epoch cap, 1% improvement);
+   ``ModelTrainer`` (holdout 0.2, batch 256, patience 6, no epoch cap, 1% improvement: mbrl-lib
+   stops at ``epochs_since_update >= patience``, the Rust trainer and the MBPO code at ``> 5``);
 2. every 125 steps (``mbpo.rollout_every``), once a model exists: one
    ``mbpo.rollout_model_and_populate_sac_buffer`` of 50 000 start states at k = 1 (the fixed
    schedule's k at epoch 0) through ``ModelEnv`` with ``termination_fns.hopper``, into a model
@@ -22,7 +23,7 @@ Timed: one epoch of ``--epoch-steps`` (1000) real steps, in the Rust driver's or
 4. 20 pranz24 ``SAC.update_parameters`` (batch 256, 256x256, lr 3e-4, gamma 0.99, tau 5e-3,
    target update every step, automatic entropy with target -1, initial alpha 1).
 
-then the deterministic evaluation: ``mbpo.evaluate`` over ``env.eval_episodes`` (5) episodes on
+then the deterministic evaluation: ``mbpo.evaluate`` over ``env.eval_episodes`` (10) episodes on
 a separate env. ``epoch_seconds`` includes the evaluation (as the Rust worker's
 ``perf/epoch_seconds`` does); ``train_seconds`` is the epoch without it.
 
@@ -55,7 +56,7 @@ decay 1e-5, fixed log-variance bounds). And:
 Left as mbrl-lib does them (the Rust side differs): the normaliser is fitted on all real data
 (Rust: the training split), the trainer keeps the whole ensemble's weights when any member
 improves and its first "best" is the untrained model's holdout score (Rust: per member, from
-infinity), evaluation runs its episodes one after the other (Rust: all 5 at once through
+infinity), evaluation runs its episodes one after the other (Rust: all 10 at once through
 step-many), and the env is Hopper-v4 in-process (Rust: Hopper-v5 on the env server over Zenoh).
 The number of model epochs to convergence is random and dominates the model training time, so
 the JSON line lists it (``model_epochs``) for comparison with the Rust worker's (its
@@ -84,7 +85,7 @@ from mbrl.third_party.pytorch_sac_pranz24.sac import SAC
 
 # RunConfig::preset("paper-hopper") and its Default impls (proto/src/config.rs).
 PAPER_HOPPER = {
-    "eval_episodes": 5,
+    "eval_episodes": 10,
     "real_buffer_capacity": 1_000_000,
     "rollout_every": 125,
     "rollout_batch_size": 50_000,
@@ -150,7 +151,8 @@ def mbrl_cfg(c):
         },
         "overrides": {
             "num_elites": c["elites"],
-            "patience": c["patience"],
+            # mbrl-lib stops at `>= patience`, the preset's 5 means MBPO's `> 5`.
+            "patience": c["patience"] + 1,
             "model_batch_size": c["model_batch"],
             "validation_ratio": c["holdout_ratio"],
             "improvement_threshold": 0.01,

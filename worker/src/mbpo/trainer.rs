@@ -1,5 +1,5 @@
 //! Model training as MBPO does it (Janner et al. 2019, appendix C; `BNN.train` of the MBPO code):
-//! on all real data with a random holdout split, the normaliser fitted on the training split,
+//! on all real data with a random holdout split (capped in rows), the normaliser fitted on the training split,
 //! each member on its own bootstrap of the training split reshuffled every epoch, minibatches
 //! over the whole split; after each epoch the holdout MSE of every member, a member's weights
 //! kept when it improves by more than 1% relative, training stopped once more than `patience`
@@ -58,6 +58,8 @@ pub struct TrainStats {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trainer {
     pub holdout_ratio: f32,
+    /// 0 = no cap.
+    pub max_holdout: usize,
     pub batch_size: usize,
     pub patience: u32,
     /// 0 = no cap.
@@ -69,6 +71,7 @@ impl Trainer {
     pub fn from_config(config: &ModelConfig) -> Self {
         Trainer {
             holdout_ratio: config.holdout_ratio,
+            max_holdout: config.max_holdout as usize,
             batch_size: config.batch_size as usize,
             patience: config.patience,
             max_epochs: config.max_train_epochs,
@@ -88,7 +91,11 @@ impl Trainer {
             return Err(Error::invalid("model trainer", "needs 1 <= elites <= members, batch >= 1, patience >= 1"));
         }
         let device = model.device();
-        let n_hold = ((n as f64 * self.holdout_ratio as f64) as usize).clamp(1, n - 1);
+        let mut n_hold = (n as f64 * self.holdout_ratio as f64) as usize;
+        if self.max_holdout > 0 {
+            n_hold = n_hold.min(self.max_holdout);
+        }
+        let n_hold = n_hold.clamp(1, n - 1);
         let n_train = n - n_hold;
         let perm = rng.permutation(n, device);
         let (hold_idx, train_idx) = (perm.narrow(0, 0, n_hold as i64), perm.narrow(0, n_hold as i64, n_train as i64));

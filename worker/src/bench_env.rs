@@ -28,10 +28,6 @@ pub struct BenchEnvArgs {
     /// Envs stepped together by one step-many query.
     #[arg(long, default_value_t = 10)]
     pub many: usize,
-    /// For the pipelined figure: the `many` envs split into this many groups, each with its
-    /// own step-many in flight (as the worker's evaluation steps its envs).
-    #[arg(long, default_value_t = 2)]
-    pub groups: usize,
     /// Python with the env server package, for the in-process reference loop.
     #[arg(long, default_value = ".venv/bin/python")]
     pub python: PathBuf,
@@ -108,37 +104,22 @@ fn single(env: &mut RemoteEnv, steps: usize) -> anyhow::Result<f64> {
     Ok(steps as f64 / started.elapsed().as_secs_f64())
 }
 
-/// Steps/s of `set` stepped by step-many queries over `groups` shares of its envs, each share
-/// with its own query in flight (1: one query for all, waited for before the next). Like the
-/// in-process loop, an env whose episode ended starts its next one; the others go on.
-fn many(set: &mut RemoteEnvSet, steps: usize, groups: usize) -> anyhow::Result<f64> {
+fn many(set: &mut RemoteEnvSet, steps: usize) -> anyhow::Result<f64> {
     let spec = set.spec().clone();
     let n = set.len();
     set.reset_all(Some(0))?;
     let ids: Vec<usize> = (0..n).collect();
-    let shares: Vec<&[usize]> = ids.chunks(n.div_ceil(groups.max(1))).collect();
-    let spec = &spec;
-    let actions = |t: usize, share: &[usize]| -> Vec<f32> {
-        share.iter().flat_map(|&e| (0..spec.act_dim).map(move |d| uniform(spec, t, e * spec.act_dim + d))).collect()
-    };
     let calls = steps.div_ceil(n);
     let started = Instant::now();
-    let mut in_flight = Vec::with_capacity(shares.len());
-    for share in &shares {
-        in_flight.push(Some(set.send_step_many(share, &actions(0, share))?));
-    }
     for t in 0..calls {
-        for (share, slot) in shares.iter().zip(&mut in_flight) {
-            let ticket = slot.take().context("a share without a step in flight")?;
-            let out = set.collect_step_many(ticket)?;
-            let ended: Vec<usize> =
-                share.iter().zip(&out).filter(|(_, s)| s.terminated || s.truncated).map(|(&e, _)| e).collect();
-            if !ended.is_empty() {
-                set.reset_some(&ended, None)?;
-            }
-            if t + 1 < calls {
-                *slot = Some(set.send_step_many(share, &actions(t + 1, share))?);
-            }
+        let actions: Vec<f32> = (0..n * spec.act_dim).map(|i| uniform(&spec, t, i)).collect();
+        let steps = set.step_many(&ids, &actions)?;
+        // Like the in-process loop, an env whose episode ended starts its next one; the others
+        // go on with theirs.
+        let ended: Vec<usize> =
+            ids.iter().zip(&steps).filter(|(_, s)| s.terminated || s.truncated).map(|(&i, _)| i).collect();
+        if !ended.is_empty() {
+            set.reset_some(&ended, None)?;
         }
     }
     Ok((calls * n) as f64 / started.elapsed().as_secs_f64())
@@ -166,20 +147,18 @@ pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
         let mut env = RemoteEnv::make(Arc::clone(&client), name)?;
         let mut set = RemoteEnvSet::make(Arc::clone(&client), name, args.many, &env.spec().clone())?;
         let server = env.server().context("env not placed")?.to_string();
-        let (mut local, mut one, mut batch, mut piped, mut trip) = (vec![], vec![], vec![], vec![], vec![]);
+        let (mut local, mut one, mut batch, mut trip) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..args.rounds {
             local.push(in_process(&args.python, name, args.steps)?);
             trip.push(round_trip(&session, &server, args.steps)?);
             one.push(single(&mut env, args.steps)?);
-            batch.push(many(&mut set, args.steps, 1)?);
-            piped.push(many(&mut set, args.steps, args.groups)?);
+            batch.push(many(&mut set, args.steps)?);
         }
         let reference = median(local);
         for (figure, rate) in [
             ("in_process_python", reference),
             ("server_step", median(one)),
             (&*format!("server_step_many_{}", args.many), median(batch)),
-            (&*format!("server_step_many_{}_in_{}_groups", args.many, args.groups), median(piped)),
         ] {
             let figure = Figure {
                 figure: figure.to_string(),

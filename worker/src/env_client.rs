@@ -15,8 +15,8 @@ use autombpo_proto::*;
 use tracing::{info, warn};
 use zenoh::Wait;
 
-use crate::mbpo::{Env, EnvSet, EnvSpec, Error, InFlight, Result, StepTicket, Transition};
-use crate::net::{query, send, Pending, QueryError};
+use crate::mbpo::{Env, EnvSet, EnvSpec, Error, Result, Transition};
+use crate::net::{query, send, QueryError};
 
 /// Shared by all remote envs of a worker slot.
 pub struct EnvClient {
@@ -260,8 +260,7 @@ impl Drop for RemoteEnv {
     }
 }
 
-/// Evaluation envs, all on one server, stepped with step-many queries (one per group of envs
-/// in flight).
+/// Evaluation envs, all on one server, stepped with one step-many query.
 pub struct RemoteEnvSet {
     client: Arc<EnvClient>,
     name: String,
@@ -269,21 +268,12 @@ pub struct RemoteEnvSet {
     n: usize,
     server: Option<String>,
     handles: Vec<u64>,
-    /// Step-many queries sent, with the number of envs each steps.
-    in_flight: InFlight<(Pending<EnvStepManyReply>, usize)>,
 }
 
 impl RemoteEnvSet {
     pub fn make(client: Arc<EnvClient>, name: &str, n: usize, spec: &EnvSpec) -> Result<Self> {
-        let mut set = Self {
-            client,
-            name: name.into(),
-            spec: spec.clone(),
-            n: n.max(1),
-            server: None,
-            handles: vec![],
-            in_flight: InFlight::default(),
-        };
+        let mut set =
+            Self { client, name: name.into(), spec: spec.clone(), n: n.max(1), server: None, handles: vec![] };
         set.place(&[])?;
         Ok(set)
     }
@@ -320,11 +310,9 @@ impl RemoteEnvSet {
     fn lose(&mut self, e: QueryError) -> Error {
         let err = lost_or_error(e);
         if matches!(err, Error::EnvLost(_)) {
-            // Forget the handles and the steps in flight: the server is gone or no longer
-            // knows them.
+            // Forget the handles: the server is gone or no longer knows them.
             self.server = None;
             self.handles.clear();
-            self.in_flight.clear();
         }
         err
     }
@@ -380,7 +368,7 @@ impl EnvSet for RemoteEnvSet {
         Ok(out)
     }
 
-    fn send_step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<StepTicket> {
+    fn step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<Vec<Transition>> {
         let act_dim = self.spec.act_dim;
         if ids.len() * act_dim != actions.len() {
             return Err(Error::Dim { what: "step_many actions", expected: ids.len() * act_dim, got: actions.len() });
@@ -392,20 +380,13 @@ impl EnvSet for RemoteEnvSet {
             steps.push(EnvStepRequest { handle, action: F32s(action.to_vec()) });
         }
         let request = EnvStepManyRequest { steps };
-        match send(&self.client.session, &keys::env::step_many(&server), &request, self.client.timeout) {
-            Ok(pending) => Ok(self.in_flight.insert((pending, ids.len()))),
-            Err(e) => Err(self.lose(e)),
-        }
-    }
-
-    fn collect_step_many(&mut self, ticket: StepTicket) -> Result<Vec<Transition>> {
-        let (pending, sent) = self.in_flight.take(ticket)?;
-        let reply = match pending.wait() {
-            Ok(reply) => reply,
-            Err(e) => return Err(self.lose(e)),
-        };
-        if reply.results.len() != sent {
-            return Err(Error::Env(format!("step_many answered {} of {} envs", reply.results.len(), sent)));
+        let reply: EnvStepManyReply =
+            match query(&self.client.session, &keys::env::step_many(&server), &request, self.client.timeout) {
+                Ok(reply) => reply,
+                Err(e) => return Err(self.lose(e)),
+            };
+        if reply.results.len() != ids.len() {
+            return Err(Error::Env(format!("step_many answered {} of {} envs", reply.results.len(), ids.len())));
         }
         reply
             .results

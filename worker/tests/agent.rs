@@ -261,7 +261,7 @@ impl Env for Uneven {
 }
 
 #[test]
-fn evaluation_in_groups_gives_each_episode_its_own_return() {
+fn evaluation_rounds_give_each_episode_its_own_return() {
     let mut config = tiny();
     config.env.eval_episodes = 5;
     let eval_return = |envs: usize| {
@@ -273,12 +273,12 @@ fn evaluation_in_groups_gives_each_episode_its_own_return() {
             driver::run(&mut a, &mut Pendulum::new(), &mut eval, &mut scheduler, 1, &AtomicBool::new(false)).unwrap();
         summary.epochs[0].eval_return
     };
-    // Five envs run as two groups with a step each in flight; one env runs the same five
-    // seeds one episode at a time.
-    // (The policy's batched matmul rounds differently for other batch sizes: equal to 1e-6.)
-    let grouped = eval_return(5);
-    assert!(grouped.is_finite());
-    for alone in [eval_return(1), eval_return(3)] {
-        assert!((grouped - alone).abs() <= 1e-6 * grouped.abs(), "{grouped} grouped, {alone} alone");
+    // Five envs run the five episodes together, finishing at different steps; one env runs the
+    // same seeds one episode at a time, three envs in a round of three and one of two. (The
+    // policy's batched matmul rounds differently for other batch sizes: equal to 1e-6.)
+    let together = eval_return(5);
+    assert!(together.is_finite());
+    for rounds in [eval_return(1), eval_return(3)] {
+        assert!((together - rounds).abs() <= 1e-6 * together.abs(), "{together} together, {rounds} in rounds");
     }
 }

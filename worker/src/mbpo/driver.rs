@@ -18,7 +18,7 @@ use std::time::Instant;
 use autombpo_proto::config::{FixedSchedule, MbpoConfig};
 
 use super::agent::Agent;
-use super::env::{Env, EnvSet, EnvSpec, StepTicket};
+use super::env::{Env, EnvSet, EnvSpec};
 use super::error::{Error, Result};
 
 /// Resets tried in a row while the env keeps getting lost.
@@ -479,20 +479,7 @@ fn evaluate(agent: &Agent, envs: &mut dyn EnvSet, episodes: u32, seed: u64, fail
     Ok(returns.iter().sum::<f64>() / returns.len() as f64)
 }
 
-/// Evaluation envs are stepped in this many groups, each with its own step in flight: while the
-/// env server steps one group the policy acts for the other, and the server finds the next
-/// request waiting instead of idling for a round trip.
-const EVAL_GROUPS: usize = 2;
-
-/// A group of evaluation envs still running, with its step in flight.
-struct EvalGroup {
-    running: Vec<usize>,
-    ticket: StepTicket,
-    steps: u32,
-}
-
-/// One round: `want` episodes in envs `0..want`, stepped until all are done, in up to
-/// [`EVAL_GROUPS`] groups taken in turn.
+/// One round: `want` episodes in envs `0..want`, stepped together until all are done.
 fn eval_round(agent: &Agent, envs: &mut dyn EnvSet, want: usize, seed: u64) -> Result<Vec<f64>> {
     let spec = envs.spec().clone();
     let mut obs = envs.reset_all(Some(seed))?;
@@ -500,63 +487,29 @@ fn eval_round(agent: &Agent, envs: &mut dyn EnvSet, want: usize, seed: u64) -> R
     for o in &obs {
         spec.check_obs(o)?;
     }
-    let send = |envs: &mut dyn EnvSet, running: &[usize], obs: &[Vec<f32>]| -> Result<StepTicket> {
+    let mut returns = vec![0.0; want];
+    let mut running: Vec<usize> = (0..want).collect();
+    let mut steps = 0;
+    while !running.is_empty() {
         let flat: Vec<f32> = running.iter().flat_map(|&i| obs[i].iter().copied()).collect();
         let unit = agent.act_deterministic(&flat, running.len())?;
         let mut actions = Vec::with_capacity(unit.len());
         for a in unit.chunks(spec.act_dim) {
             actions.extend(spec.scale_action(a)?);
         }
-        envs.send_step_many(running, &actions)
-    };
-    let mut groups = Vec::with_capacity(EVAL_GROUPS);
-    let ids: Vec<usize> = (0..want).collect();
-    for running in ids.chunks(want.div_ceil(EVAL_GROUPS).max(1)) {
-        match send(envs, running, &obs) {
-            Ok(ticket) => groups.push(EvalGroup { running: running.to_vec(), ticket, steps: 0 }),
-            Err(e) => return Err(drain(envs, groups, e)),
-        }
-    }
-    let mut returns = vec![0.0; want];
-    while !groups.is_empty() {
-        let mut next = Vec::with_capacity(groups.len());
-        let mut turn = groups.into_iter();
-        while let Some(group) = turn.next() {
-            let stepped = (|| -> Result<Option<EvalGroup>> {
-                let out = envs.collect_step_many(group.ticket)?;
-                Error::check_dim("step_many transitions", group.running.len(), out.len())?;
-                let steps = group.steps + 1;
-                let mut still = Vec::with_capacity(group.running.len());
-                for (&i, t) in group.running.iter().zip(out) {
-                    t.check(&spec)?;
-                    returns[i] += t.reward as f64;
-                    if !t.done() && steps < EVAL_STEP_CAP {
-                        obs[i] = t.obs;
-                        still.push(i);
-                    }
-                }
-                if still.is_empty() {
-                    return Ok(None);
-                }
-                let ticket = send(envs, &still, &obs)?;
-                Ok(Some(EvalGroup { running: still, ticket, steps }))
-            })();
-            match stepped {
-                Ok(Some(group)) => next.push(group),
-                Ok(None) => {}
-                Err(e) => return Err(drain(envs, next.into_iter().chain(turn).collect(), e)),
+        let out = envs.step_many(&running, &actions)?;
+        Error::check_dim("step_many transitions", running.len(), out.len())?;
+        steps += 1;
+        let mut still = Vec::with_capacity(running.len());
+        for (&i, t) in running.iter().zip(out) {
+            t.check(&spec)?;
+            returns[i] += t.reward as f64;
+            if !t.done() && steps < EVAL_STEP_CAP {
+                obs[i] = t.obs;
+                still.push(i);
             }
         }
-        groups = next;
+        running = still;
     }
     Ok(returns)
-}
-
-/// Waits out the steps still in flight of an evaluation round that failed with `error`, so
-/// that none of them lands after the next round's resets; returns `error`.
-fn drain(envs: &mut dyn EnvSet, groups: Vec<EvalGroup>, error: Error) -> Error {
-    for group in groups {
-        let _ = envs.collect_step_many(group.ticket);
-    }
-    error
 }

@@ -1,12 +1,10 @@
 //! The real environment as the MBPO core sees it: a synchronous step/reset interface for the
 //! training env, and a set of evaluation envs stepped together (one step-many query per step
-//! for a remote set, and several such steps in flight on disjoint envs).
+//! for a remote set).
 //!
 //! Actions cross this interface in the env's own bounds; the agent works in [-1, 1]^act_dim and
 //! maps through [`EnvSpec::scale_action`]. Implementations report a lost env (dead server,
 //! dropped connection) as [`Error::EnvLost`]: the caller resets, which re-makes the env.
-
-use std::collections::HashMap;
 
 use super::error::{Error, Result};
 
@@ -116,56 +114,9 @@ pub trait EnvSet {
     /// [`EnvSet::reset_all`]; returns one observation per id, in order.
     fn reset_some(&mut self, ids: &[usize], seed: Option<u64>) -> Result<Vec<Vec<f32>>>;
 
-    /// Starts a step of the envs `ids` (still running ones, increasing) with `actions`,
-    /// `ids.len() × act_dim` floats row by row, in env bounds, without waiting for it. Steps of
-    /// disjoint ids may be in flight together: a remote server then steps one group while the
-    /// caller chooses the actions of another.
-    fn send_step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<StepTicket>;
-
-    /// The transitions of a step started by [`EnvSet::send_step_many`], one per id, in order.
-    fn collect_step_many(&mut self, ticket: StepTicket) -> Result<Vec<Transition>>;
-
-    /// [`EnvSet::send_step_many`] and [`EnvSet::collect_step_many`] in one.
-    fn step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<Vec<Transition>> {
-        let ticket = self.send_step_many(ids, actions)?;
-        self.collect_step_many(ticket)
-    }
-}
-
-/// A step of an [`EnvSet`] sent and not yet collected.
-#[derive(Debug, PartialEq, Eq, Hash)]
-pub struct StepTicket(pub u64);
-
-/// Steps in flight of an [`EnvSet`], by ticket.
-#[derive(Debug)]
-pub struct InFlight<T> {
-    next: u64,
-    steps: HashMap<u64, T>,
-}
-
-impl<T> Default for InFlight<T> {
-    fn default() -> Self {
-        InFlight { next: 0, steps: HashMap::new() }
-    }
-}
-
-impl<T> InFlight<T> {
-    pub fn insert(&mut self, step: T) -> StepTicket {
-        let ticket = self.next;
-        self.next += 1;
-        self.steps.insert(ticket, step);
-        StepTicket(ticket)
-    }
-
-    pub fn take(&mut self, ticket: StepTicket) -> Result<T> {
-        self.steps
-            .remove(&ticket.0)
-            .ok_or_else(|| Error::invalid("env step ticket", format!("{} is not in flight", ticket.0)))
-    }
-
-    pub fn clear(&mut self) {
-        self.steps.clear();
-    }
+    /// Steps the envs `ids` (still running ones, increasing) with `actions`, `ids.len() × act_dim`
+    /// floats row by row, in env bounds; returns one transition per id, in order.
+    fn step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<Vec<Transition>>;
 }
 
 impl<E: Env + ?Sized> Env for Box<E> {
@@ -187,7 +138,6 @@ impl<E: Env + ?Sized> Env for Box<E> {
 pub struct LocalEnvSet<E> {
     envs: Vec<E>,
     spec: EnvSpec,
-    done: InFlight<Vec<Transition>>,
 }
 
 impl<E: Env> LocalEnvSet<E> {
@@ -197,7 +147,7 @@ impl<E: Env> LocalEnvSet<E> {
         if envs.iter().any(|e| e.spec() != &spec) {
             return Err(Error::invalid("env set", "all envs must have the same spec"));
         }
-        Ok(LocalEnvSet { envs, spec, done: InFlight::default() })
+        Ok(LocalEnvSet { envs, spec })
     }
 }
 
@@ -224,23 +174,16 @@ impl<E: Env> EnvSet for LocalEnvSet<E> {
             .collect()
     }
 
-    /// Steps at once; the ticket only carries the result.
-    fn send_step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<StepTicket> {
+    fn step_many(&mut self, ids: &[usize], actions: &[f32]) -> Result<Vec<Transition>> {
         let act_dim = self.spec.act_dim;
         Error::check_dim("step_many actions", ids.len() * act_dim, actions.len())?;
-        let steps = ids
-            .iter()
+        ids.iter()
             .zip(actions.chunks(act_dim))
             .map(|(&i, a)| {
                 let n = self.envs.len();
                 self.envs.get_mut(i).ok_or(Error::Dim { what: "env id", expected: n, got: i })?.step(a)
             })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(self.done.insert(steps))
-    }
-
-    fn collect_step_many(&mut self, ticket: StepTicket) -> Result<Vec<Transition>> {
-        self.done.take(ticket)
+            .collect()
     }
 }
 
@@ -292,16 +235,8 @@ mod tests {
         assert!(matches!(set.step_many(&[0], &[0.5, 0.5]), Err(Error::Dim { .. })));
         assert!(matches!(set.step_many(&[7], &[0.5]), Err(Error::Dim { .. })));
         assert_eq!(set.reset_some(&[2], Some(10)).unwrap(), vec![vec![12.0]]);
-        assert_eq!(
-            set.step_many(&[0, 2], &[1.0, 1.0]).unwrap().iter().map(|t| t.obs[0]).collect::<Vec<_>>(),
-            [2.0, 1.0]
-        );
+        let stepped = set.step_many(&[0, 2], &[1.0, 1.0]).unwrap();
+        assert_eq!(stepped.iter().map(|t| t.obs[0]).collect::<Vec<_>>(), [2.0, 1.0]);
         assert!(matches!(set.reset_some(&[3], None), Err(Error::Dim { .. })));
-        let first = set.send_step_many(&[0], &[1.0]).unwrap();
-        let second = set.send_step_many(&[1, 2], &[2.0, 3.0]).unwrap();
-        let rewards = |out: Vec<Transition>| out.iter().map(|t| t.reward).collect::<Vec<_>>();
-        assert_eq!(rewards(set.collect_step_many(second).unwrap()), [2.0, 3.0]);
-        assert_eq!(rewards(set.collect_step_many(first).unwrap()), [1.0]);
-        assert!(set.collect_step_many(StepTicket(0)).is_err());
     }
 }

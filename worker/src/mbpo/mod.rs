@@ -31,6 +31,6 @@ pub use compute::Compute;
 pub use driver::{
     run, run_from, EpochStats, EpochTime, FixedScheduler, Knobs, RunSummary, Scheduler, StepContext, StepDecision,
 };
-pub use env::{Env, EnvSet, EnvSpec, InFlight, LocalEnvSet, StepTicket, Transition};
+pub use env::{Env, EnvSet, EnvSpec, LocalEnvSet, Transition};
 pub use error::{Error, Result};
 pub use snapshot::AgentState;

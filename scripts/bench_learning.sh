@@ -7,7 +7,8 @@
 #   BENCH_PRESETS  presets to run          (default: "paper-hopperbullet paper-hopper")
 #   BENCH_SEEDS    runs per preset          (default: 3)
 #   BENCH_EPOCHS   epochs per run           (default: 30)
-#   BENCH_THREADS  libtorch threads         (default: 2)
+#   BENCH_THREADS  libtorch threads         (default: 2, split between the slots)
+#   BENCH_SLOTS    runs at once             (default: 1; the worker's --slots)
 #
 # Results: bench-results/learning/<preset>-s<seeds>-e<epochs>/ (run dirs, logs), the plots in
 # bench-results/learning/, and the per-epoch gap table in BENCHMARKS.md.
@@ -19,6 +20,7 @@ PRESETS="${BENCH_PRESETS:-paper-hopperbullet paper-hopper}"
 SEEDS="${BENCH_SEEDS:-3}"
 EPOCHS="${BENCH_EPOCHS:-30}"
 THREADS="${BENCH_THREADS:-2}"
+SLOTS="${BENCH_SLOTS:-1}"
 PORT="${BENCH_PORT:-7461}"
 ENDPOINT="tcp/127.0.0.1:$PORT"
 BIN="$ROOT/target/release"
@@ -68,7 +70,7 @@ for preset in $PRESETS; do
     autombpo-env-server --connect "$ENDPOINT" --mode client --id "bench-env" >>"$logs/env.log" 2>&1 &
     pids+=($!)
     "$BIN/autombpo-worker" --run "$run" --id bench-worker --connect "$ENDPOINT" --zenoh-mode client \
-        --threads "$THREADS" >>"$logs/worker.log" 2>&1 &
+        --threads "$THREADS" --slots "$SLOTS" >>"$logs/worker.log" 2>&1 &
     pids+=($!)
     "$BIN/autombpo-monitor" --run "$run" --connect "$ENDPOINT" --zenoh-mode client --until-learner-exits || true
     if ! wait "$learner"; then
@@ -84,7 +86,7 @@ table="$("$BIN/autombpo-learner" learning-report "${report_args[@]}" --reference
     echo "<!-- bench-learning:begin -->"
     echo "## Learning: plain MBPO against the published curves"
     echo
-    echo "\`BENCH_PRESETS=\"$PRESETS\" BENCH_SEEDS=$SEEDS BENCH_EPOCHS=$EPOCHS make bench-learning\`, $(date -u +%Y-%m-%d), $(nproc) cores, $THREADS libtorch threads."
+    echo "\`BENCH_PRESETS=\"$PRESETS\" BENCH_SEEDS=$SEEDS BENCH_EPOCHS=$EPOCHS BENCH_THREADS=$THREADS BENCH_SLOTS=$SLOTS make bench-learning\`, $(date -u +%Y-%m-%d), $(nproc) cores, $THREADS libtorch threads over $SLOTS slot(s)."
     echo "Reference: \`reference/mbpo_curves.csv\` (the AutoMBPO authors' MBPO runs). Gap = this − published."
     echo
     echo "$table"

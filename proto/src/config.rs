@@ -143,9 +143,6 @@ pub struct ModelConfig {
     pub weight_decay: Vec<f64>,
     pub lr: f64,
     pub holdout_ratio: f32,
-    /// Most holdout rows (0 = no cap): the MBPO code holds out `min(ratio·N, 5000)`, so past
-    /// 25 000 real transitions everything else is trained on.
-    pub max_holdout: u32,
     pub batch_size: u32,
     /// Stop once more than this many epochs in a row improved no member's holdout loss (the MBPO
     /// code's `max_epochs_since_update`: with 5, the sixth epoch without improvement stops).
@@ -351,7 +348,6 @@ impl Default for ModelConfig {
             weight_decay: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
             lr: 1e-3,
             holdout_ratio: 0.2,
-            max_holdout: 5000,
             batch_size: 256,
             patience: 5,
             max_train_epochs: 0,

@@ -1,4 +1,4 @@
-"""The AutoMBPO wire format (proto/WIRE.md, format version 2) for the env-server messages.
+"""The AutoMBPO wire format (proto/WIRE.md, format version 1) for the env-server messages.
 
 A frame is ``u16 LE version | u16 LE kind | body``; the body is bincode 2 with fixed-width
 little-endian integers.  Every message is a dataclass whose layout is declared once, as a list
@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 1
 DEFAULT_MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 
 _HEADER = struct.Struct("<HH")

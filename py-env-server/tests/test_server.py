@@ -160,7 +160,7 @@ def test_step_many_reports_each_item(live):
             e.close()
 
 
-def header(kind: int, version: int = 2) -> bytes:
+def header(kind: int, version: int = 1) -> bytes:
     return struct.pack("<HH", version, kind)
 
 
@@ -197,9 +197,9 @@ def test_malformed_fields(live, witness):
 
 def test_version_mismatch(live, witness):
     frame = bytearray(EnvStatusRequest().encode())
-    frame[0:2] = struct.pack("<H", 3)
+    frame[0:2] = struct.pack("<H", 2)
     err = raw_error(live, "status", bytes(frame))
-    assert err.code == ErrorCode.VersionMismatch and "version 3" in err.message
+    assert err.code == ErrorCode.VersionMismatch and "version 2" in err.message
     step = bytearray(EnvStepRequest(witness, np.zeros(1, np.float32)).encode())
     step[0:2] = struct.pack("<H", 0)
     assert raw_error(live, "step", bytes(step)).code == ErrorCode.VersionMismatch

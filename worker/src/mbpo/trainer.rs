@@ -1,9 +1,9 @@
 //! Model training as MBPO does it (Janner et al. 2019, appendix C; `BNN.train` of the MBPO code):
-//! on all real data with a random holdout split (capped in rows), the normaliser fitted on the training split,
-//! each member on its own bootstrap of the training split reshuffled every epoch, minibatches
-//! over the whole split; after each epoch the holdout MSE of every member, a member's weights
-//! kept when it improves by more than 1% relative, training stopped once more than `patience`
-//! epochs in a row improved no member (the MBPO code's `epochs_since_update >
+//! on all real data with a random holdout split of at most 5000 rows, the normaliser fitted on
+//! the training split, each member on its own bootstrap of the training split reshuffled every
+//! epoch, minibatches over the whole split; after each epoch the holdout MSE of every member, a
+//! member's weights kept when it improves by more than 1% relative, training stopped once more
+//! than `patience` epochs in a row improved no member (the MBPO code's `epochs_since_update >
 //! max_epochs_since_update`; or at the epoch cap); at the end each member gets its best weights
 //! back and the elites are the members with the lowest holdout MSE.
 
@@ -18,6 +18,9 @@ use super::rng::Rng;
 
 /// Minimum relative holdout improvement that counts (MBPO: 1%).
 const IMPROVEMENT: f64 = 0.01;
+/// Most holdout rows: the MBPO code holds out `min(ratio·N, 5000)`, so past 25 000 real
+/// transitions everything else is trained on.
+const MAX_HOLDOUT: usize = 5000;
 /// Rows per holdout evaluation chunk: the ensemble's activations for 1024 rows (7 × 1024 × 200
 /// floats, 5.7 MB) stay in cache between layers, which made the holdout pass 2× faster than
 /// at 8192 rows.
@@ -58,8 +61,6 @@ pub struct TrainStats {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trainer {
     pub holdout_ratio: f32,
-    /// 0 = no cap.
-    pub max_holdout: usize,
     pub batch_size: usize,
     pub patience: u32,
     /// 0 = no cap.
@@ -71,7 +72,6 @@ impl Trainer {
     pub fn from_config(config: &ModelConfig) -> Self {
         Trainer {
             holdout_ratio: config.holdout_ratio,
-            max_holdout: config.max_holdout as usize,
             batch_size: config.batch_size as usize,
             patience: config.patience,
             max_epochs: config.max_train_epochs,
@@ -91,11 +91,7 @@ impl Trainer {
             return Err(Error::invalid("model trainer", "needs 1 <= elites <= members, batch >= 1, patience >= 1"));
         }
         let device = model.device();
-        let mut n_hold = (n as f64 * self.holdout_ratio as f64) as usize;
-        if self.max_holdout > 0 {
-            n_hold = n_hold.min(self.max_holdout);
-        }
-        let n_hold = n_hold.clamp(1, n - 1);
+        let n_hold = ((n as f64 * self.holdout_ratio as f64) as usize).min(MAX_HOLDOUT).clamp(1, n - 1);
         let n_train = n - n_hold;
         let perm = rng.permutation(n, device);
         let (hold_idx, train_idx) = (perm.narrow(0, 0, n_hold as i64), perm.narrow(0, n_hold as i64, n_train as i64));

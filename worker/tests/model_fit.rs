@@ -82,3 +82,27 @@ fn ensemble_fits_a_nonlinear_map() {
     let err_r = f64::try_from((pred_reward - reward).square().mean(tch::Kind::Float)).unwrap();
     assert!(err < 1e-3 && err_r < 1e-3, "test MSE next_obs {err}, reward {err_r}");
 }
+
+/// The holdout is 20 % of the data up to 5000 rows (the MBPO code's cap), the rest is trained on.
+#[test]
+fn holdout_is_capped_at_5000_rows() {
+    Compute::cpu(1).apply();
+    let mut rng = Rng::new(12);
+    let config = ModelConfig {
+        ensemble_size: 2,
+        elites: 1,
+        hidden: 8,
+        hidden_layers: 1,
+        weight_decay: vec![0.0, 0.0],
+        batch_size: 4096,
+        max_train_epochs: 1,
+        ..ModelConfig::default()
+    };
+    for (n, holdout) in [(1000, 200), (25_000, 5000), (40_000, 5000)] {
+        let mut model = TransitionModel::new(2, 1, &config, &mut rng, Device::Cpu).unwrap();
+        let (obs, act, reward, next_obs) = dataset(n, &mut rng);
+        let data = TrainingData { obs: &obs, act: &act, reward: &reward, next_obs: &next_obs };
+        let stats = Trainer::from_config(&config).train(&mut model, &data, &mut rng).unwrap();
+        assert_eq!((stats.holdout_samples, stats.train_samples), (holdout, n - holdout));
+    }
+}

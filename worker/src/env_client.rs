@@ -327,6 +327,7 @@ impl EnvSet for RemoteEnvSet {
         self.n
     }
 
+    /// Places the envs again first if they were lost, then resets them all.
     fn reset_all(&mut self, seed: Option<u64>) -> Result<Vec<Vec<f32>>> {
         if self.server.is_none() {
             self.place(&[])?;

@@ -108,7 +108,10 @@ pub trait EnvSet {
     }
 
     /// Starts an episode in every env; member `i` is seeded with `seed + i` when a seed is given.
-    fn reset_all(&mut self, seed: Option<u64>) -> Result<Vec<Vec<f32>>>;
+    fn reset_all(&mut self, seed: Option<u64>) -> Result<Vec<Vec<f32>>> {
+        let ids: Vec<usize> = (0..self.len()).collect();
+        self.reset_some(&ids, seed)
+    }
 
     /// Starts an episode in the envs `ids` only (the others keep theirs), seeded as by
     /// [`EnvSet::reset_all`]; returns one observation per id, in order.
@@ -158,10 +161,6 @@ impl<E: Env> EnvSet for LocalEnvSet<E> {
 
     fn len(&self) -> usize {
         self.envs.len()
-    }
-
-    fn reset_all(&mut self, seed: Option<u64>) -> Result<Vec<Vec<f32>>> {
-        self.envs.iter_mut().enumerate().map(|(i, e)| e.reset(seed.map(|s| s.wrapping_add(i as u64)))).collect()
     }
 
     fn reset_some(&mut self, ids: &[usize], seed: Option<u64>) -> Result<Vec<Vec<f32>>> {

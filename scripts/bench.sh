@@ -42,7 +42,7 @@ RUST_LOG=warn target/release/autombpo-worker bench-env --connect "tcp/127.0.0.1:
 kill $server; wait $server 2>/dev/null || true
 
 echo "bench: learner action latency, 256 simulated workers"
-RUST_LOG=error target/release/autombpo-learner bench-act --workers 256 --requests 30 | tee -a "$out"
+RUST_LOG=error target/release/autombpo-learner bench-act --workers 256 --requests 100 | tee -a "$out"
 
 python3 scripts/bench_table.py "$out" BENCHMARKS.md "$machine, $THREADS thread(s) a side, $(( $(date +%s) - started )) s in all" \
     "BENCH_THREADS=$THREADS make bench"

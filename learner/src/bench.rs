@@ -69,6 +69,7 @@ pub async fn bench_act(
         seed: 0,
         max_payload: codec::DEFAULT_MAX_PAYLOAD,
         linger: Duration::from_secs(1),
+        threads: 1,
     };
     let shutdown = CancellationToken::new();
     let learner = tokio::spawn(run(settings, shutdown.clone()));

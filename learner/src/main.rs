@@ -144,6 +144,9 @@ struct RunArgs {
     /// Seconds to keep answering "finished" after the run ends.
     #[arg(long, default_value_t = 5)]
     linger_secs: u64,
+    /// libtorch threads for the hyper-controller (one is enough for its small networks).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -168,6 +171,7 @@ impl RunArgs {
             seed: self.seed,
             max_payload: self.max_payload,
             linger: Duration::from_secs(self.linger_secs),
+            threads: self.threads,
         })
     }
 }

@@ -48,6 +48,10 @@ pub struct LearnerSettings {
     pub max_payload: usize,
     /// How long to keep answering `Finished` after the run ends.
     pub linger: Duration,
+    /// libtorch threads of the policy thread. The hyper-controller is small: more
+    /// threads than one only spin in OpenMP between batches and take the CPU
+    /// from the Zenoh threads that carry the answers.
+    pub threads: usize,
 }
 
 enum PolicyMsg {
@@ -160,9 +164,10 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
 
     let session = open_session(&settings.zenoh).await?;
     let (policy_tx, policy_rx) = mpsc::channel();
+    let threads = settings.threads;
     let policy_thread = std::thread::Builder::new()
         .name("policy".into())
-        .spawn(move || policy_loop(controller, policy_rx))
+        .spawn(move || policy_loop(controller, policy_rx, threads))
         .map_err(|e| Error::Usage(format!("cannot start the policy thread: {e}")))?;
 
     let ctx = Arc::new(Ctx {
@@ -268,7 +273,9 @@ pub async fn open_session(args: &ZenohArgs) -> Result<zenoh::Session> {
     zenoh::open(config).await.map_err(Error::zenoh)
 }
 
-fn policy_loop(mut controller: HyperController, rx: mpsc::Receiver<PolicyMsg>) {
+fn policy_loop(mut controller: HyperController, rx: mpsc::Receiver<PolicyMsg>, threads: usize) {
+    // OpenMP's thread count is per calling thread: set it where the ops run.
+    tch::set_num_threads(i32::try_from(threads.max(1)).unwrap_or(i32::MAX));
     while let Ok(first) = rx.recv() {
         let mut acts = Vec::new();
         let mut others = Vec::new();

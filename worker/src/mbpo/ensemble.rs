@@ -9,7 +9,8 @@
 //!
 //! Training steps run the forward and backward passes by hand into buffers kept between steps:
 //! the same gradients as autograd (tested), without its allocation of every activation and
-//! gradient and its bookkeeping on each step.
+//! gradient and its bookkeeping on each step. On CPUs with AVX-512 or AVX2, each hidden layer's
+//! bias and swish take one pass over memory ([`swish`]).
 
 use tch::{Device, Kind, Tensor};
 
@@ -17,6 +18,7 @@ use super::error::{Error, Result};
 use super::params::{mlp_forward, mlp_layers, Adam, Init, KIND};
 use super::rng::Rng;
 use super::snapshot::AgentState;
+use super::swish;
 
 /// Coefficient of the log-variance bound regulariser (MBPO).
 const LOGVAR_BOUND_COEF: f64 = 0.01;
@@ -50,11 +52,15 @@ pub struct Ensemble {
     grads: Vec<Tensor>,
     /// Activations and their gradients of the training steps (none before the first).
     work: Option<Workspace>,
+    /// Whether training steps run the hidden layers' bias and swish through [`swish`] (where
+    /// it is available) rather than libtorch's ops.
+    fused_swish: bool,
 }
 
 /// Scratch of training steps for batches of up to `capacity` rows per member: per linear layer
-/// its pre-activation and (hidden layers) its swish output, plus two hidden-width gradient
-/// buffers; all flat, so that a smaller batch uses the leading part of each (a contiguous view).
+/// its pre-activation (for a hidden layer, its sigmoid instead where [`swish`] runs) and (hidden
+/// layers) its swish output, plus two hidden-width gradient buffers; all flat, so that a smaller
+/// batch uses the leading part of each (a contiguous view).
 #[derive(Debug)]
 struct Workspace {
     capacity: i64,
@@ -128,7 +134,8 @@ impl Ensemble {
         params.push(&logvar_bounds);
         let adam = Adam::new(&params, spec.lr, &decay);
         let grads = layers.iter().map(|t| t.zeros_like().detach()).collect();
-        Ok(Ensemble { spec, layers, logvar_bounds, adam, grads, work: None })
+        let fused_swish = swish::available(device);
+        Ok(Ensemble { spec, layers, logvar_bounds, adam, grads, work: None, fused_swish })
     }
 
     /// Whether the optimiser's CPU pass treats subnormal numbers as zero (see `params::Adam`).
@@ -197,24 +204,45 @@ impl Ensemble {
             self.work = Some(Workspace::new(e, b, widths, x.device()));
         }
         let StepViews { pre, post, d_post, d_pre } = self.work.as_ref().expect("made above").views(b);
+        let fused = self.fused_swish && swish::available(x.device());
         let (loss, bounds_grad) = tch::no_grad(|| -> Result<(Tensor, Tensor)> {
             let mut input = x.shallow_clone();
             for l in 0..layers {
-                let _ = self.layers[2 * l + 1].f_baddbmm_out(&pre[l], &input, &self.layers[2 * l])?;
-                if l + 1 < layers {
-                    let _ = pre[l].f_silu_out(&post[l])?;
-                    input = post[l].shallow_clone();
+                let (w, bias) = (&self.layers[2 * l], &self.layers[2 * l + 1]);
+                if l + 1 == layers {
+                    let _ = bias.f_baddbmm_out(&pre[l], &input, w)?;
+                    break;
                 }
+                if fused {
+                    let _ = input.f_bmm_out(&pre[l], w)?;
+                    swish::bias_swish(&pre[l], bias, &post[l])?;
+                } else {
+                    let _ = bias.f_baddbmm_out(&pre[l], &input, w)?;
+                    let _ = pre[l].f_silu_out(&post[l])?;
+                }
+                input = post[l].shallow_clone();
             }
             let (loss, mut d, bounds_grad) = self.head_gradients(&pre[layers - 1], y)?;
             for l in (0..layers).rev() {
                 let input = if l == 0 { x } else { &post[l - 1] };
                 let _ = input.f_transpose(1, 2)?.f_bmm_out(&self.grads[2 * l], &d)?;
-                let _ = d.f_sum_intlist_out(&self.grads[2 * l + 1], [1i64].as_slice(), true, KIND)?;
+                // A hidden layer's bias gradient came out of the fused swish pass below.
+                if !fused || l + 1 == layers {
+                    let _ = d.f_sum_intlist_out(&self.grads[2 * l + 1], [1i64].as_slice(), true, KIND)?;
+                }
                 if l > 0 {
-                    let _ = d.f_bmm_out(&d_post, &self.layers[2 * l].f_transpose(1, 2)?)?;
-                    let _ = pre[l - 1].f_silu_backward_grad_input(&d_pre, &d_post)?;
-                    d = d_pre.shallow_clone();
+                    let w_t = self.layers[2 * l].f_transpose(1, 2)?;
+                    if fused {
+                        // In place, so the two buffers take turns: the one `d` is not in.
+                        let grad = if l % 2 == 0 { &d_pre } else { &d_post };
+                        let _ = d.f_bmm_out(grad, &w_t)?;
+                        swish::swish_backward(&pre[l - 1], &post[l - 1], grad, &self.grads[2 * l - 1])?;
+                        d = grad.shallow_clone();
+                    } else {
+                        let _ = d.f_bmm_out(&d_post, &w_t)?;
+                        let _ = pre[l - 1].f_silu_backward_grad_input(&d_pre, &d_post)?;
+                        d = d_pre.shallow_clone();
+                    }
                 }
             }
             Ok((loss, bounds_grad))
@@ -436,10 +464,14 @@ mod tests {
         // A larger batch first, so the smaller one runs in a part of the grown buffers.
         let wide = Tensor::cat(&[&f["x"], &f["x"]], 1);
         let _ = e.loss_and_gradients(&wide, &Tensor::cat(&[&f["y"], &f["y"]], 1)).unwrap();
-        let (manual_loss, bounds) = e.loss_and_gradients(&f["x"], &f["y"]).unwrap();
-        assert_close("loss", &manual_loss, &loss);
-        assert_close("params grad", &flatten_members(&e.grads), &flatten_members(&expected));
-        assert_close("bounds grad", &bounds, &expected_bounds);
+        // Both ways of running the hidden layers: the fused passes and libtorch's ops.
+        for fused in [true, false] {
+            e.fused_swish = fused;
+            let (manual_loss, bounds) = e.loss_and_gradients(&f["x"], &f["y"]).unwrap();
+            assert_close("loss", &manual_loss, &loss);
+            assert_close("params grad", &flatten_members(&e.grads), &flatten_members(&expected));
+            assert_close("bounds grad", &bounds, &expected_bounds);
+        }
         assert!(e.loss_and_gradients(&f["x"].get(0), &f["y"].get(0)).is_err());
     }
 

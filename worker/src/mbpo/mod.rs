@@ -21,6 +21,7 @@ mod params;
 pub mod rng;
 pub mod sac;
 pub mod snapshot;
+mod swish;
 pub mod termination;
 #[cfg(test)]
 mod testutil;

@@ -199,29 +199,10 @@ impl Ensemble {
         Error::check_dim("ensemble batch members", self.spec.members, e as usize)?;
         Error::check_dim("ensemble batch inputs", self.spec.in_dim, in_dim as usize)?;
         let layers = self.layers.len() / 2;
-        if self.work.as_ref().is_none_or(|w| w.capacity < b) {
-            let widths = (0..layers).map(|l| self.layers[2 * l].size()[2]).collect();
-            self.work = Some(Workspace::new(e, b, widths, x.device()));
-        }
-        let StepViews { pre, post, d_post, d_pre } = self.work.as_ref().expect("made above").views(b);
+        let StepViews { pre, post, d_post, d_pre } = self.workspace(b, x.device()).views(b);
         let fused = self.fused_swish && swish::available(x.device());
         let (loss, bounds_grad) = tch::no_grad(|| -> Result<(Tensor, Tensor)> {
-            let mut input = x.shallow_clone();
-            for l in 0..layers {
-                let (w, bias) = (&self.layers[2 * l], &self.layers[2 * l + 1]);
-                if l + 1 == layers {
-                    let _ = bias.f_baddbmm_out(&pre[l], &input, w)?;
-                    break;
-                }
-                if fused {
-                    let _ = input.f_bmm_out(&pre[l], w)?;
-                    swish::bias_swish(&pre[l], bias, &post[l])?;
-                } else {
-                    let _ = bias.f_baddbmm_out(&pre[l], &input, w)?;
-                    let _ = pre[l].f_silu_out(&post[l])?;
-                }
-                input = post[l].shallow_clone();
-            }
+            self.forward_into(x, &pre, &post, fused)?;
             let (loss, mut d, bounds_grad) = self.head_gradients(&pre[layers - 1], y)?;
             for l in (0..layers).rev() {
                 let input = if l == 0 { x } else { &post[l - 1] };
@@ -248,6 +229,40 @@ impl Ensemble {
             Ok((loss, bounds_grad))
         })?;
         Ok((loss, bounds_grad))
+    }
+
+    /// The step workspace, grown to hold batches of `rows` rows per member.
+    fn workspace(&mut self, rows: i64, device: Device) -> &Workspace {
+        if self.work.as_ref().is_none_or(|w| w.capacity < rows) {
+            let layers = self.layers.len() / 2;
+            let widths = (0..layers).map(|l| self.layers[2 * l].size()[2]).collect();
+            self.work = Some(Workspace::new(self.spec.members as i64, rows, widths, device));
+        }
+        self.work.as_ref().expect("made above")
+    }
+
+    /// The forward pass of inputs `[E, B, in]` into a workspace's views: the output `[E, B,
+    /// 2·out]` in the last `pre`, the hidden layers' swish outputs in `post` and, per hidden
+    /// layer, its pre-activation in `pre` or, when `fused`, its sigmoid ([`swish::bias_swish`]).
+    fn forward_into(&self, x: &Tensor, pre: &[Tensor], post: &[Tensor], fused: bool) -> Result<()> {
+        let layers = self.layers.len() / 2;
+        let mut input = x.shallow_clone();
+        for l in 0..layers {
+            let (w, bias) = (&self.layers[2 * l], &self.layers[2 * l + 1]);
+            if l + 1 == layers {
+                let _ = bias.f_baddbmm_out(&pre[l], &input, w)?;
+                break;
+            }
+            if fused {
+                let _ = input.f_bmm_out(&pre[l], w)?;
+                swish::bias_swish(&pre[l], bias, &post[l])?;
+            } else {
+                let _ = bias.f_baddbmm_out(&pre[l], &input, w)?;
+                let _ = pre[l].f_silu_out(&post[l])?;
+            }
+            input = post[l].shallow_clone();
+        }
+        Ok(())
     }
 
     /// The loss of [`Ensemble::nll_of_output`] with its gradients with respect to the output
@@ -295,20 +310,28 @@ impl Ensemble {
     }
 
     /// Per-member mean squared error of the means on inputs `[N, in]` and targets `[N, out]`
-    /// shared by all members, evaluated `chunk` rows at a time; `[E]` on the CPU.
-    pub fn mse(&self, x: &Tensor, y: &Tensor, chunk: i64) -> Result<Vec<f64>> {
+    /// shared by all members, evaluated `chunk` rows at a time through the training steps'
+    /// workspace (no activations allocated per chunk); `[E]` on the CPU.
+    pub fn mse(&mut self, x: &Tensor, y: &Tensor, chunk: i64) -> Result<Vec<f64>> {
         let n = x.size()[0];
         if n == 0 {
             return Err(Error::NotEnoughData { what: "ensemble evaluation", needed: 1, have: 0 });
         }
-        let e = self.spec.members as i64;
-        let total = tch::no_grad(|| {
-            let mut total = Tensor::zeros([e], (Kind::Double, x.device()));
+        let (e, d) = (self.spec.members as i64, self.spec.out_dim as i64);
+        let chunk = chunk.clamp(1, n);
+        let device = x.device();
+        let fused = self.fused_swish && swish::available(device);
+        self.workspace(chunk, device);
+        let work = self.work.as_ref().expect("made above");
+        let total = tch::no_grad(|| -> Result<Tensor> {
+            let mut total = Tensor::zeros([e], (Kind::Double, device));
             let mut start = 0;
             while start < n {
                 let len = chunk.min(n - start);
+                let StepViews { pre, post, .. } = work.views(len);
                 let xs = x.narrow(0, start, len).unsqueeze(0).expand([e, len, -1], false);
-                let (mean, _) = self.forward(&xs);
+                self.forward_into(&xs, &pre, &post, fused)?;
+                let mean = pre[pre.len() - 1].narrow(-1, 0, d);
                 let err = (mean - y.narrow(0, start, len).unsqueeze(0)).square().sum_dim_intlist(
                     [1i64, 2].as_slice(),
                     false,
@@ -317,8 +340,8 @@ impl Ensemble {
                 total += err;
                 start += len;
             }
-            total / (n * self.spec.out_dim as i64) as f64
-        });
+            Ok(total / (n * d) as f64)
+        })?;
         Ok(Vec::<f64>::try_from(total.to_device(Device::Cpu))?)
     }
 
@@ -445,8 +468,13 @@ mod tests {
         let bounds_grad = grads.pop().unwrap();
         assert_close("params grad", &flatten_members(&grads), &f["params_grad"]);
         assert_close("bounds grad", &bounds_grad, &f["bounds_grad"]);
-        let mse = e.mse(&f["holdout_x"], &f["holdout_y"], 7).unwrap();
-        assert_close("holdout mse", &Tensor::from_slice(&mse), &f["holdout_mse"]);
+        // In chunks smaller and larger than the holdout set, either way of running the layers.
+        for (fused, chunk) in [(true, 7), (true, 100_000), (false, 7), (false, 100_000)] {
+            e.fused_swish = fused;
+            let mse = e.mse(&f["holdout_x"], &f["holdout_y"], chunk).unwrap();
+            assert_close("holdout mse", &Tensor::from_slice(&mse), &f["holdout_mse"]);
+        }
+        e.fused_swish = swish::available(Device::Cpu);
         for _ in 0..3 {
             e.train_step(&f["x"], &f["y"]).unwrap();
         }

@@ -21,10 +21,11 @@ const IMPROVEMENT: f64 = 0.01;
 /// Most holdout rows: the MBPO code holds out `min(ratio·N, 5000)`, so past 25 000 real
 /// transitions everything else is trained on.
 const MAX_HOLDOUT: usize = 5000;
-/// Rows per holdout evaluation chunk: the ensemble's activations for 1024 rows (7 × 1024 × 200
-/// floats, 5.7 MB) stay in cache between layers, which made the holdout pass 2× faster than
-/// at 8192 rows.
-const EVAL_CHUNK: i64 = 1024;
+/// Rows per holdout evaluation chunk: MBPO's training batch, so the evaluation runs in the
+/// training steps' workspace, whose activations (7 × 256 × 200 floats, 1.4 MB a layer) stay in
+/// cache between layers. Holdout evaluation of 1000 rows took 16.5 ms at 256 rows a chunk
+/// against 18.2 ms at 1024 (and 22.7 ms at 1024 through freshly allocated activations).
+const EVAL_CHUNK: i64 = 256;
 
 /// Real transitions to train on, tensors on the model's device.
 #[derive(Debug)]
@@ -129,7 +130,7 @@ impl Trainer {
             }
             let train_loss = sum / batches as f64;
             epochs += 1;
-            let mse = model.ensemble().mse(&x_hold, &y_hold, EVAL_CHUNK)?;
+            let mse = model.ensemble_mut().mse(&x_hold, &y_hold, EVAL_CHUNK)?;
             let mut improved = false;
             for (m, &loss) in mse.iter().enumerate() {
                 if best[m].is_infinite() || (best[m] - loss) / best[m] > IMPROVEMENT {

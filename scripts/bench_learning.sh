@@ -4,13 +4,14 @@
 # reference/mbpo_curves.csv. Long (hours on 2 cores) and resumable: every epoch's whole worker
 # state is stored by the learner, and running this again continues where it stopped.
 #
-#   BENCH_PRESETS  presets to run          (default: "paper-hopperbullet paper-hopper")
+#   BENCH_PRESETS  presets to run          (default: "paper-hopperbullet paper-hopper"); a
+#                  preset may name its own number of runs, as in "paper-hopper:1"
 #   BENCH_SEEDS    runs per preset          (default: 3)
 #   BENCH_EPOCHS   epochs per run           (default: 30)
 #   BENCH_THREADS  libtorch threads         (default: 2, split between the slots)
 #   BENCH_SLOTS    runs at once             (default: 1; the worker's --slots)
 #
-# Results: bench-results/learning/<preset>-s<seeds>-e<epochs>/ (run dirs, logs), the plots in
+# Results: bench-results/learning/<preset>-s<runs>-e<epochs>/ (run dirs, logs), the plots in
 # bench-results/learning/, and the per-epoch gap table in BENCHMARKS.md.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -43,9 +44,15 @@ env_of() {
 }
 
 report_args=()
-for preset in $PRESETS; do
+for entry in $PRESETS; do
+    preset="${entry%%:*}"
+    seeds="$SEEDS"
+    [ "$entry" = "$preset" ] || seeds="${entry#*:}"
+    case "$seeds" in
+        '' | *[!0-9]* | 0) echo "bench-learning: \`$entry\` names no positive number of runs" >&2; exit 1 ;;
+    esac
     env="$(env_of "$preset")"
-    dir="$OUT/$preset-s$SEEDS-e$EPOCHS"
+    dir="$OUT/$preset-s$seeds-e$EPOCHS"
     logs="$dir/logs"
     mkdir -p "$logs"
     report_args+=(--run "$env=$dir/baseline")
@@ -58,10 +65,10 @@ for preset in $PRESETS; do
         resume=(--resume)
         echo "bench-learning: continuing $preset in $dir"
     else
-        echo "bench-learning: $preset, $SEEDS run(s) x $EPOCHS epochs, in $dir"
+        echo "bench-learning: $preset, $seeds run(s) x $EPOCHS epochs, in $dir"
     fi
     run="bench-$preset"
-    "$BIN/autombpo-learner" baseline --preset "$preset" --runs "$SEEDS" --run-dir "$dir" --run "$run" \
+    "$BIN/autombpo-learner" baseline --preset "$preset" --runs "$seeds" --run-dir "$dir" --run "$run" \
         --set "mbpo.n_epochs=$EPOCHS" --set mbpo.checkpoint_every=1 "${resume[@]}" \
         --zenoh-mode router --listen "$ENDPOINT" >>"$logs/learner.log" 2>&1 &
     learner=$!

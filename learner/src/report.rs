@@ -549,6 +549,14 @@ pub fn reference_curve(csv: &Path, env: &str) -> Result<Vec<f32>> {
     Ok(points.into_iter().map(|p| p.1).collect())
 }
 
+/// The per-run curves of a finished baseline, from the `baseline.json` that `autombpo-learner
+/// baseline` writes beside its run dir `dir`. It is JSON, so it still reads when the run's
+/// trajectory files are frames of another wire-format version.
+fn finished_baseline(dir: &Path) -> Result<Option<Vec<Vec<f32>>>> {
+    let Some(parent) = dir.parent() else { return Ok(None) };
+    Ok(read_baseline(&parent.join("baseline.json"))?.map(|b| b.runs).filter(|runs| !runs.is_empty()))
+}
+
 /// The learning curves of the plain-MBPO runs in `dir` (a baseline run dir), one per seed: the
 /// finished run, else the longest part handed in by a stopped one; and how many are unfinished.
 fn fixed_runs(dir: &Path) -> Result<(Vec<Vec<f32>>, usize)> {
@@ -578,7 +586,10 @@ pub fn learning_report(runs: &[(String, PathBuf)], reference: &Path, out: &Path)
     let mut plots = Vec::new();
     for (env, dir) in runs {
         let reference_curve = reference_curve(reference, env)?;
-        let (runs, unfinished) = fixed_runs(dir)?;
+        let (runs, unfinished) = match finished_baseline(dir)? {
+            Some(runs) => (runs, 0),
+            None => fixed_runs(dir)?,
+        };
         let ours = Curves { label: "this MBPO".into(), runs };
         let published = Curves { label: "published MBPO".into(), runs: vec![reference_curve.clone()] };
         let stats = ours.mean_std();
@@ -623,6 +634,31 @@ mod tests {
         std::fs::write(&csv, "Hopper,zero,1\n").unwrap();
         assert!(reference_curve(&csv, "Hopper").is_err());
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn a_finished_baseline_reports_from_its_json_whatever_its_trajectories_hold() {
+        let root = std::env::temp_dir().join(format!("autombpo-learning-{}", std::process::id()));
+        let run_dir = root.join("baseline");
+        std::fs::create_dir_all(run_dir.join("trajectories")).unwrap();
+        // A trajectory frame of a wire-format version this build does not read.
+        std::fs::write(run_dir.join("trajectories").join("ep000000-0.bin"), [0xff; 16]).unwrap();
+        let csv = root.join("ref.csv");
+        std::fs::write(&csv, "env,epoch,return\nHopper,0,100\nHopper,1,200\n").unwrap();
+        let reported = || learning_report(&[("Hopper".into(), run_dir.clone())], &csv, &root.join("out"));
+        assert!(reported().is_err(), "an unfinished run is read from its trajectories");
+        let baseline = crate::store::Baseline {
+            preset: "paper-hopper".into(),
+            env: "Hopper".into(),
+            curve: vec![150.0, 300.0],
+            runs: vec![vec![100.0, 200.0], vec![200.0, 400.0]],
+        };
+        crate::store::write_baseline(&root.join("baseline.json"), &baseline).unwrap();
+        let (markdown, plots) = reported().unwrap();
+        assert!(markdown.contains("2 run(s)"), "{markdown}");
+        assert!(markdown.contains("| 1 | 300.0 ± 141.4 | 200.0 | +100.0 | 1.50 |"), "{markdown}");
+        assert!(plots.iter().all(|p| p.exists()));
+        std::fs::remove_dir_all(root).unwrap();
     }
 
     #[test]

@@ -183,22 +183,22 @@ unsafe fn backward_avx2(
     backward_loop(sigmoid, post, grad, bias_grad, rows, width);
 }
 
-// The loops below run over whole members' activations, not row by row: a row's tail (200 =
-// 12·16 + 8 floats) would run the polynomial one element at a time, which made the passes
-// slower than libtorch's.
-
 /// Elements per block of the passes: one AVX-512 vector, two AVX2 vectors.
 const LANES: usize = 16;
 
 // A member's activations are one flat run of blocks, not rows: a row's tail (200 = 12·16 + 8)
-// would leave 8 elements per row to a one-at-a-time loop. The bias repeats every `width`
+// would leave 8 elements per row to a one-at-a-time loop (which made a row-by-row version no
+// faster than libtorch's ops). The bias repeats every `width`
 // elements, so it is laid out repeated over `lcm(width, 16)` elements (its period in blocks).
+
+/// Blocks in `lcm(width, LANES)` elements: the period of a per-column value.
+fn period_blocks(width: usize) -> usize {
+    width / gcd(width, LANES)
+}
 
 /// `bias` repeated over `lcm(width, LANES)` elements, as blocks.
 fn repeated(bias: &[f32]) -> Vec<[f32; LANES]> {
-    let width = bias.len();
-    let period = width / gcd(width, LANES) * LANES;
-    let flat: Vec<f32> = bias.iter().copied().cycle().take(period).collect();
+    let flat: Vec<f32> = bias.iter().copied().cycle().take(period_blocks(bias.len()) * LANES).collect();
     flat.as_chunks::<LANES>().0.to_vec()
 }
 
@@ -252,7 +252,7 @@ fn backward_loop(sigmoid: &[f32], post: &[f32], grad: &mut [f32], bias_grad: &mu
         .zip(bias_grad.chunks_exact_mut(width));
     for (((sigmoid, post), grad), bias_grad) in members {
         // Column sums over the bias's period, folded onto the bias at the end.
-        let mut sums = vec![[0.0; LANES]; repeated(bias_grad).len()];
+        let mut sums = vec![[0.0; LANES]; period_blocks(width)];
         let (s_blocks, s_tail) = sigmoid.as_chunks::<LANES>();
         let (y_blocks, y_tail) = post.as_chunks::<LANES>();
         let (g_blocks, g_tail) = grad.as_chunks_mut::<LANES>();

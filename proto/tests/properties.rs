@@ -168,7 +168,7 @@ fn every_family_refuses_truncated_oversized_and_garbage_frames() {
         tail.extend_from_slice(&[0xde, 0xad]);
         assert!(matches!((s.reencode)(&tail), Err(DecodeError::Malformed { .. })), "{}: trailing garbage", s.name);
         let mut version = s.frame.clone();
-        version[0] = 2;
+        version[0] = FORMAT_VERSION as u8 + 1;
         assert!(matches!((s.reencode)(&version), Err(DecodeError::VersionMismatch { .. })), "{}", s.name);
         assert!(matches!(decode_with_limit::<ErrorReply>(&s.frame, 3), Err(DecodeError::TooLarge { .. })));
     }

@@ -200,7 +200,7 @@ impl Ensemble {
         Error::check_dim("ensemble batch inputs", self.spec.in_dim, in_dim as usize)?;
         let layers = self.layers.len() / 2;
         let StepViews { pre, post, d_post, d_pre } = self.workspace(b, x.device()).views(b);
-        let fused = self.fused_swish && swish::available(x.device());
+        let fused = self.runs_fused(x.device());
         let (loss, bounds_grad) = tch::no_grad(|| -> Result<(Tensor, Tensor)> {
             self.forward_into(x, &pre, &post, fused)?;
             let (loss, mut d, bounds_grad) = self.head_gradients(&pre[layers - 1], y)?;
@@ -229,6 +229,11 @@ impl Ensemble {
             Ok((loss, bounds_grad))
         })?;
         Ok((loss, bounds_grad))
+    }
+
+    /// Whether passes over tensors on `device` run the hidden layers through [`swish`].
+    fn runs_fused(&self, device: Device) -> bool {
+        self.fused_swish && swish::available(device)
     }
 
     /// The step workspace, grown to hold batches of `rows` rows per member.
@@ -320,7 +325,7 @@ impl Ensemble {
         let (e, d) = (self.spec.members as i64, self.spec.out_dim as i64);
         let chunk = chunk.clamp(1, n);
         let device = x.device();
-        let fused = self.fused_swish && swish::available(device);
+        let fused = self.runs_fused(device);
         self.workspace(chunk, device);
         let work = self.work.as_ref().expect("made above");
         let total = tch::no_grad(|| -> Result<Tensor> {

@@ -19,16 +19,7 @@ use super::params::KIND;
 
 /// Whether the fused passes run for tensors on `device`.
 pub(crate) fn available(device: Device) -> bool {
-    if device != Device::Cpu {
-        return false;
-    }
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-            || (std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"))
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
+    device == Device::Cpu && widest().is_some()
 }
 
 /// With `pre [E, B, H]` a bias-free matmul's output and `z = pre + bias [E, 1, H]`: `post =
@@ -93,21 +84,26 @@ enum Simd {
     Avx2,
 }
 
-/// Runs `pass` at the widest width the CPU has; an error where [`available`] is false.
-fn dispatch(pass: impl FnOnce(Simd)) -> Result<()> {
+/// The widest width of the passes this CPU has.
+fn widest() -> Option<Simd> {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
-            pass(Simd::Avx512);
-            return Ok(());
+            return Some(Simd::Avx512);
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            pass(Simd::Avx2);
-            return Ok(());
+            return Some(Simd::Avx2);
         }
     }
-    let _ = pass;
-    Err(Error::invalid("swish pass", "this CPU has neither AVX-512F nor AVX2 with FMA"))
+    None
+}
+
+/// Runs `pass` at the widest width the CPU has; an error where [`available`] is false.
+fn dispatch(pass: impl FnOnce(Simd)) -> Result<()> {
+    let simd =
+        widest().ok_or_else(|| Error::invalid("swish pass", "this CPU has neither AVX-512F nor AVX2 with FMA"))?;
+    pass(simd);
+    Ok(())
 }
 
 /// `(members, rows, width)` of `pre [E, B, H]` with `per_member [E, 1, H]`, both plain f32 CPU.
@@ -145,43 +141,30 @@ fn distinct(tensors: &[&Tensor]) -> Result<()> {
     Ok(())
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn forward_avx512(pre: &mut [f32], bias: &[f32], post: &mut [f32], rows: usize, width: usize) {
-    forward_loop(pre, bias, post, rows, width);
+/// A pass's loop compiled for AVX-512 and for AVX2 + FMA, as two functions that the CPU must
+/// support to be called (the same element operations at either width).
+macro_rules! at_both_widths {
+    ($pass:ident => $avx512:ident, $avx2:ident ($($arg:ident: $ty:ty),* $(,)?)) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn $avx512($($arg: $ty),*) {
+            $pass($($arg),*);
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $avx2($($arg: $ty),*) {
+            $pass($($arg),*);
+        }
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn forward_avx2(pre: &mut [f32], bias: &[f32], post: &mut [f32], rows: usize, width: usize) {
-    forward_loop(pre, bias, post, rows, width);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn backward_avx512(
-    sigmoid: &[f32],
-    post: &[f32],
-    grad: &mut [f32],
-    bias_grad: &mut [f32],
-    rows: usize,
-    width: usize,
-) {
-    backward_loop(sigmoid, post, grad, bias_grad, rows, width);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn backward_avx2(
-    sigmoid: &[f32],
-    post: &[f32],
-    grad: &mut [f32],
-    bias_grad: &mut [f32],
-    rows: usize,
-    width: usize,
-) {
-    backward_loop(sigmoid, post, grad, bias_grad, rows, width);
-}
+at_both_widths!(forward_loop => forward_avx512, forward_avx2(
+    pre: &mut [f32], bias: &[f32], post: &mut [f32], rows: usize, width: usize,
+));
+at_both_widths!(backward_loop => backward_avx512, backward_avx2(
+    sigmoid: &[f32], post: &[f32], grad: &mut [f32], bias_grad: &mut [f32], rows: usize, width: usize,
+));
 
 /// Elements per block of the passes: one AVX-512 vector, two AVX2 vectors.
 const LANES: usize = 16;

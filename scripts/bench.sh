@@ -32,14 +32,22 @@ scripts/bench_epoch.sh "$THREADS" 7471 "bench-results/$stamp-epoch" | tee -a "$o
 echo "bench: the same epoch with mbrl-lib (in-process env)"
 .bench-venv/bin/python worker/tests/bench_peer/mbpo_epoch_peer.py --threads "$THREADS" | grep '^{' | tee -a "$out"
 
-echo "bench: env stepping through the env server against an in-process loop"
+# Once with the default server (one process), once with the envs spread over one process per
+# CPU (--procs, --cpus), each against its own in-process loop of the same rounds.
+cpus="$(seq -s, 0 $(( $(nproc) - 1 )))"
 port=17701
-.venv/bin/autombpo-env-server --listen "tcp/127.0.0.1:$port" --id bench-env --log-level WARNING &
-server=$!
-trap 'kill $server 2>/dev/null || true' EXIT
-sleep 3
-RUST_LOG=warn target/release/autombpo-worker bench-env --connect "tcp/127.0.0.1:$port" --rounds 3 | tee -a "$out"
-kill $server; wait $server 2>/dev/null || true
+for flags in "" "--procs $(nproc) --cpus $cpus"; do
+    echo "bench: env stepping through the env server ${flags:-(default flags)} against an in-process loop"
+    # shellcheck disable=SC2086 # $flags is a list of flags
+    .venv/bin/autombpo-env-server --listen "tcp/127.0.0.1:$port" --id bench-env --log-level WARNING $flags &
+    server=$!
+    trap 'kill $server 2>/dev/null || true' EXIT
+    sleep 5
+    RUST_LOG=warn target/release/autombpo-worker bench-env --connect "tcp/127.0.0.1:$port" --rounds 3 \
+        --server-flags "$flags" | tee -a "$out"
+    kill $server; wait $server 2>/dev/null || true
+    port=$((port + 1))
+done
 
 echo "bench: learner action latency, 256 simulated workers"
 RUST_LOG=error target/release/autombpo-learner bench-act --workers 256 --requests 100 | tee -a "$out"

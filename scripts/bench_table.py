@@ -46,9 +46,10 @@ def main():
     envs = {}
     for r in lines:
         if "steps_per_sec" in r and "env" in r:
-            envs.setdefault(r["env"], {})[r["figure"]] = r
-    for env, figs in envs.items():
+            envs.setdefault((r["env"], r.get("server_flags", "")), {})[r["figure"]] = r
+    for (env, flags), figs in envs.items():
         ref = figs.get("in_process_python")
+        server = f"the env server (`{flags}`)" if flags else "the env server"
         for fig, r in figs.items():
             if fig == "in_process_python":
                 continue
@@ -57,14 +58,15 @@ def main():
             if target is not None:
                 ratio = fmt_ratio(r["ratio_to_in_process"], target)
             label = "one step per query" if fig == "server_step" else f"step-many ({fig.rsplit('_', 1)[-1]} envs)"
-            rows.append((f"{env} env steps/s through the env server, {label}", f"{r['steps_per_sec']:.0f}/s",
+            rows.append((f"{env} env steps/s through {server}, {label}", f"{r['steps_per_sec']:.0f}/s",
                          f"{ref['steps_per_sec']:.0f}/s (in-process Python loop)" if ref else "-", ratio,
                          "≥ 0.9×" if target else "-", f"`autombpo-worker bench-env --rounds {r.get('rounds', '?')}`"))
     for r in lines:
         if r.get("figure") == "status_round_trip":
             us = r["us_per_query"]
             text = f"{us:.0f} µs" if us <= 160 else f"**{us:.0f} µs** (above)"
-            rows.append((f"bare query/reply to the env server ({r['env']} session, 4-byte status)", text, "-", "-",
+            flags = f", server `{r['server_flags']}`" if r.get("server_flags") else ""
+            rows.append((f"bare query/reply to the env server ({r['env']} session{flags}, 4-byte status)", text, "-", "-",
                          "115–160 µs (DESIGN §8)", f"`autombpo-worker bench-env --rounds {r['rounds']}`"))
     for r in lines:
         if r.get("figure") == "learner_act_latency":

@@ -42,6 +42,7 @@ from .codec import (
     decode,
 )
 from .envs import EnvError, ServedEnv, make_env
+from .shards import Shard, ShardDied, ShardEnv, pin_process, step_item, step_result
 
 log = logging.getLogger("autombpo_env_server")
 
@@ -65,15 +66,34 @@ def _summary(obj: object) -> str:
 class EnvService:
     """The environments of one server and the handlers of its six operations.
 
-    Locking: ``_table_lock`` guards the handle tables and is never held while an env runs;
-    each env's own ``lock`` (shared by all PyBullet envs) serialises calls on that env, so a
-    step, a reset and a close of the same handle arriving on different Zenoh threads cannot
-    interleave, while different MuJoCo envs can run at the same time.
+    With ``procs`` > 1 the envs are spread over this process and ``procs`` − 1 shard processes
+    (:mod:`.shards`), each new env going to the one hosting fewest, and a step-many steps each
+    process's envs at the same time.  ``cpus`` pins process i (this one is 0) to
+    ``cpus[i % len(cpus)]``; pinning this process pins its threads, and any started later.
+
+    Locking: ``_table_lock`` guards the handle tables and the placement counts and is never
+    held while an env runs; each env's own ``lock`` (shared by all PyBullet envs of a process,
+    and by all envs of a shard) serialises calls on that env, so a step, a reset and a close of
+    the same handle arriving on different Zenoh threads cannot interleave, while different
+    MuJoCo envs can run at the same time.  A step-many takes its shards' locks in shard order
+    before any env lock of this process.
     """
 
-    def __init__(self, server_id: str, max_envs: int = 64, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES):
+    def __init__(
+        self,
+        server_id: str,
+        max_envs: int = 64,
+        max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+        procs: int = 1,
+        cpus: list[int] | None = None,
+    ):
         if max_envs < 1:
             raise ValueError("max_envs must be at least 1")
+        if procs < 1:
+            raise ValueError("procs must be at least 1")
+        if cpus is not None and not (cpus and set(cpus) <= os.sched_getaffinity(0)):
+            raise ValueError(f"cpus {cpus} must be a non-empty subset of this process's CPUs {sorted(os.sched_getaffinity(0))}")
+        self._cpus = cpus
         self.server_id = server_id
         self.max_envs = max_envs
         self.max_payload_bytes = max_payload_bytes
@@ -89,6 +109,18 @@ class EnvService:
         # instead of silently stepping someone else's env.
         self._handle_base = secrets.randbits(31) << 32
         self._counter = itertools.count(1)
+        self._local_open = 0
+        self._shards: list[Shard] = []
+        try:
+            for index in range(1, procs):
+                self._shards.append(Shard(index, self._cpu(index)))
+        except BaseException:
+            self.stop_shards()
+            raise
+        if cpus is not None:
+            pin_process(self._cpu(0))
+        # Serialises replacing dead shards, which takes seconds (a process start).
+        self._respawn_lock = threading.Lock()
         self.ops: dict[str, tuple[type[Message], Callable[[Message], Message]]] = {
             keys.OP_MAKE: (EnvMakeRequest, self.make),
             keys.OP_RESET: (EnvResetRequest, self.reset),
@@ -128,24 +160,64 @@ class EnvService:
                 raise RequestError(ErrorCode.Closed, f"env {handle} was closed")
         raise RequestError(ErrorCode.UnknownHandle, f"no env with handle {handle} on server {self.server_id!r}")
 
+    def _cpu(self, index: int) -> int | None:
+        return None if self._cpus is None else self._cpus[index % len(self._cpus)]
+
+    def _replace_dead_shards(self) -> None:
+        with self._respawn_lock:
+            for i, shard in enumerate(self._shards):
+                if shard.dead:
+                    shard.stop()
+                    self._shards[i] = Shard(shard.index, shard.cpu)
+                    log.info("env shard %d restarted (pid %s)", shard.index, self._shards[i].pid)
+
+    def _place(self) -> Shard | None:
+        """The process hosting fewest envs (None: this one), its count raised; table lock held."""
+        shard = min((s for s in self._shards if not s.dead), key=lambda s: s.envs_open, default=None)
+        if shard is None or self._local_open <= shard.envs_open:
+            self._local_open += 1
+            return None
+        shard.envs_open += 1
+        return shard
+
+    def _unplace(self, shard: Shard | None) -> None:
+        """Undo :meth:`_place`; table lock held."""
+        if shard is None:
+            self._local_open -= 1
+        else:
+            shard.envs_open -= 1
+
     def make(self, req: EnvMakeRequest) -> EnvMakeReply:
+        if any(s.dead for s in self._shards):
+            try:
+                self._replace_dead_shards()
+            except Exception:
+                log.exception("restarting a dead env shard")
         with self._table_lock:
             if len(self._envs) + self._reserved >= self.max_envs:
                 raise RequestError(ErrorCode.Full, f"server {self.server_id!r} already hosts its maximum of {self.max_envs} envs")
             self._reserved += 1
+            shard = self._place()
+            handle = self._handle_base | next(self._counter)
+        made = False
         try:
             try:
-                env = make_env(req.env, req.seed)
+                env = make_env(req.env, req.seed) if shard is None else ShardEnv(shard, handle, req.env, req.seed)
             except EnvError as e:
                 raise RequestError(ErrorCode[e.code], e.message) from e
+            except ShardDied as e:
+                raise RequestError(ErrorCode.Unavailable, str(e)) from e
             with self._table_lock:
-                handle = self._handle_base | next(self._counter)
                 self._envs[handle] = env
                 self._clients[handle] = req.client
+            made = True
         finally:
             with self._table_lock:
                 self._reserved -= 1
-        log.info("make %s for client %r -> handle %d (seed %s, %d open)", req.env, req.client, handle, req.seed, len(self._envs))
+                if not made:
+                    self._unplace(shard)
+        where = "" if shard is None else f" in shard {shard.index}"
+        log.info("make %s for client %r -> handle %d%s (seed %s, %d open)", req.env, req.client, handle, where, req.seed, len(self._envs))
         return EnvMakeReply(
             handle=handle,
             env=req.env,
@@ -163,38 +235,74 @@ class EnvService:
                 obs = env.reset(req.seed)
             except EnvError as e:
                 raise RequestError(ErrorCode[e.code], e.message) from e
+            except ShardDied as e:
+                raise RequestError(ErrorCode.Unavailable, str(e)) from e
         return EnvResetReply(handle=req.handle, obs=obs)
 
-    def _step_one(self, req: EnvStepRequest) -> EnvStepReply:
-        env = self._lookup(req.handle)
+    def _step_one(self, req: EnvStepRequest, env: ServedEnv | ShardEnv | None = None) -> EnvStepReply:
+        env = env or self._lookup(req.handle)
         with env.lock:
             try:
                 obs, reward, terminated, truncated = env.step(req.action)
             except EnvError as e:
                 raise RequestError(ErrorCode[e.code], e.message) from e
-        return EnvStepReply(
-            handle=req.handle,
-            obs=obs,
-            reward=float(np.float32(reward)),
-            terminated=terminated,
-            truncated=truncated,
-        )
+            except ShardDied as e:
+                raise RequestError(ErrorCode.Unavailable, str(e)) from e
+        return _step_reply(req.handle, obs, reward, terminated, truncated)
 
     def step(self, req: EnvStepRequest) -> EnvStepReply:
         return self._step_one(req)
 
     def step_many(self, req: EnvStepManyRequest) -> EnvStepManyReply:
-        results: list[EnvStepReply | ErrorReply] = []
-        for item in req.steps:
+        """Each shard's items go out first, as one request per shard; this process steps its
+        own while the shards step theirs, and then collects their replies."""
+        results: list[EnvStepReply | ErrorReply | None] = [None] * len(req.steps)
+        local: list[tuple[int, EnvStepRequest, ServedEnv]] = []
+        by_shard: dict[int, tuple[Shard, list[tuple[int, EnvStepRequest]]]] = {}
+        for i, item in enumerate(req.steps):
             try:
-                results.append(self._step_one(item))
+                env = self._lookup(item.handle)
             except RequestError as e:
-                log.warning("step_many item %s: %s", _summary(item), e)
-                results.append(ErrorReply(e.code, e.message))
-            except Exception as e:
-                log.exception("step_many item %s: internal error", _summary(item))
-                results.append(ErrorReply(ErrorCode.Internal, f"{type(e).__name__}: {e}"))
-        return EnvStepManyReply(results=results)
+                results[i] = _item_error(item, e)
+                continue
+            if isinstance(env, ShardEnv):
+                by_shard.setdefault(env.shard.index, (env.shard, []))[1].append((i, item))
+            else:
+                local.append((i, item, env))
+        sent: list[tuple[Shard, list[tuple[int, EnvStepRequest]]]] = []
+        try:
+            for index in sorted(by_shard):
+                shard, items = by_shard[index]
+                shard.lock.acquire()
+                try:
+                    shard.send(("step", [step_item(item.handle, item.action) for _, item in items]))
+                except ShardDied as e:
+                    shard.lock.release()
+                    for i, item in items:
+                        results[i] = _item_error(item, RequestError(ErrorCode.Unavailable, str(e)))
+                    continue
+                sent.append((shard, items))
+            for i, item, env in local:
+                try:
+                    results[i] = self._step_one(item, env)
+                except Exception as e:
+                    results[i] = _item_error(item, e)
+        finally:
+            for shard, items in sent:
+                try:
+                    replies: list[tuple] = shard.receive()
+                except ShardDied as e:
+                    replies = [("err", ErrorCode.Unavailable.name, str(e))] * len(items)
+                except EnvError as e:
+                    replies = [("err", e.code, e.message)] * len(items)
+                finally:
+                    shard.lock.release()
+                for (i, item), result in zip(items, replies):
+                    try:
+                        results[i] = _step_reply(item.handle, *step_result(result))
+                    except EnvError as e:
+                        results[i] = _item_error(item, RequestError(ErrorCode[e.code], e.message))
+        return EnvStepManyReply(results=results)  # type: ignore[arg-type]
 
     def close(self, req: EnvCloseRequest) -> EnvCloseReply:
         with self._table_lock:
@@ -207,6 +315,7 @@ class EnvService:
             self._closed.add(req.handle)
             client = self._clients.pop(req.handle, "")
             n_open = len(self._envs)
+            self._unplace(env.shard if isinstance(env, ShardEnv) else None)
         with env.lock:
             env.close()
         log.info("close %s handle %d of client %r (%d open)", env.name, req.handle, client, n_open)
@@ -225,6 +334,15 @@ class EnvService:
                 self.close(EnvCloseRequest(handle=h))
             except Exception:
                 log.exception("closing env %d at shutdown", h)
+
+    def stop_shards(self) -> None:
+        for shard in self._shards:
+            shard.stop()
+
+    def shutdown(self) -> None:
+        """Close every env and stop the shard processes."""
+        self.close_all()
+        self.stop_shards()
 
     @property
     def envs_open(self) -> int:
@@ -248,6 +366,19 @@ def zenoh_config(mode: str, listen: list[str], connect: list[str], scouting: boo
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(scouting)))
     return conf
+
+
+def _step_reply(handle: int, obs: np.ndarray, reward: float, terminated: bool, truncated: bool) -> EnvStepReply:
+    return EnvStepReply(handle=handle, obs=obs, reward=float(np.float32(reward)), terminated=terminated, truncated=truncated)
+
+
+def _item_error(item: EnvStepRequest, e: Exception) -> ErrorReply:
+    """A step-many item's ErrorReply, logged like a whole request's."""
+    if isinstance(e, RequestError):
+        log.warning("step_many item %s: %s", _summary(item), e)
+        return ErrorReply(e.code, e.message)
+    log.error("step_many item %s: internal error", _summary(item), exc_info=e)
+    return ErrorReply(ErrorCode.Internal, f"{type(e).__name__}: {e}")
 
 
 class ZenohEnvServer:
@@ -294,12 +425,16 @@ class ZenohEnvServer:
         for q in self._queryables:
             q.undeclare()
         self._queryables.clear()
-        self.service.close_all()
+        self.service.shutdown()
 
 
 def default_server_id() -> str:
     host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname()) or "host"
     return f"{host}-{os.getpid()}"
+
+
+def _cpu_list(text: str) -> list[int]:
+    return [int(c) for c in text.split(",")]
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -312,6 +447,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--mode", choices=["peer", "client", "router"], default="peer", help="Zenoh session mode (default peer)")
     p.add_argument("--id", dest="server_id", default=None, help="server id in the key expressions (default <host>-<pid>)")
     p.add_argument("--max-envs", type=int, default=64, help="most envs hosted at once (default 64)")
+    p.add_argument(
+        "--procs",
+        type=int,
+        default=1,
+        help="processes the envs are spread over, this one included; a step-many steps each process's envs in parallel (default 1)",
+    )
+    p.add_argument(
+        "--cpus",
+        type=_cpu_list,
+        default=None,
+        metavar="LIST",
+        help="pin process i of --procs (this one is 0) to the i-th CPU of this comma-separated list, cycling (default: no pinning)",
+    )
     p.add_argument("--scouting", action="store_true", help="enable Zenoh multicast scouting (off by default)")
     p.add_argument("--max-payload-bytes", type=int, default=DEFAULT_MAX_PAYLOAD_BYTES, help="largest request frame accepted (default 16 MiB)")
     p.add_argument("--config", default=None, metavar="FILE", help="Zenoh JSON5 config file to start from; the flags above override it")
@@ -325,6 +473,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(str(e))
     if args.max_envs < 1:
         p.error("--max-envs must be at least 1")
+    if args.procs < 1:
+        p.error("--procs must be at least 1")
+    if args.cpus is not None and not set(args.cpus) <= os.sched_getaffinity(0):
+        p.error(f"--cpus must name CPUs this process may run on: {sorted(os.sched_getaffinity(0))}")
     if args.max_payload_bytes < 4:
         p.error("--max-payload-bytes must be at least 4")
     return args
@@ -345,8 +497,13 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
 
-    service = EnvService(args.server_id, args.max_envs, args.max_payload_bytes)
-    session = zenoh.open(zenoh_config(args.mode, args.listen, args.connect, args.scouting, args.config))
+    # The shard processes start before the Zenoh session opens, and get none of its state.
+    service = EnvService(args.server_id, args.max_envs, args.max_payload_bytes, args.procs, args.cpus)
+    try:
+        session = zenoh.open(zenoh_config(args.mode, args.listen, args.connect, args.scouting, args.config))
+    except BaseException:
+        service.stop_shards()
+        raise
     server = ZenohEnvServer(session, service)
     try:
         server.start()

@@ -4,6 +4,8 @@ server keeps serving every other env."""
 
 from __future__ import annotations
 
+import os
+import signal
 import struct
 import threading
 import time
@@ -28,7 +30,7 @@ from autombpo_env_server.codec import (
 )
 from autombpo_env_server.envs import make_env
 
-from .conftest import start_server
+from .conftest import start_server, stop_server
 
 BOGUS_HANDLE = 12345
 
@@ -383,3 +385,56 @@ def test_sigterm_closes_everything_and_drops_the_token(tmp_path):
         if srv.proc.poll() is None:
             srv.proc.kill()
             srv.proc.wait(timeout=10)
+
+
+def shard_children(pid: int) -> list[int]:
+    """The live child processes of ``pid``, whichever of its threads started them."""
+    children = []
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{tid}/children") as f:
+            children += [int(c) for c in f.read().split()]
+    return children
+
+
+def test_sharded_server_steps_like_one_process_and_survives_a_dead_shard(tmp_path):
+    """`--procs 2 --cpus`: a step-many over envs of both processes gives the in-process results;
+    killing the shard fails its envs with Unavailable while the rest are served, and SIGTERM
+    ends the shard with the server."""
+    cpu = min(os.sched_getaffinity(0))
+    srv = start_server(tmp_path, "test-sharded", "--procs", "2", "--cpus", f"{cpu},{cpu}")
+    try:
+        c = srv.client
+        names = ["Hopper", "HopperBullet", "Hopper", "HopperBullet"]
+        handles = [c.make(n, seed=90 + i).handle for i, n in enumerate(names)]
+        locals_ = [make_env(n, seed=90 + i) for i, n in enumerate(names)]
+        (shard,) = shard_children(srv.proc.pid)
+        assert os.sched_getaffinity(shard) == {cpu}
+        for h, e in zip(handles, locals_):
+            assert c.reset(h).obs.tobytes() == e.reset().tobytes()
+        rng = np.random.default_rng(91)
+        for _ in range(40):
+            actions = rng.uniform(-1, 1, (len(names), 3)).astype(np.float32)
+            for h, e, a, r in zip(handles, locals_, actions, c.step_many(list(zip(handles, actions)))):
+                obs, reward, terminated, truncated = e.step(a)
+                assert r.obs.tobytes() == obs.tobytes() and r.reward == float(np.float32(reward))
+                assert (r.terminated, r.truncated) == (terminated, truncated)
+                if terminated or truncated:
+                    assert c.reset(h).obs.tobytes() == e.reset().tobytes()
+        os.kill(shard, signal.SIGKILL)
+        results = c.step_many([(h, np.zeros(3, np.float32)) for h in handles])
+        # Placement alternates, so the shard held the second and fourth env.
+        assert [isinstance(r, ErrorReply) and r.code == ErrorCode.Unavailable for r in results] == [False, True, False, True]
+        for h in handles:
+            c.close(h)
+        fresh = c.make("Hopper", seed=1).handle
+        c.reset(fresh)
+        assert c.step(fresh, np.zeros(3, np.float32)).obs.shape == (11,)
+        (replacement,) = shard_children(srv.proc.pid)
+        assert replacement != shard
+        assert srv.terminate() == 0
+        assert not os.path.exists(f"/proc/{replacement}")
+        assert "env shard 1" in srv.log_text() and "died" in srv.log_text()
+    finally:
+        for e in locals_:
+            e.close()
+        stop_server(srv)

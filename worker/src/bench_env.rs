@@ -31,6 +31,10 @@ pub struct BenchEnvArgs {
     /// Python with the env server package, for the in-process reference loop.
     #[arg(long, default_value = ".venv/bin/python")]
     pub python: PathBuf,
+    /// The flags the env server was started with, recorded with every figure (e.g.
+    /// "--procs 2 --cpus 0,1"), so that runs against differently started servers stay apart.
+    #[arg(long, default_value = "")]
+    pub server_flags: String,
     #[command(flatten)]
     pub zenoh: autombpo_proto::connect::ZenohArgs,
 }
@@ -44,6 +48,8 @@ struct Figure {
     /// Time per step beyond the in-process loop's, in µs: what the server path adds.
     added_us_per_step: f64,
     rounds: usize,
+    #[serde(skip_serializing_if = "str::is_empty")]
+    server_flags: String,
 }
 
 /// The floor under every figure: one status query (a 4-byte request, a
@@ -54,6 +60,8 @@ struct RoundTrip {
     env: String,
     us_per_query: f64,
     rounds: usize,
+    #[serde(skip_serializing_if = "str::is_empty")]
+    server_flags: String,
 }
 
 const IN_PROCESS: &str = r#"
@@ -167,6 +175,7 @@ pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
                 ratio_to_in_process: rate / reference,
                 added_us_per_step: 1e6 / rate - 1e6 / reference,
                 rounds: args.rounds,
+                server_flags: args.server_flags.clone(),
             };
             println!("{}", serde_json::to_string(&figure)?);
         }
@@ -175,6 +184,7 @@ pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
             env: name.clone(),
             us_per_query: median(trip),
             rounds: args.rounds,
+            server_flags: args.server_flags.clone(),
         };
         println!("{}", serde_json::to_string(&trip)?);
     }

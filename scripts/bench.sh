@@ -44,7 +44,7 @@ for flags in "" "--procs $(nproc) --cpus $cpus"; do
     trap 'kill $server 2>/dev/null || true' EXIT
     sleep 5
     RUST_LOG=warn target/release/autombpo-worker bench-env --connect "tcp/127.0.0.1:$port" --rounds 3 \
-        --server-flags "$flags" | tee -a "$out"
+        --server-flags="$flags" | tee -a "$out"
     kill $server; wait $server 2>/dev/null || true
     port=$((port + 1))
 done

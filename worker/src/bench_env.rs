@@ -33,7 +33,7 @@ pub struct BenchEnvArgs {
     pub python: PathBuf,
     /// The flags the env server was started with, recorded with every figure (e.g.
     /// "--procs 2 --cpus 0,1"), so that runs against differently started servers stay apart.
-    #[arg(long, default_value = "")]
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
     pub server_flags: String,
     #[command(flatten)]
     pub zenoh: autombpo_proto::connect::ZenohArgs,

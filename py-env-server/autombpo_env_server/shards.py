@@ -6,7 +6,7 @@ envs).  Threads cannot do this: PyBullet is serialised by one lock, and around M
 On a machine with few cores the scheduler tends to run a shard on the server's own CPU (it
 wakes the shard from there); ``cpus`` pins each process to a CPU of its own.
 
-A shard is one process running :func:`_serve` on one end of a pipe.  The server talks to it
+A shard is one process running :func:`_serve` on one end of a socket pair.  The server talks to it
 with small tuples, one request and one reply at a time under :attr:`Shard.lock`.  Its envs are
 :class:`ShardEnv` proxies in the server's tables, with the interface of :class:`ServedEnv`, so
 the request logic is the same wherever an env lives.  A shard that dies (killed, crashed, hung
@@ -109,7 +109,7 @@ def _step(envs: dict[int, ServedEnv], handle: int, action: bytes) -> tuple:
 
 class Shard:
     """The server's end of one shard process.  Callers hold :attr:`lock` from a request's
-    :meth:`send` to its :meth:`receive`; :meth:`call` does both."""
+    :meth:`send` to its :meth:`receive`."""
 
     def __init__(self, index: int, cpu: int | None = None):
         self.index = index
@@ -161,11 +161,6 @@ class Shard:
         if reply[0] == "err":
             raise EnvError(reply[1], reply[2])
         return reply[1]
-
-    def call(self, request: tuple) -> Any:
-        with self.lock:
-            self.send(request)
-            return self.receive()
 
     def stop(self) -> None:
         if not self.dead:

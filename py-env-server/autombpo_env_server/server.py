@@ -205,8 +205,6 @@ class EnvService:
                 env = make_env(req.env, req.seed) if shard is None else ShardEnv(shard, handle, req.env, req.seed)
             except EnvError as e:
                 raise RequestError(ErrorCode[e.code], e.message) from e
-            except ShardDied as e:
-                raise RequestError(ErrorCode.Unavailable, str(e)) from e
             with self._table_lock:
                 self._envs[handle] = env
                 self._clients[handle] = req.client
@@ -235,8 +233,6 @@ class EnvService:
                 obs = env.reset(req.seed)
             except EnvError as e:
                 raise RequestError(ErrorCode[e.code], e.message) from e
-            except ShardDied as e:
-                raise RequestError(ErrorCode.Unavailable, str(e)) from e
         return EnvResetReply(handle=req.handle, obs=obs)
 
     def _step_one(self, req: EnvStepRequest, env: ServedEnv | ShardEnv | None = None) -> EnvStepReply:
@@ -246,8 +242,6 @@ class EnvService:
                 obs, reward, terminated, truncated = env.step(req.action)
             except EnvError as e:
                 raise RequestError(ErrorCode[e.code], e.message) from e
-            except ShardDied as e:
-                raise RequestError(ErrorCode.Unavailable, str(e)) from e
         return _step_reply(req.handle, obs, reward, terminated, truncated)
 
     def step(self, req: EnvStepRequest) -> EnvStepReply:
@@ -279,7 +273,7 @@ class EnvService:
                 except ShardDied as e:
                     shard.lock.release()
                     for i, item in items:
-                        results[i] = _item_error(item, RequestError(ErrorCode.Unavailable, str(e)))
+                        results[i] = _item_error(item, RequestError(ErrorCode[e.code], e.message))
                     continue
                 sent.append((shard, items))
             for i, item, env in local:
@@ -291,9 +285,7 @@ class EnvService:
             for shard, items in sent:
                 try:
                     replies: list[tuple] = shard.receive()
-                except ShardDied as e:
-                    replies = [("err", ErrorCode.Unavailable.name, str(e))] * len(items)
-                except EnvError as e:
+                except EnvError as e:  # ShardDied included
                     replies = [("err", e.code, e.message)] * len(items)
                 finally:
                     shard.lock.release()

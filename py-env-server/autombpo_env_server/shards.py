@@ -10,8 +10,8 @@ A shard is one process running :func:`_serve` on one end of a socket pair.  The 
 with small tuples, one request and one reply at a time under :attr:`Shard.lock`.  Its envs are
 :class:`ShardEnv` proxies in the server's tables, with the interface of :class:`ServedEnv`, so
 the request logic is the same wherever an env lives.  A shard that dies (killed, crashed, hung
-past :data:`REPLY_TIMEOUT_S`) fails its envs with :class:`ShardDied`, which the server answers
-with ``Unavailable``; the other shards and the server's own envs go on serving.
+past :data:`REPLY_TIMEOUT_S`) fails its envs with :class:`ShardDied`, an :class:`EnvError` whose
+code is ``Unavailable``; the other shards and the server's own envs go on serving.
 """
 
 from __future__ import annotations
@@ -40,8 +40,11 @@ STOP_TIMEOUT_S = 10.0
 _F4 = np.dtype("<f4")
 
 
-class ShardDied(Exception):
-    """The shard process is gone; its envs cannot be served any more."""
+class ShardDied(EnvError):
+    """The shard process is gone; its envs cannot be served any more (``Unavailable``)."""
+
+    def __init__(self, message: str):
+        super().__init__("Unavailable", message)
 
 
 def pin_process(cpu: int) -> None:

@@ -43,7 +43,7 @@ for flags in "" "--procs $(nproc) --cpus $cpus"; do
     server=$!
     trap 'kill $server 2>/dev/null || true' EXIT
     sleep 5
-    RUST_LOG=warn target/release/autombpo-worker bench-env --connect "tcp/127.0.0.1:$port" --rounds 3 \
+    RUST_LOG=warn target/release/autombpo-worker bench-env --connect "tcp/127.0.0.1:$port" --rounds 5 \
         --server-flags="$flags" | tee -a "$out"
     kill $server; wait $server 2>/dev/null || true
     port=$((port + 1))

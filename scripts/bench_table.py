@@ -57,6 +57,10 @@ def main():
             ratio = f"{r['ratio_to_in_process']:.2f}×"
             if target is not None:
                 ratio = fmt_ratio(r["ratio_to_in_process"], target)
+            if "ratio_range" in r:
+                # The median of the rounds' ratios, each against the in-process loops either side of it.
+                lo, hi = r["ratio_range"]
+                ratio += f" (rounds {lo:.2f}–{hi:.2f})"
             label = "one step per query" if fig == "server_step" else f"step-many ({fig.rsplit('_', 1)[-1]} envs)"
             rows.append((f"{env} env steps/s through {server}, {label}", f"{r['steps_per_sec']:.0f}/s",
                          f"{ref['steps_per_sec']:.0f}/s (in-process Python loop)" if ref else "-", ratio,
@@ -106,7 +110,9 @@ def main():
         "## `make bench` (one interleaved run)",
         "",
         f"`{command}`, {day}, {machine}. Every row's two sides ran in this one run, alternating where",
-        "a figure has rounds; ratios are the peer's time over this project's (higher is better).",
+        "a figure has rounds; ratios are the peer's time over this project's (higher is better). An env",
+        "stepping ratio is the median over rounds of each round's rate over the mean of the in-process",
+        "loops run just before and just after it; the range is the lowest and highest round.",
         "Commands are relative to the repository root (`worker/tests/bench_peer/` for the Python peers).",
         "",
         "| figure | this project | peer | ratio | target | machine | date | command |",

@@ -44,7 +44,10 @@ struct Figure {
     figure: String,
     env: String,
     steps_per_sec: f64,
+    /// The median over rounds of the round's rate over the in-process loop's around it.
     ratio_to_in_process: f64,
+    /// The lowest and highest of those rounds' ratios.
+    ratio_range: [f64; 2],
     /// Time per step beyond the in-process loop's, in µs: what the server path adds.
     added_us_per_step: f64,
     rounds: usize,
@@ -142,6 +145,7 @@ fn round_trip(session: &zenoh::Session, server: &str, queries: usize) -> anyhow:
     Ok(started.elapsed().as_secs_f64() * 1e6 / queries as f64)
 }
 
+/// The median (the upper one of an even count).
 fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
     xs.get(xs.len() / 2).copied().unwrap_or(f64::NAN)
@@ -155,24 +159,38 @@ pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
         let mut env = RemoteEnv::make(Arc::clone(&client), name)?;
         let mut set = RemoteEnvSet::make(Arc::clone(&client), name, args.many, &env.spec().clone())?;
         let server = env.server().context("env not placed")?.to_string();
-        let (mut local, mut one, mut batch, mut trip) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        // The in-process loop runs before the first round and after every round, so each round's
+        // served figures have a reference measured on either side of them: this machine's speed
+        // drifts by tens of percent within a minute, and a ratio of medians taken minutes apart
+        // mixes that drift into the figure.
+        let mut local = vec![in_process(&args.python, name, args.steps)?];
+        let (mut one, mut batch, mut trip) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..args.rounds {
-            local.push(in_process(&args.python, name, args.steps)?);
             trip.push(round_trip(&session, &server, args.steps)?);
             one.push(single(&mut env, args.steps)?);
             batch.push(many(&mut set, args.steps)?);
+            local.push(in_process(&args.python, name, args.steps)?);
         }
-        let reference = median(local);
-        for (figure, rate) in [
-            ("in_process_python", reference),
-            ("server_step", median(one)),
-            (&*format!("server_step_many_{}", args.many), median(batch)),
-        ] {
+        let around: Vec<f64> = local.windows(2).map(|w| (w[0] + w[1]) / 2.0).collect();
+        let reference = median(local.clone());
+        for (figure, rates) in
+            [("in_process_python", local), ("server_step", one), (&*format!("server_step_many_{}", args.many), batch)]
+        {
+            let ratios: Vec<f64> = if figure == "in_process_python" {
+                vec![1.0]
+            } else {
+                rates.iter().zip(&around).map(|(rate, base)| rate / base).collect()
+            };
+            let rate = median(rates);
             let figure = Figure {
                 figure: figure.to_string(),
                 env: name.clone(),
                 steps_per_sec: rate,
-                ratio_to_in_process: rate / reference,
+                ratio_to_in_process: median(ratios.clone()),
+                ratio_range: [
+                    ratios.iter().copied().fold(f64::INFINITY, f64::min),
+                    ratios.iter().copied().fold(0.0, f64::max),
+                ],
                 added_us_per_step: 1e6 / rate - 1e6 / reference,
                 rounds: args.rounds,
                 server_flags: args.server_flags.clone(),

@@ -58,7 +58,7 @@ def main():
             if target is not None:
                 ratio = fmt_ratio(r["ratio_to_in_process"], target)
             if "ratio_range" in r:
-                # The median of the rounds' ratios, each against the in-process loops either side of it.
+                # The lowest and highest round's ratio, each against the in-process loops either side of it.
                 lo, hi = r["ratio_range"]
                 ratio += f" (rounds {lo:.2f}–{hi:.2f})"
             label = "one step per query" if fig == "server_step" else f"step-many ({fig.rsplit('_', 1)[-1]} envs)"

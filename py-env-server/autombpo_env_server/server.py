@@ -57,6 +57,11 @@ class RequestError(Exception):
         self.code = code
         self.message = message
 
+    @classmethod
+    def of(cls, e: EnvError) -> RequestError:
+        """The reply to a request that an env (or its shard) refused."""
+        return cls(ErrorCode[e.code], e.message)
+
 
 def _summary(obj: object) -> str:
     text = repr(obj)
@@ -204,7 +209,7 @@ class EnvService:
             try:
                 env = make_env(req.env, req.seed) if shard is None else ShardEnv(shard, handle, req.env, req.seed)
             except EnvError as e:
-                raise RequestError(ErrorCode[e.code], e.message) from e
+                raise RequestError.of(e) from e
             with self._table_lock:
                 self._envs[handle] = env
                 self._clients[handle] = req.client
@@ -232,7 +237,7 @@ class EnvService:
             try:
                 obs = env.reset(req.seed)
             except EnvError as e:
-                raise RequestError(ErrorCode[e.code], e.message) from e
+                raise RequestError.of(e) from e
         return EnvResetReply(handle=req.handle, obs=obs)
 
     def _step_one(self, req: EnvStepRequest, env: ServedEnv | ShardEnv | None = None) -> EnvStepReply:
@@ -241,7 +246,7 @@ class EnvService:
             try:
                 obs, reward, terminated, truncated = env.step(req.action)
             except EnvError as e:
-                raise RequestError(ErrorCode[e.code], e.message) from e
+                raise RequestError.of(e) from e
         return _step_reply(req.handle, obs, reward, terminated, truncated)
 
     def step(self, req: EnvStepRequest) -> EnvStepReply:
@@ -273,7 +278,7 @@ class EnvService:
                 except ShardDied as e:
                     shard.lock.release()
                     for i, item in items:
-                        results[i] = _item_error(item, RequestError(ErrorCode[e.code], e.message))
+                        results[i] = _item_error(item, RequestError.of(e))
                     continue
                 sent.append((shard, items))
             for i, item, env in local:
@@ -293,7 +298,7 @@ class EnvService:
                     try:
                         results[i] = _step_reply(item.handle, *step_result(result))
                     except EnvError as e:
-                        results[i] = _item_error(item, RequestError(ErrorCode[e.code], e.message))
+                        results[i] = _item_error(item, RequestError.of(e))
         return EnvStepManyReply(results=results)  # type: ignore[arg-type]
 
     def close(self, req: EnvCloseRequest) -> EnvCloseReply:

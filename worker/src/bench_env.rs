@@ -146,9 +146,15 @@ fn round_trip(session: &zenoh::Session, server: &str, queries: usize) -> anyhow:
 }
 
 /// The median (the upper one of an even count).
-fn median(mut xs: Vec<f64>) -> f64 {
+fn median(xs: Vec<f64>) -> f64 {
+    spread(xs).0
+}
+
+/// The median, lowest and highest of `xs` (NaN for none).
+fn spread(mut xs: Vec<f64>) -> (f64, f64, f64) {
     xs.sort_by(f64::total_cmp);
-    xs.get(xs.len() / 2).copied().unwrap_or(f64::NAN)
+    let at = |i: usize| xs.get(i).copied().unwrap_or(f64::NAN);
+    (at(xs.len() / 2), at(0), at(xs.len().wrapping_sub(1)))
 }
 
 pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
@@ -172,25 +178,23 @@ pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
             local.push(in_process(&args.python, name, args.steps)?);
         }
         let around: Vec<f64> = local.windows(2).map(|w| (w[0] + w[1]) / 2.0).collect();
+        let paired =
+            |rates: &[f64]| -> Vec<f64> { rates.iter().zip(&around).map(|(rate, base)| rate / base).collect() };
         let reference = median(local.clone());
-        for (figure, rates) in
-            [("in_process_python", local), ("server_step", one), (&*format!("server_step_many_{}", args.many), batch)]
-        {
-            let ratios: Vec<f64> = if figure == "in_process_python" {
-                vec![1.0]
-            } else {
-                rates.iter().zip(&around).map(|(rate, base)| rate / base).collect()
-            };
+        let (one_ratios, batch_ratios) = (paired(&one), paired(&batch));
+        for (figure, rates, ratios) in [
+            ("in_process_python", local, vec![1.0]),
+            ("server_step", one, one_ratios),
+            (&*format!("server_step_many_{}", args.many), batch, batch_ratios),
+        ] {
             let rate = median(rates);
+            let (ratio, lowest, highest) = spread(ratios);
             let figure = Figure {
                 figure: figure.to_string(),
                 env: name.clone(),
                 steps_per_sec: rate,
-                ratio_to_in_process: median(ratios.clone()),
-                ratio_range: [
-                    ratios.iter().copied().fold(f64::INFINITY, f64::min),
-                    ratios.iter().copied().fold(0.0, f64::max),
-                ],
+                ratio_to_in_process: ratio,
+                ratio_range: [lowest, highest],
                 added_us_per_step: 1e6 / rate - 1e6 / reference,
                 rounds: args.rounds,
                 server_flags: args.server_flags.clone(),

@@ -313,8 +313,9 @@ impl Agent {
         self.last_training.as_ref().map(|t| t.model_loss)
     }
 
-    /// Hyper-state value loss: the mean of the two SAC Q losses on a `hyper.value_loss_batch`
-    /// batch drawn at `real_ratio`, without updating (evaluated in chunks).
+    /// Hyper-state value loss: the mean of the two SAC Q losses as the authors' code defines them
+    /// (half the squared error, [`Sac::q_loss_sum`]) on a `hyper.value_loss_batch` batch drawn at
+    /// `real_ratio`, without updating (evaluated in chunks).
     pub fn value_loss(&mut self, real_ratio: f32) -> Result<f64> {
         let n = self.config.hyper.value_loss_batch as usize;
         let batch = sample_mixed(&self.real, &self.pool, n, real_ratio, &mut self.rng)?;
@@ -322,7 +323,7 @@ impl Agent {
         let mut start = 0;
         while start < n {
             let len = EVAL_CHUNK.min(n - start);
-            sum += self.sac.q_error_sum(&batch.slice(start, len), &mut self.rng)?;
+            sum += self.sac.q_loss_sum(&batch.slice(start, len), &mut self.rng)?;
             start += len;
         }
         Ok(sum / n as f64)

@@ -1,10 +1,13 @@
 //! Soft Actor-Critic (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications",
-//! §5 and algorithm 1), as in pranz24's PyTorch SAC that MBPO implementations use: a
-//! tanh-squashed Gaussian policy (log-std clamped to [-20, 2]), twin Q networks with target
-//! copies updated by Polyak averaging, automatic entropy tuning towards a target entropy, one
-//! Adam per network. Update order per step: critic, actor (against the updated critic),
-//! temperature, targets. The critic bootstraps through truncation, not through termination:
-//! a stored transition's `done` is its `terminated` flag only.
+//! §5 and algorithm 1), with the networks of pranz24's PyTorch SAC that MBPO implementations
+//! use: a tanh-squashed Gaussian policy (log-std clamped to [-20, 2]), twin Q networks with
+//! target copies updated by Polyak averaging, automatic entropy tuning towards a target
+//! entropy, one Adam per network. One step is the authors' (MBPO's TensorFlow SAC, whose
+//! critic, actor and temperature train ops run in one session call): all three gradients come
+//! from the parameters before the step, so the actor's loss reads the critic before its update
+//! (pranz24 and mbrl-lib update the critic first and score the actor against the new one);
+//! then the three Adam steps, then the targets. The critic bootstraps through truncation, not
+//! through termination: a stored transition's `done` is its `terminated` flag only.
 //!
 //! The twin critics are one stacked network (`[2, in, out]` weights, batched matmuls); the
 //! actor's loss reads the critic through detached weights, so its backward pass computes no
@@ -263,8 +266,8 @@ impl Sac {
         Error::check_dim("batch obs", self.obs_dim, batch.obs().size()[1] as usize)?;
         let alpha = self.alpha();
         let (q_losses, critic_grad) = self.critic_grad(batch, noise_next, alpha)?;
-        self.apply_critic(critic_grad);
         let (policy_loss, logp, policy_grad) = self.actor_grad(&batch.obs(), noise, alpha)?;
+        self.apply_critic(critic_grad);
         self.apply_actor(policy_grad);
         let (alpha_loss, _) = self.alpha_step(&logp);
         self.soft_update();
@@ -277,12 +280,17 @@ impl Sac {
         })
     }
 
-    /// Sum over the batch of the mean of the two critics' squared errors (no update), for the
-    /// value-loss feature; divide by the batch size for the mean of the two Q losses.
-    pub fn q_error_sum(&self, batch: &Batch, rng: &mut Rng) -> Result<f64> {
+    /// Sum over the batch of the authors' Q loss (no update), for the value-loss feature: half
+    /// the squared error to the soft Bellman target (MBPO's `tf.losses.mean_squared_error` with
+    /// `weights=0.5`), averaged over the two critics. Divide by the batch size for the mean.
+    pub fn q_loss_sum(&self, batch: &Batch, rng: &mut Rng) -> Result<f64> {
         let noise_next = rng.normal_tensor(&[batch.len() as i64, self.act_dim as i64], self.device());
+        self.q_loss_sum_with_noise(batch, &noise_next)
+    }
+
+    fn q_loss_sum_with_noise(&self, batch: &Batch, noise_next: &Tensor) -> Result<f64> {
         let alpha = self.alpha();
-        let sum = tch::no_grad(|| self.critic_errors(batch, &noise_next, alpha).sum(tch::Kind::Double) / 2.0);
+        let sum = tch::no_grad(|| self.critic_errors(batch, noise_next, alpha).sum(tch::Kind::Double) * 0.5 / 2.0);
         Ok(f64::try_from(sum)?)
     }
 }
@@ -333,12 +341,12 @@ mod tests {
         let (q_losses, critic_grad) = sac.critic_grad(&batch, &f["noise_next"], alpha).unwrap();
         assert_close("q losses", &q_losses, &f["q_losses"]);
         assert_close("critic grad", &critic_grad, &f["critic_grad"]);
-        sac.apply_critic(critic_grad);
-        assert_close("critic after adam", sac.critic.flat(), &f["critic_after"]);
         let (policy_loss, logp, policy_grad) = sac.actor_grad(&batch.obs(), &f["noise"], alpha).unwrap();
         assert_close("policy loss", &policy_loss, &f["policy_loss"]);
         assert_close("log pi", &logp, &f["logp"]);
         assert_close("policy grad", &policy_grad, &f["policy_grad"]);
+        sac.apply_critic(critic_grad);
+        assert_close("critic after adam", sac.critic.flat(), &f["critic_after"]);
         sac.apply_actor(policy_grad);
         assert_close("policy after adam", sac.policy.flat(), &f["policy_after"]);
         let (alpha_loss, alpha_grad) = sac.alpha_step(&logp);
@@ -347,6 +355,16 @@ mod tests {
         assert_close("log alpha after adam", &sac.log_alpha, &f["log_alpha_after"]);
         sac.soft_update();
         assert_close("target after soft update", &sac.target, &f["target_after"]);
+    }
+
+    #[test]
+    fn value_loss_is_half_the_mean_squared_error() {
+        let f = fixture();
+        let sac = agent(&f);
+        let batch = batch(&f);
+        let mean = sac.q_loss_sum_with_noise(&batch, &f["noise_next"]).unwrap() / batch.len() as f64;
+        let mse = f64::try_from(f["q_losses"].mean(tch::Kind::Double)).unwrap();
+        assert!((mean - 0.5 * mse).abs() < 1e-5 * mse, "{mean} against half of {mse}");
     }
 
     #[test]

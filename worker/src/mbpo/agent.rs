@@ -313,8 +313,8 @@ impl Agent {
         self.last_training.as_ref().map(|t| t.model_loss)
     }
 
-    /// Hyper-state value loss: the mean of the two SAC Q losses as the authors' code defines them
-    /// (half the squared error, [`Sac::q_loss_sum`]) on a `hyper.value_loss_batch` batch drawn at
+    /// Hyper-state value loss: the mean of the two SAC Q losses ([`Sac::q_loss_sum`], half the
+    /// squared error as in the authors' code) on a `hyper.value_loss_batch` batch drawn at
     /// `real_ratio`, without updating (evaluated in chunks).
     pub fn value_loss(&mut self, real_ratio: f32) -> Result<f64> {
         let n = self.config.hyper.value_loss_batch as usize;

@@ -26,12 +26,16 @@ const LOG_STD_MIN: f64 = -20.0;
 const LOG_STD_MAX: f64 = 2.0;
 /// Actions are clamped this far inside (-1, 1) before `atanh` when scoring stored actions.
 const ACTION_EDGE: f64 = 1e-6;
+/// A Q loss is this times the mean squared error to the soft Bellman target, as the authors'
+/// `tf.losses.mean_squared_error(..., weights=0.5)`: the scale the value-loss feature of the
+/// hyper-state and its per-env range assume. (Adam makes the training step nearly blind to it.)
+const Q_LOSS_WEIGHT: f64 = 0.5;
 const HALF_LOG_TAU: f64 = 0.918_938_533_204_672_7; // ½·ln(2π)
 
 /// Losses and temperature of one SAC update.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct SacStats {
-    /// Mean of the two Q losses (each the MSE to the soft Bellman target).
+    /// Mean of the two Q losses (each half the MSE to the soft Bellman target, [`Q_LOSS_WEIGHT`]).
     pub q_loss: f64,
     pub policy_loss: f64,
     pub alpha_loss: f64,
@@ -212,7 +216,8 @@ impl Sac {
 
     /// The two Q losses `[2]` and the critic gradient of their sum.
     fn critic_grad(&self, batch: &Batch, noise_next: &Tensor, alpha: f64) -> Result<(Tensor, Tensor)> {
-        let losses = self.critic_errors(batch, noise_next, alpha).mean_dim([1i64, 2].as_slice(), false, KIND);
+        let losses =
+            self.critic_errors(batch, noise_next, alpha).mean_dim([1i64, 2].as_slice(), false, KIND) * Q_LOSS_WEIGHT;
         let grad = Tensor::f_run_backward(&[losses.sum(KIND)], &[self.critic.flat()], false, false)?;
         Ok((losses.detach(), grad.into_iter().next().unwrap_or_default()))
     }
@@ -280,9 +285,8 @@ impl Sac {
         })
     }
 
-    /// Sum over the batch of the authors' Q loss (no update), for the value-loss feature: half
-    /// the squared error to the soft Bellman target (MBPO's `tf.losses.mean_squared_error` with
-    /// `weights=0.5`), averaged over the two critics. Divide by the batch size for the mean.
+    /// Sum over the batch of the two critics' mean Q loss (no update), for the value-loss
+    /// feature; divide by the batch size for the mean of the two Q losses.
     pub fn q_loss_sum(&self, batch: &Batch, rng: &mut Rng) -> Result<f64> {
         let noise_next = rng.normal_tensor(&[batch.len() as i64, self.act_dim as i64], self.device());
         self.q_loss_sum_with_noise(batch, &noise_next)
@@ -290,7 +294,8 @@ impl Sac {
 
     fn q_loss_sum_with_noise(&self, batch: &Batch, noise_next: &Tensor) -> Result<f64> {
         let alpha = self.alpha();
-        let sum = tch::no_grad(|| self.critic_errors(batch, noise_next, alpha).sum(tch::Kind::Double) * 0.5 / 2.0);
+        let sum =
+            tch::no_grad(|| self.critic_errors(batch, noise_next, alpha).sum(tch::Kind::Double) * Q_LOSS_WEIGHT / 2.0);
         Ok(f64::try_from(sum)?)
     }
 }
@@ -358,13 +363,13 @@ mod tests {
     }
 
     #[test]
-    fn value_loss_is_half_the_mean_squared_error() {
+    fn value_loss_is_the_mean_q_loss() {
         let f = fixture();
         let sac = agent(&f);
         let batch = batch(&f);
         let mean = sac.q_loss_sum_with_noise(&batch, &f["noise_next"]).unwrap() / batch.len() as f64;
-        let mse = f64::try_from(f["q_losses"].mean(tch::Kind::Double)).unwrap();
-        assert!((mean - 0.5 * mse).abs() < 1e-5 * mse, "{mean} against half of {mse}");
+        let q_loss = f64::try_from(f["q_losses"].mean(tch::Kind::Double)).unwrap();
+        assert!((mean - q_loss).abs() < 1e-5 * q_loss, "{mean} against {q_loss}");
     }
 
     #[test]

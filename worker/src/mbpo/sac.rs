@@ -208,16 +208,16 @@ impl Sac {
         })
     }
 
-    /// Squared errors `[2, B, 1]` of both critics against the soft Bellman target.
-    fn critic_errors(&self, batch: &Batch, noise_next: &Tensor, alpha: f64) -> Tensor {
+    /// Per-row Q losses `[2, B, 1]` of both critics: [`Q_LOSS_WEIGHT`] times the squared error
+    /// against the soft Bellman target.
+    fn q_loss_terms(&self, batch: &Batch, noise_next: &Tensor, alpha: f64) -> Tensor {
         let target = self.bellman_target(batch, noise_next, alpha);
-        (Self::q_values(&self.critic.views(), &batch.obs_act()) - target).square()
+        (Self::q_values(&self.critic.views(), &batch.obs_act()) - target).square() * Q_LOSS_WEIGHT
     }
 
     /// The two Q losses `[2]` and the critic gradient of their sum.
     fn critic_grad(&self, batch: &Batch, noise_next: &Tensor, alpha: f64) -> Result<(Tensor, Tensor)> {
-        let losses =
-            self.critic_errors(batch, noise_next, alpha).mean_dim([1i64, 2].as_slice(), false, KIND) * Q_LOSS_WEIGHT;
+        let losses = self.q_loss_terms(batch, noise_next, alpha).mean_dim([1i64, 2].as_slice(), false, KIND);
         let grad = Tensor::f_run_backward(&[losses.sum(KIND)], &[self.critic.flat()], false, false)?;
         Ok((losses.detach(), grad.into_iter().next().unwrap_or_default()))
     }
@@ -294,8 +294,7 @@ impl Sac {
 
     fn q_loss_sum_with_noise(&self, batch: &Batch, noise_next: &Tensor) -> Result<f64> {
         let alpha = self.alpha();
-        let sum =
-            tch::no_grad(|| self.critic_errors(batch, noise_next, alpha).sum(tch::Kind::Double) * Q_LOSS_WEIGHT / 2.0);
+        let sum = tch::no_grad(|| self.q_loss_terms(batch, noise_next, alpha).sum(tch::Kind::Double) / 2.0);
         Ok(f64::try_from(sum)?)
     }
 }

@@ -65,6 +65,7 @@ pub async fn bench_act(
         zenoh: ZenohArgs::loopback(ZenohMode::Router, &[], std::slice::from_ref(&endpoint)),
         baseline: None,
         controller: None,
+        pretrained: None,
         resume: false,
         seed: 0,
         max_payload: codec::DEFAULT_MAX_PAYLOAD,
@@ -80,13 +81,13 @@ pub async fn bench_act(
         sessions.push(open_with_retry(&client_args).await?);
     }
     let assignments = wait_for_assignments(&sessions[0], &keys, workers).await?;
-    let state_dim = config.hyper.state_dim();
-    let n_controllers = config.hyper.controllers.len();
+    let state_dims: Vec<usize> = (0..config.hyper.controllers.len()).map(|c| config.hyper.state_dim(c)).collect();
     let started = Instant::now();
     let mut tasks = Vec::new();
     for (i, assignment) in assignments.into_iter().enumerate() {
         let session = sessions[i % sessions.len()].clone();
         let key = keys.act();
+        let state_dims = state_dims.clone();
         tasks.push(tokio::spawn(async move {
             let mut latencies = Vec::with_capacity(requests_per_worker);
             let mut errors = 0usize;
@@ -96,7 +97,8 @@ pub async fn bench_act(
             for step in 0..requests_per_worker {
                 tokio::time::sleep_until(next).await;
                 next += interval;
-                let states = (0..n_controllers).map(|c| F32s(vec![(c + step) as f32 * 0.01; state_dim])).collect();
+                let states =
+                    state_dims.iter().enumerate().map(|(c, &dim)| F32s(vec![(c + step) as f32 * 0.01; dim])).collect();
                 let request = ActRequest {
                     episode: assignment.episode,
                     attempt: assignment.attempt,

@@ -1,32 +1,33 @@
-//! The hyper-controller and its PPO update (Lai et al. 2021, §4 and Appendix C;
-//! PPO's clipped objective from Schulman et al. 2017, §3).
+//! The hyper-controller and its PPO update (Lai et al. 2021, §4 and Appendix C; PPO's clipped
+//! objective from Schulman et al. 2017, §3), as the authors' `controller.py` computes it.
 //!
-//! Each controller schedules a few knobs; each knob has its own network (one
-//! hidden layer of tanh units → logits). A controller's action is one index
-//! per head and its log-prob the sum of the heads' log-probs. As in the paper
-//! there is no value function and no entropy bonus: the advantage is the
-//! undiscounted return-to-go of the hyper-episode. A learned value baseline
-//! and advantage normalisation are options, off by default.
+//! Each controller schedules a few knobs; each knob has its own network (one hidden layer of
+//! tanh units → logits). A controller's action is one index per head, and PPO takes a
+//! probability ratio per head, clips each one and sums the clipped terms over the heads. As in
+//! the paper there is no value function and no entropy bonus: the advantage is the
+//! undiscounted return-to-go of the hyper-episode. A learned value baseline and advantage
+//! normalisation are options, off by default.
 
 use std::path::Path;
 
-use autombpo_proto::config::{Algorithm, HyperConfig, LearnerConfig};
-use autombpo_proto::{ControllerAction, Knob};
+use autombpo_proto::config::{Algorithm, ControllerInit, HyperConfig, LearnerConfig};
+use autombpo_proto::{ControllerAction, Knob, RunConfig};
 use rand::rngs::StdRng;
+use rand::seq::index::sample as sample_indices;
 use rand::{Rng, SeedableRng};
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 use crate::error::{Error, Result};
 
-/// One training sample of one controller: a state, the action taken there,
-/// its log-prob when taken, and the return-to-go that followed.
+/// One training sample of one controller: a state, the action taken there, each head's
+/// log-prob of it when taken, and the return-to-go that followed.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sample {
     pub controller: usize,
     pub state: Vec<f32>,
     pub heads: Vec<u32>,
-    pub old_logp: f32,
+    pub old_logps: Vec<f32>,
     pub return_to_go: f32,
 }
 
@@ -34,6 +35,7 @@ pub struct Sample {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PpoStats {
     pub loss: f64,
+    /// Share of the (sample, head) ratios outside the clip range.
     pub clip_fraction: f64,
     pub value_loss: f64,
     pub steps: usize,
@@ -50,7 +52,10 @@ pub struct HyperController {
     pub(crate) vs: nn::VarStore,
     pub(crate) nets: Vec<ControllerNet>,
     pub(crate) opt: nn::Optimizer,
-    pub(crate) state_dim: usize,
+    /// State length of each controller.
+    pub(crate) state_dims: Vec<usize>,
+    /// The leading controllers that act but are not trained (the staged scheme).
+    frozen: usize,
     clip: f64,
     normalize_advantage: bool,
     pub(crate) version: u64,
@@ -62,41 +67,52 @@ pub struct HyperController {
 /// One network per head of every controller (their outputs are logits for PPO, action
 /// values for RoR).
 pub(crate) fn build_nets(vs: &nn::VarStore, hyper: &HyperConfig, learner: &LearnerConfig) -> Vec<ControllerNet> {
-    let state_dim = hyper.state_dim() as i64;
-    let hidden = learner.hidden as i64;
     hyper
         .controllers
         .iter()
         .enumerate()
         .map(|(c, knobs)| {
             let root = vs.root() / format!("controller{c}");
+            let state_dim = hyper.state_dim(c) as i64;
             ControllerNet {
                 heads: knobs
                     .iter()
-                    .map(|knob| mlp(&root / knob_name(*knob), state_dim, hidden, knob.n_actions() as i64))
+                    .map(|knob| mlp(&root / knob_name(*knob), state_dim, knob.n_actions() as i64, learner))
                     .collect(),
                 n_actions: knobs.iter().map(|k| k.n_actions() as i64).collect(),
                 value: (learner.value_baseline && learner.algorithm == Algorithm::Ppo)
-                    .then(|| mlp(&root / "value", state_dim, hidden, 1)),
+                    .then(|| mlp(&root / "value", state_dim, 1, learner)),
             }
         })
         .collect()
 }
 
-fn mlp(path: nn::Path, input: i64, hidden: i64, output: i64) -> nn::Sequential {
-    nn::seq().add(nn::linear(&path / "hidden", input, hidden, Default::default())).add_fn(|x| x.tanh()).add(nn::linear(
+fn mlp(path: nn::Path, input: i64, output: i64, learner: &LearnerConfig) -> nn::Sequential {
+    let hidden = learner.hidden as i64;
+    nn::seq().add(linear(&path / "hidden", input, hidden, learner)).add_fn(|x| x.tanh()).add(linear(
         &path / "out",
         hidden,
         output,
-        Default::default(),
+        learner,
     ))
+}
+
+/// A dense layer initialised as the authors' `controller.py` does on this env.
+fn linear(path: nn::Path, input: i64, output: i64, learner: &LearnerConfig) -> nn::Linear {
+    let ws_init = match learner.init {
+        ControllerInit::Normal => nn::Init::Randn { mean: 0.0, stdev: learner.init_std as f64 },
+        ControllerInit::GlorotUniform => {
+            let bound = (6.0 / (input + output) as f64).sqrt();
+            nn::Init::Uniform { lo: -bound, up: bound }
+        }
+    };
+    nn::linear(path, input, output, nn::LinearConfig { ws_init, bs_init: Some(nn::Init::Const(0.0)), bias: true })
 }
 
 impl HyperController {
     pub fn new(hyper: &HyperConfig, learner: &LearnerConfig, seed: u64) -> Result<Self> {
         tch::manual_seed(seed as i64);
         let vs = nn::VarStore::new(Device::Cpu);
-        let state_dim = hyper.state_dim();
         let nets = build_nets(&vs, hyper, learner);
         let opt = nn::Adam::default().build(&vs, learner.lr)?;
         let ror = match learner.algorithm {
@@ -107,7 +123,8 @@ impl HyperController {
             vs,
             nets,
             opt,
-            state_dim,
+            state_dims: (0..hyper.controllers.len()).map(|c| hyper.state_dim(c)).collect(),
+            frozen: learner.frozen_controllers as usize,
             clip: learner.clip as f64,
             normalize_advantage: learner.normalize_advantage,
             version: 0,
@@ -129,14 +146,16 @@ impl HyperController {
         self.nets.len()
     }
 
-    pub fn state_dim(&self) -> usize {
-        self.state_dim
+    /// State length of each controller.
+    pub fn state_dims(&self) -> &[usize] {
+        &self.state_dims
     }
 
     /// Samples actions for a batch of hyper-states in one forward pass per head.
     ///
-    /// `requests[r][c]` is request r's state for controller c; `epsilon[r]` its
-    /// ε-greedy rate. A random action's log-prob is the controller's own.
+    /// `requests[r][c]` is request r's state for controller c; `epsilon[r]` its ε-greedy rate.
+    /// ε is drawn once per controller: when it fires, all the controller's heads act at random
+    /// together, and their log-probs are the controller's own (the authors' `mbpo.py`).
     pub fn act_batch(&mut self, requests: &[Vec<Vec<f32>>], epsilon: &[f32]) -> Result<Vec<Vec<ControllerAction>>> {
         for (r, states) in requests.iter().enumerate() {
             if states.len() != self.nets.len() {
@@ -146,12 +165,11 @@ impl HyperController {
                     self.nets.len()
                 )));
             }
-            for state in states {
-                if state.len() != self.state_dim {
+            for (state, &dim) in states.iter().zip(&self.state_dims) {
+                if state.len() != dim {
                     return Err(Error::BadState(format!(
-                        "state has {} features, the controller takes {}",
-                        state.len(),
-                        self.state_dim
+                        "state has {} features, the controller takes {dim}",
+                        state.len()
                     )));
                 }
                 if state.iter().any(|x| !x.is_finite()) {
@@ -166,7 +184,7 @@ impl HyperController {
         }
         for c in 0..self.nets.len() {
             let flat: Vec<f32> = requests.iter().flat_map(|states| states[c].iter().copied()).collect();
-            let states = Tensor::from_slice(&flat).reshape([requests.len() as i64, self.state_dim as i64]);
+            let states = Tensor::from_slice(&flat).reshape([requests.len() as i64, self.state_dims[c] as i64]);
             let log_probs: Vec<Vec<f32>> = tch::no_grad(|| {
                 self.nets[c]
                     .heads
@@ -175,12 +193,13 @@ impl HyperController {
                     .collect::<std::result::Result<_, _>>()
             })?;
             for (r, actions) in out.iter_mut().enumerate() {
+                let random = self.rng.random::<f32>() < epsilon[r];
                 let mut heads = Vec::with_capacity(log_probs.len());
-                let mut logp = 0.0f32;
+                let mut logps = Vec::with_capacity(log_probs.len());
                 for (h, lp) in log_probs.iter().enumerate() {
                     let n = self.nets[c].n_actions[h] as usize;
                     let row = &lp[r * n..(r + 1) * n];
-                    let choice = if self.rng.random::<f32>() < epsilon[r] {
+                    let choice = if random {
                         self.rng.random_range(0..n)
                     } else if self.ror.is_some() {
                         // RoR acts greedily on its action values (the log-softmax keeps their order).
@@ -189,50 +208,55 @@ impl HyperController {
                         sample_categorical(row, self.rng.random::<f32>())
                     };
                     heads.push(choice as u32);
-                    logp += row[choice];
+                    logps.push(row[choice]);
                 }
-                actions.push(ControllerAction { heads, logp });
+                actions.push(ControllerAction { heads, logps });
             }
         }
         Ok(out)
     }
 
-    /// Log-prob of `actions` (rows of head indices) under controller `c`: [n].
-    fn log_prob(&self, c: usize, states: &Tensor, actions: &Tensor) -> Tensor {
-        let net = &self.nets[c];
-        let mut total: Option<Tensor> = None;
-        for (h, head) in net.heads.iter().enumerate() {
-            let chosen = actions.select(1, h as i64).unsqueeze(1);
-            let lp = head.forward(states).log_softmax(-1, Kind::Float).gather(1, &chosen, false).squeeze_dim(1);
-            total = Some(match total {
-                Some(t) => t + lp,
-                None => lp,
-            });
-        }
-        total.unwrap_or_else(|| Tensor::zeros([states.size()[0]], (Kind::Float, Device::Cpu)))
+    /// Each head's log-prob of `actions` (rows of head indices) under controller `c`: [n, heads].
+    fn head_log_probs(&self, c: usize, states: &Tensor, actions: &Tensor) -> Tensor {
+        let per_head: Vec<Tensor> = self.nets[c]
+            .heads
+            .iter()
+            .enumerate()
+            .map(|(h, head)| {
+                let chosen = actions.select(1, h as i64).unsqueeze(1);
+                head.forward(states).log_softmax(-1, Kind::Float).gather(1, &chosen, false)
+            })
+            .collect();
+        Tensor::cat(&per_head, 1)
     }
 
-    /// `steps` PPO minibatch steps of `minibatch` samples each; bumps the version.
+    /// `steps` PPO minibatch steps, each on `minibatch` distinct samples drawn afresh (the
+    /// authors' buffer draws without replacement within a minibatch); bumps the version.
+    /// Samples of frozen controllers are left out.
     pub fn ppo_update(&mut self, samples: &[Sample], steps: usize, minibatch: usize) -> Result<PpoStats> {
         let mut stats = PpoStats { steps, ..PpoStats::default() };
-        if samples.is_empty() || steps == 0 {
-            self.version += 1;
-            return Ok(stats);
-        }
         for s in samples {
             let net =
                 self.nets.get(s.controller).ok_or_else(|| Error::BadState("sample of unknown controller".into()))?;
-            if s.state.len() != self.state_dim || s.heads.len() != net.heads.len() {
+            if s.state.len() != self.state_dims[s.controller]
+                || s.heads.len() != net.heads.len()
+                || s.old_logps.len() != net.heads.len()
+            {
                 return Err(Error::BadState("sample shape does not match its controller".into()));
             }
             if s.heads.iter().zip(&net.n_actions).any(|(a, n)| i64::from(*a) >= *n) {
                 return Err(Error::BadState("sample action outside its head".into()));
             }
         }
-        let minibatch = minibatch.min(samples.len()).max(1);
+        let trainable: Vec<&Sample> = samples.iter().filter(|s| s.controller >= self.frozen).collect();
+        if trainable.is_empty() || steps == 0 {
+            self.version += 1;
+            return Ok(stats);
+        }
+        let minibatch = minibatch.clamp(1, trainable.len());
         for _ in 0..steps {
             let batch: Vec<&Sample> =
-                (0..minibatch).map(|_| &samples[self.rng.random_range(0..samples.len())]).collect();
+                sample_indices(&mut self.rng, trainable.len(), minibatch).into_iter().map(|i| trainable[i]).collect();
             let (loss, clip_fraction, value_loss) = self.minibatch_loss(&batch)?;
             self.opt.zero_grad();
             loss.backward();
@@ -249,6 +273,7 @@ impl HyperController {
         let n_total = batch.len() as f64;
         let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
         let mut clipped = 0.0;
+        let mut ratios = 0.0;
         let mut value_loss = 0.0;
         for c in 0..self.nets.len() {
             let rows: Vec<&&Sample> = batch.iter().filter(|s| s.controller == c).collect();
@@ -256,12 +281,15 @@ impl HyperController {
                 continue;
             }
             let n = rows.len() as i64;
+            let n_heads = self.nets[c].heads.len() as i64;
             let states = Tensor::from_slice(&rows.iter().flat_map(|s| s.state.iter().copied()).collect::<Vec<_>>())
-                .reshape([n, self.state_dim as i64]);
+                .reshape([n, self.state_dims[c] as i64]);
             let actions =
                 Tensor::from_slice(&rows.iter().flat_map(|s| s.heads.iter().map(|&a| a as i64)).collect::<Vec<_>>())
-                    .reshape([n, self.nets[c].heads.len() as i64]);
-            let old_logp = Tensor::from_slice(&rows.iter().map(|s| s.old_logp).collect::<Vec<_>>());
+                    .reshape([n, n_heads]);
+            let old_logps =
+                Tensor::from_slice(&rows.iter().flat_map(|s| s.old_logps.iter().copied()).collect::<Vec<_>>())
+                    .reshape([n, n_heads]);
             let returns = Tensor::from_slice(&rows.iter().map(|s| s.return_to_go).collect::<Vec<_>>());
             let mut advantage = returns.shallow_clone();
             if let Some(value) = &self.nets[c].value {
@@ -274,13 +302,55 @@ impl HyperController {
             if self.normalize_advantage && n > 1 {
                 advantage = (&advantage - advantage.mean(Kind::Float)) / (advantage.std(true) + 1e-8);
             }
-            let new_logp = self.log_prob(c, &states, &actions);
-            let surrogate = clipped_surrogate(&new_logp, &old_logp, &advantage, self.clip);
+            let new_logps = self.head_log_probs(c, &states, &actions);
+            let surrogate = clipped_surrogate(&new_logps, &old_logps, &advantage.unsqueeze(1), self.clip);
             loss -= surrogate.sum(Kind::Float) / n_total;
-            let ratio = (&new_logp - &old_logp).exp();
+            let ratio = (&new_logps - &old_logps).exp();
             clipped += (ratio - 1.0).abs().gt(self.clip).to_kind(Kind::Float).sum(Kind::Float).double_value(&[]);
+            ratios += (n * n_heads) as f64;
         }
-        Ok((loss, clipped / n_total, value_loss))
+        Ok((loss, clipped / ratios.max(1.0), value_loss))
+    }
+
+    /// Loads the controllers of an earlier run that lead this run's list (the authors' staged
+    /// scheme: `runner.py` restores them from `controller<i>/best`) from `checkpoint`, written
+    /// by a run with `config`; returns how many were loaded.
+    pub fn load_leading(&mut self, config: &RunConfig, checkpoint: &Path, own: &HyperConfig) -> Result<usize> {
+        let earlier = &config.hyper;
+        let n = earlier.controllers.len();
+        let leading = own.controllers.get(..n).is_some_and(|c| c == earlier.controllers.as_slice());
+        if !leading
+            || earlier.feature_progress != own.feature_progress
+            || earlier.feature_model_loss != own.feature_model_loss
+        {
+            return Err(Error::Usage(format!(
+                "{}: its controllers {:?} (progress {}, model loss {}) do not lead this run's {:?}",
+                checkpoint.display(),
+                earlier.controllers,
+                earlier.feature_progress,
+                earlier.feature_model_loss,
+                own.controllers
+            )));
+        }
+        let mut learner = config.learner.clone();
+        learner.algorithm = Algorithm::Ppo;
+        learner.value_baseline = false;
+        let mut donor = HyperController::new(earlier, &learner, 0)?;
+        donor.vs.load(checkpoint)?;
+        let ours = self.vs.variables();
+        let prefixes: Vec<String> = (0..n).map(|c| format!("controller{c}.")).collect();
+        let mut copied = Vec::new();
+        for (name, value) in donor.snapshot() {
+            if !prefixes.iter().any(|p| name.starts_with(p)) || name.contains(".value.") {
+                continue;
+            }
+            match ours.get(&name) {
+                Some(var) if var.size() == value.size() => copied.push((name, value)),
+                _ => return Err(Error::Usage(format!("{}: {name} does not fit this run", checkpoint.display()))),
+            }
+        }
+        self.restore(&copied);
+        Ok(n)
     }
 
     /// Writes the parameters and version atomically (temp file + rename).
@@ -327,7 +397,8 @@ impl HyperController {
     }
 }
 
-/// PPO's clipped surrogate per sample: min(r·A, clip(r, 1 ± ε)·A), r = exp(new − old).
+/// PPO's clipped surrogate per element: min(r·A, clip(r, 1 ± ε)·A), r = exp(new − old); with
+/// `[n, heads]` log-probs and an `[n, 1]` advantage, one term per head (`controller.py`).
 pub fn clipped_surrogate(new_logp: &Tensor, old_logp: &Tensor, advantage: &Tensor, clip: f64) -> Tensor {
     let ratio = (new_logp - old_logp).exp();
     let unclipped = &ratio * advantage;
@@ -387,18 +458,144 @@ mod tests {
         }
     }
 
+    fn floats(v: &serde_json::Value) -> Vec<f32> {
+        v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+    }
+
+    /// The fixture's controller (heads [model, ratio], 8 hidden units) and minibatch.
+    fn fixture_controller() -> (serde_json::Value, HyperController, Vec<Sample>) {
+        let f: serde_json::Value = serde_json::from_str(include_str!("../tests/fixtures/ppo_per_head.json")).unwrap();
+        let mut config = RunConfig::preset("paper-hopper").unwrap();
+        config.learner.hidden = f["hidden"].as_u64().unwrap() as u32;
+        let mut controller = HyperController::new(&config.hyper, &config.learner, 0).unwrap();
+        let params: Vec<(String, Tensor)> = f["params"]
+            .as_object()
+            .unwrap()
+            .iter()
+            .map(|(name, v)| {
+                let shape: Vec<i64> =
+                    f["shapes"][name].as_array().unwrap().iter().map(|d| d.as_i64().unwrap()).collect();
+                (name.clone(), Tensor::from_slice(&floats(v)).reshape(shape.as_slice()))
+            })
+            .collect();
+        assert_eq!(params.len(), controller.snapshot().len(), "the fixture sets every parameter");
+        controller.restore(&params);
+        let samples = (0..f["states"].as_array().unwrap().len())
+            .map(|i| Sample {
+                controller: 0,
+                state: floats(&f["states"][i]),
+                heads: f["actions"][i].as_array().unwrap().iter().map(|a| a.as_u64().unwrap() as u32).collect(),
+                old_logps: floats(&f["old_logps"][i]),
+                return_to_go: f["advantages"][i].as_f64().unwrap() as f32,
+            })
+            .collect();
+        (f, controller, samples)
+    }
+
+    /// The per-head clipped objective against the authors' formula computed in PyTorch
+    /// (`tests/fixtures/make_ppo_fixture.py`): one joint ratio of the summed log-probs gives
+    /// −0.418 instead of −0.750 on this batch.
+    #[test]
+    fn per_head_clipped_objective_matches_the_authors_fixture() {
+        let (f, controller, samples) = fixture_controller();
+        let batch: Vec<&Sample> = samples.iter().collect();
+        let (loss, clip_fraction, _) = controller.minibatch_loss(&batch).unwrap();
+        let expected = f["loss"].as_f64().unwrap();
+        assert!((loss.double_value(&[]) - expected).abs() < 1e-5, "loss {} vs {expected}", loss.double_value(&[]));
+        assert!(clip_fraction > 0.0 && clip_fraction < 1.0, "{clip_fraction}");
+        loss.backward();
+        let vars = controller.vs.variables();
+        for (name, grad) in f["grads"].as_object().unwrap() {
+            let got: Vec<f32> = Vec::try_from(vars[name].grad().flatten(0, -1)).unwrap();
+            for (g, e) in got.iter().zip(floats(grad)) {
+                assert!((g - e).abs() < 1e-5 + 1e-4 * e.abs(), "{name}: {got:?} vs {grad}");
+            }
+        }
+    }
+
+    /// A minibatch as large as the data is the whole data set once, so the first step's loss is
+    /// the full-batch loss (a draw with replacement repeats some samples and misses others).
+    #[test]
+    fn minibatches_are_drawn_without_replacement() {
+        let (f, mut controller, samples) = fixture_controller();
+        let stats = controller.ppo_update(&samples, 1, samples.len()).unwrap();
+        let expected = f["loss"].as_f64().unwrap();
+        assert!((stats.loss - expected).abs() < 1e-5, "first step's loss {} vs {expected}", stats.loss);
+    }
+
+    /// One ε draw per controller: with a policy that always picks action 0, a head that
+    /// moved off 0 means the draw fired, so its sibling head is random too (off 0 half the
+    /// time). Independent draws per head would leave the sibling at 0 three times in four.
+    #[test]
+    fn epsilon_makes_all_heads_of_a_controller_random_together() {
+        let config = RunConfig::preset("paper-hopper").unwrap();
+        let mut controller = HyperController::new(&config.hyper, &config.learner, 5).unwrap();
+        let greedy: Vec<(String, Tensor)> = controller
+            .snapshot()
+            .into_iter()
+            .map(|(name, t)| {
+                let value = if name.ends_with("out.bias") {
+                    let mut bias = vec![0.0f32; t.size()[0] as usize];
+                    bias[0] = 50.0;
+                    Tensor::from_slice(&bias)
+                } else if name.ends_with("out.weight") {
+                    t.zeros_like()
+                } else {
+                    t
+                };
+                (name, value)
+            })
+            .collect();
+        controller.restore(&greedy);
+        let state = vec![0.1f32; config.hyper.state_dim(0)];
+        let requests = vec![vec![state]; 4000];
+        let actions = controller.act_batch(&requests, &vec![0.5; requests.len()]).unwrap();
+        let moved: Vec<&ControllerAction> = actions.iter().map(|a| &a[0]).filter(|a| a.heads[1] != 0).collect();
+        let sibling_moved = moved.iter().filter(|a| a.heads[0] != 0).count() as f64 / moved.len() as f64;
+        assert!(moved.len() > 1000, "{}", moved.len());
+        assert!((sibling_moved - 0.5).abs() < 0.08, "P(model head random | ratio head random) = {sibling_moved}");
+        // A random action's log-probs are the controller's own: far below log(1/n) here.
+        assert!(moved.iter().all(|a| a.logps[1] < -40.0));
+    }
+
+    #[test]
+    fn layers_are_initialised_as_the_authors_per_env() {
+        let std_of = |preset: &str, name: &str| {
+            let config = RunConfig::preset(preset).unwrap();
+            let controller = HyperController::new(&config.hyper, &config.learner, 2).unwrap();
+            let vars = controller.vs.variables();
+            let w = &vars[name];
+            (
+                w.std(true).double_value(&[]),
+                w.abs().max().double_value(&[]),
+                vars[&name.replace("weight", "bias")].abs().max().double_value(&[]),
+            )
+        };
+        // Hopper: N(0, 0.04) on both layers.
+        for name in ["controller0.ratio.hidden.weight", "controller0.ratio.out.weight"] {
+            let (std, _, bias) = std_of("paper-hopper", name);
+            assert!((std - 0.04).abs() < 0.006, "{name}: std {std}");
+            assert_eq!(bias, 0.0);
+        }
+        // Ant: Glorot-uniform, bound sqrt(6 / (6 + 256)) on the hidden layer.
+        let (std, max, bias) = std_of("paper-ant", "controller0.ratio.hidden.weight");
+        let bound = (6.0f64 / 262.0).sqrt();
+        assert!(max <= bound && max > 0.9 * bound, "max {max} vs bound {bound}");
+        assert!((std - bound / 3f64.sqrt()).abs() < 0.01, "std {std}");
+        assert_eq!(bias, 0.0);
+    }
+
     #[test]
     fn batched_actions_have_their_own_log_probs() {
         let config = RunConfig::preset("paper-hopper").unwrap();
         let mut controller = HyperController::new(&config.hyper, &config.learner, 1).unwrap();
-        let state = vec![0.1f32; config.hyper.state_dim()];
-        let request = vec![state.clone(), state.clone(), state];
-        let replies = controller.act_batch(&[request.clone(), request], &[0.0, 1.0]).unwrap();
+        let state = vec![0.1f32; config.hyper.state_dim(0)];
+        let replies = controller.act_batch(&[vec![state.clone()], vec![state]], &[0.0, 1.0]).unwrap();
         assert_eq!(replies.len(), 2);
         for actions in &replies {
-            assert_eq!(actions.len(), 3);
-            assert_eq!(actions[0].heads.len(), 2);
-            assert!(actions.iter().all(|a| a.logp < 0.0 && a.logp.is_finite()));
+            assert_eq!(actions.len(), 1);
+            assert_eq!((actions[0].heads.len(), actions[0].logps.len()), (2, 2));
+            assert!(actions[0].logps.iter().all(|l| *l < 0.0 && l.is_finite()));
         }
         assert!(controller.act_batch(&[vec![vec![0.0; 3]]], &[0.0]).is_err());
     }
@@ -412,9 +609,7 @@ mod tests {
     fn ppo_learns_the_best_action_sequence_of_a_toy_hyper_mdp() {
         let mut config = RunConfig::preset("paper-hopperbullet").unwrap();
         config.hyper.controllers = vec![vec![Knob::Policy]];
-        config.hyper.feature_model_loss = false;
-        config.hyper.feature_progress = false;
-        let dim = config.hyper.state_dim();
+        let dim = config.hyper.state_dim(0);
         let mut controller = HyperController::new(&config.hyper, &config.learner, 7).unwrap();
         let state_at = |t: usize| {
             let mut s = vec![0.0f32; dim];
@@ -439,7 +634,7 @@ mod tests {
                         controller: 0,
                         state,
                         heads: action.heads,
-                        old_logp: action.logp,
+                        old_logps: action.logps,
                         return_to_go: to_go,
                     });
                 }
@@ -454,6 +649,47 @@ mod tests {
         assert!(mean_return >= 5.5, "PPO reached only {mean_return} of 6");
     }
 
+    /// The staged scheme: controllers loaded from an earlier run act with its parameters and
+    /// are not trained; the new controller is.
+    #[test]
+    fn leading_controllers_load_from_an_earlier_run_and_stay_frozen() {
+        let dir = std::env::temp_dir().join(format!("autombpo-staged-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let first = RunConfig::preset("paper-hopper").unwrap();
+        let earlier = HyperController::new(&first.hyper, &first.learner, 3).unwrap();
+        let path = dir.join("best.ot");
+        earlier.save(&path).unwrap();
+
+        let mut second = first.clone();
+        second.hyper.controllers.push(vec![Knob::Policy]);
+        second.learner.frozen_controllers = 1;
+        let mut staged = HyperController::new(&second.hyper, &second.learner, 4).unwrap();
+        assert_eq!(staged.load_leading(&first, &path, &second.hyper).unwrap(), 1);
+        let loaded = staged.snapshot();
+        for ((name, a), (_, b)) in
+            earlier.snapshot().iter().zip(loaded.iter().filter(|(n, _)| n.starts_with("controller0.")))
+        {
+            assert!(a.allclose(b, 0.0, 0.0, false), "{name} was not loaded");
+        }
+        let samples: Vec<Sample> = (0..2)
+            .map(|c| Sample {
+                controller: c,
+                state: vec![0.3; second.hyper.state_dim(c)],
+                heads: vec![1; second.hyper.controllers[c].len()],
+                old_logps: vec![-1.0; second.hyper.controllers[c].len()],
+                return_to_go: 1.0,
+            })
+            .collect();
+        staged.ppo_update(&samples, 5, 2).unwrap();
+        for ((name, before), (_, after)) in loaded.iter().zip(staged.snapshot().iter()) {
+            let same = before.allclose(after, 0.0, 0.0, false);
+            assert_eq!(same, name.starts_with("controller0."), "{name}");
+        }
+        let mismatched = RunConfig::preset("paper-hopperbullet").unwrap();
+        assert!(staged.load_leading(&mismatched, &path, &second.hyper).is_err());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
     #[test]
     fn save_load_restores_parameters_and_version() {
         let config = RunConfig::preset("smoke").unwrap();
@@ -461,10 +697,10 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let mut a = HyperController::new(&config.hyper, &config.learner, 3).unwrap();
         let samples = vec![Sample {
-            controller: 1,
-            state: vec![0.5; config.hyper.state_dim()],
-            heads: vec![2],
-            old_logp: -1.1,
+            controller: 0,
+            state: vec![0.5; config.hyper.state_dim(0)],
+            heads: vec![1, 2],
+            old_logps: vec![-0.7, -1.1],
             return_to_go: 1.0,
         }];
         a.ppo_update(&samples, 3, 1).unwrap();

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context};
 use autombpo_learner::coordinator::Plan;
-use autombpo_learner::server::resolve_controller;
+use autombpo_learner::server::{resolve_controller, Pretrained};
 use autombpo_learner::store::RunDir;
 use autombpo_learner::LearnerSettings;
 use autombpo_proto::codec::DEFAULT_MAX_PAYLOAD;
@@ -36,6 +36,16 @@ enum Command {
         /// Start from this controller checkpoint (transfer).
         #[arg(long)]
         controller: Option<PathBuf>,
+        /// The authors' staged scheme: the controllers of this earlier run, from its `best`,
+        /// lead this run's list; they act as trained there and are not trained further.
+        #[arg(long, conflicts_with_all = ["resume", "controller"])]
+        pretrained: Option<PathBuf>,
+    },
+    /// Print the resolved config (preset, then --config, then --set) as TOML, as `train`
+    /// writes it into the run directory.
+    Config {
+        #[command(flatten)]
+        config: ConfigArgs,
     },
     /// Run K plain-MBPO episodes and store their mean per-epoch curve.
     Baseline {
@@ -115,7 +125,7 @@ enum Command {
 }
 
 #[derive(Args)]
-struct RunArgs {
+struct ConfigArgs {
     /// Preset: paper-hopper, paper-ant, paper-humanoid, paper-hopperbullet, paper-walker2dbullet,
     /// paper-halfcheetahbullet or smoke.
     #[arg(long, default_value = "smoke")]
@@ -126,6 +136,22 @@ struct RunArgs {
     /// Config override section.field=value (repeatable).
     #[arg(long = "set")]
     set: Vec<String>,
+}
+
+impl ConfigArgs {
+    fn resolve(&self) -> anyhow::Result<RunConfig> {
+        let toml_text = match &self.config {
+            Some(path) => Some(std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?),
+            None => None,
+        };
+        Ok(RunConfig::resolve(&self.preset, toml_text.as_deref(), &self.set)?)
+    }
+}
+
+#[derive(Args)]
+struct RunArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
     /// Run directory (default: runs/<run>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
@@ -153,11 +179,7 @@ struct RunArgs {
 
 impl RunArgs {
     fn settings(&self, plan: Plan) -> anyhow::Result<LearnerSettings> {
-        let toml_text = match &self.config {
-            Some(path) => Some(std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?),
-            None => None,
-        };
-        let config = RunConfig::resolve(&self.preset, toml_text.as_deref(), &self.set)?;
+        let config = self.config.resolve()?;
         Ok(LearnerSettings {
             run: self.run.clone(),
             id: self.id.clone(),
@@ -167,6 +189,7 @@ impl RunArgs {
             zenoh: self.zenoh.clone(),
             baseline: None,
             controller: None,
+            pretrained: None,
             resume: false,
             seed: self.seed,
             max_payload: self.max_payload,
@@ -179,7 +202,7 @@ impl RunArgs {
 fn resume_settings(run: &RunArgs, dir: PathBuf) -> anyhow::Result<LearnerSettings> {
     let store = RunDir::open(&dir)?;
     let text = store.read_config()?;
-    let config = RunConfig::resolve("paper-hopper", Some(&text), &run.set)?;
+    let config = RunConfig::resolve("paper-hopper", Some(&text), &run.config.set)?;
     let state = store.read_state()?.with_context(|| format!("{} has no state.json to resume from", dir.display()))?;
     let mut settings = run.settings(Plan::Train)?;
     settings.config = config;
@@ -209,14 +232,35 @@ async fn main() -> anyhow::Result<()> {
         .init();
     let cli = Cli::parse();
     let settings = match cli.command {
-        Command::Train { run, resume, baseline, controller } => {
+        Command::Train { run, resume, baseline, controller, pretrained } => {
             let mut settings = match resume {
                 Some(dir) => resume_settings(&run, dir)?,
                 None => run.settings(Plan::Train)?,
             };
             settings.baseline = baseline;
             settings.controller = controller.map(|p| resolve_controller(&p));
+            if let Some(dir) = pretrained {
+                let earlier = RunConfig::resolve("paper-hopper", Some(&RunDir::open(&dir)?.read_config()?), &[])
+                    .with_context(|| format!("reading the config of {}", dir.display()))?;
+                let leading = earlier.hyper.controllers.len();
+                settings.config.learner.frozen_controllers = leading as u32;
+                settings.config.validate().with_context(|| {
+                    format!(
+                        "--pretrained {}: its {leading} controllers leave none of this run's to train",
+                        dir.display()
+                    )
+                })?;
+                let checkpoint = resolve_controller(&dir);
+                if !checkpoint.exists() {
+                    bail!("--pretrained {}: no checkpoint {}", dir.display(), checkpoint.display());
+                }
+                settings.pretrained = Some(Pretrained { config: earlier, checkpoint });
+            }
             settings
+        }
+        Command::Config { config } => {
+            print!("{}", config.resolve()?.to_toml());
+            return Ok(());
         }
         Command::Baseline { run, runs, resume } => {
             let mut settings = run.settings(Plan::Baseline { runs: 1 })?;
@@ -249,7 +293,7 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::Pbt { mut run, population, resume } => {
             if let Some(n) = population {
-                run.set.push(format!("pbt.population={n}"));
+                run.config.set.push(format!("pbt.population={n}"));
             }
             // The population draws the members' knobs (or reloads them when resuming).
             let plan = Plan::Pbt { initial: Vec::new() };

@@ -133,8 +133,8 @@ impl HyperController {
                 .nets
                 .get(t.controller)
                 .ok_or_else(|| Error::BadState("transition of unknown controller".into()))?;
-            let state_ok =
-                t.state.len() == self.state_dim && t.next_state.as_ref().is_none_or(|s| s.len() == self.state_dim);
+            let dim = self.state_dims[t.controller];
+            let state_ok = t.state.len() == dim && t.next_state.as_ref().is_none_or(|s| s.len() == dim);
             if !state_ok || t.heads.len() != net.heads.len() {
                 return Err(Error::BadState("transition shape does not match its controller".into()));
             }
@@ -177,7 +177,6 @@ impl HyperController {
     fn td_loss(&self, picks: &[usize]) -> Tensor {
         let ror = self.ror.as_ref().expect("RoR state");
         let batch: Vec<&Transition> = picks.iter().map(|&i| &ror.replay[i]).collect();
-        let dim = self.state_dim as i64;
         let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
         for (c, net) in self.nets.iter().enumerate() {
             let rows: Vec<&&Transition> = batch.iter().filter(|t| t.controller == c).collect();
@@ -185,7 +184,8 @@ impl HyperController {
                 continue;
             }
             let n = rows.len() as i64;
-            let zeros = vec![0.0f32; self.state_dim];
+            let dim = self.state_dims[c] as i64;
+            let zeros = vec![0.0f32; self.state_dims[c]];
             let states = Tensor::from_slice(&rows.iter().flat_map(|t| t.state.iter().copied()).collect::<Vec<_>>())
                 .reshape([n, dim]);
             let next = Tensor::from_slice(
@@ -217,9 +217,8 @@ mod tests {
 
     fn ror_config() -> RunConfig {
         let mut config = RunConfig::preset("paper-hopperbullet").unwrap();
+        // One knob and every measured feature: a 6-long state, one one-hot slot per toy step.
         config.hyper.controllers = vec![vec![Knob::Policy]];
-        config.hyper.feature_model_loss = false;
-        config.hyper.feature_progress = false;
         config.learner.algorithm = Algorithm::Ror;
         config.learner.ror_gamma = 0.9;
         config
@@ -230,7 +229,7 @@ mod tests {
     #[test]
     fn ror_learns_the_best_action_sequence_of_a_toy_hyper_mdp() {
         let config = ror_config();
-        let dim = config.hyper.state_dim();
+        let dim = config.hyper.state_dim(0);
         let mut controller = HyperController::new(&config.hyper, &config.learner, 7).unwrap();
         let state_at = |t: usize| {
             let mut s = vec![0.0f32; dim];
@@ -294,7 +293,7 @@ mod tests {
             epoch: 0,
             env_steps: 0,
             states: vec![F32s(vec![x])],
-            actions: vec![ControllerAction { heads: vec![1], logp: -1.0 }],
+            actions: vec![ControllerAction { heads: vec![1], logps: vec![-1.0] }],
             answered,
             policy_version: 0,
             reward,
@@ -311,7 +310,10 @@ mod tests {
         // Two controllers, the second acting only at the first and last steps (inert between).
         let two = |heads: Vec<u32>, reward: f32, x: f32| HyperStep {
             states: vec![F32s(vec![x]), F32s(vec![x])],
-            actions: vec![ControllerAction { heads: vec![0], logp: -1.0 }, ControllerAction { heads, logp: -1.0 }],
+            actions: vec![
+                ControllerAction { heads: vec![0], logps: vec![-1.0] },
+                ControllerAction { heads, logps: vec![-1.0] },
+            ],
             ..step(true, reward, x)
         };
         let t = trajectory(vec![two(vec![1], 1.0, 0.0), two(vec![], 2.0, 1.0), two(vec![2], 4.0, 2.0)]);
@@ -329,7 +331,7 @@ mod tests {
     fn malformed_transitions_are_refused() {
         let config = ror_config();
         let mut controller = HyperController::new(&config.hyper, &config.learner, 1).unwrap();
-        let dim = config.hyper.state_dim();
+        let dim = config.hyper.state_dim(0);
         let good = Transition { controller: 0, state: vec![0.0; dim], heads: vec![1], reward: 1.0, next_state: None };
         let bad = [
             Transition { controller: 1, ..good.clone() },

@@ -43,6 +43,8 @@ pub struct LearnerSettings {
     pub baseline: Option<PathBuf>,
     /// Controller to load before serving (eval, or a transfer).
     pub controller: Option<PathBuf>,
+    /// Controllers of an earlier run that lead this run's and are not trained (staged scheme).
+    pub pretrained: Option<Pretrained>,
     pub resume: bool,
     pub seed: u64,
     pub max_payload: usize,
@@ -52,6 +54,14 @@ pub struct LearnerSettings {
     /// threads than one only spin in OpenMP between batches and take the CPU
     /// from the Zenoh threads that carry the answers.
     pub threads: usize,
+}
+
+/// An earlier run whose controllers, from one of its checkpoints, lead a new run's.
+#[derive(Debug, Clone)]
+pub struct Pretrained {
+    /// The earlier run's resolved config.
+    pub config: RunConfig,
+    pub checkpoint: PathBuf,
 }
 
 enum PolicyMsg {
@@ -109,7 +119,7 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
     };
 
     let mut controller = HyperController::new(&config.hyper, &config.learner, settings.seed)?;
-    info!(state_dim = config.hyper.state_dim(), heads = ?controller.heads(), "hyper-controller built");
+    info!(state_dims = ?controller.state_dims(), heads = ?controller.heads(), "hyper-controller built");
     let mut run_state = if settings.resume { dir.read_state()?.unwrap_or_default() } else { RunState::default() };
     run_state.run = settings.run.clone();
     run_state.seed = settings.seed;
@@ -130,6 +140,9 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
             controller.remember(transitions_of(&refs, config.hyper.controllers.len()))?;
             info!(episodes = earlier.len(), "RoR replay memory refilled");
         }
+    } else if let Some(pretrained) = &settings.pretrained {
+        let loaded = controller.load_leading(&pretrained.config, &pretrained.checkpoint, &config.hyper)?;
+        info!(checkpoint = %pretrained.checkpoint.display(), frozen = loaded, "leading controllers loaded from an earlier run");
     } else if let Some(path) = &settings.controller {
         controller.load(path)?;
     }
@@ -605,7 +618,7 @@ fn maybe_finish_stage(ctx: &Arc<Ctx>) {
 /// stop the run's training; its bad steps are left out).
 fn fits_controller(config: &RunConfig, c: usize, state: &[f32], heads: &[u32]) -> bool {
     let Some(knobs) = config.hyper.controllers.get(c) else { return false };
-    state.len() == config.hyper.state_dim()
+    state.len() == config.hyper.state_dim(c)
         && state.iter().all(|x| x.is_finite())
         && heads.len() == knobs.len()
         && heads.iter().zip(knobs).all(|(&h, k)| (h as usize) < k.n_actions())
@@ -658,7 +671,7 @@ pub fn samples_of(trajectories: &[&Trajectory], n_controllers: usize) -> Vec<Sam
                     controller: c,
                     state: step.states[c].0.clone(),
                     heads: action.heads.clone(),
-                    old_logp: action.logp,
+                    old_logps: action.logps.clone(),
                     return_to_go,
                 });
             }
@@ -698,7 +711,12 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
             stats = match config.learner.algorithm {
                 Algorithm::Ppo => {
                     let mut samples = samples_of(&refs, n_controllers);
-                    samples.retain(|s| fits_controller(config, s.controller, &s.state, &s.heads));
+                    samples.retain(|s| {
+                        fits_controller(config, s.controller, &s.state, &s.heads)
+                            && s.old_logps.len() == s.heads.len()
+                            && s.old_logps.iter().all(|l| l.is_finite() && *l <= 0.0)
+                            && s.return_to_go.is_finite()
+                    });
                     call_policy(ctx, |done| PolicyMsg::Update { samples, steps, minibatch, done }).await?
                 }
                 Algorithm::Ror => {
@@ -861,7 +879,7 @@ mod tests {
             epoch: 0,
             env_steps: 0,
             states: heads.iter().map(|_| F32s(vec![0.0; 8])).collect(),
-            actions: heads.into_iter().map(|h| ControllerAction { heads: h, logp: -1.0 }).collect(),
+            actions: heads.into_iter().map(|h| ControllerAction { logps: vec![-1.0; h.len()], heads: h }).collect(),
             answered,
             policy_version: 0,
             reward,

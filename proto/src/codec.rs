@@ -10,7 +10,7 @@ use crate::error::DecodeError;
 use crate::messages::*;
 
 /// Version written into, and required of, every frame.
-pub const FORMAT_VERSION: u16 = 1;
+pub const FORMAT_VERSION: u16 = 2;
 /// Frames larger than this are refused unless a caller sets its own limit.
 pub const DEFAULT_MAX_PAYLOAD: usize = 16 << 20;
 const HEADER_LEN: usize = 4;
@@ -172,7 +172,8 @@ mod tests {
     #[test]
     fn arrays_are_contiguous_little_endian() {
         let frame = encode(&EnvResetReply { handle: 7, obs: F32s(vec![1.0, -2.5]) });
-        assert_eq!(&frame[..4], &[1, 0, 23, 0]);
+        assert_eq!(&frame[..2], &FORMAT_VERSION.to_le_bytes());
+        assert_eq!(&frame[2..4], &[23, 0]);
         assert_eq!(&frame[4..12], &7u64.to_le_bytes());
         assert_eq!(&frame[12..20], &8u64.to_le_bytes());
         assert_eq!(&frame[20..24], &1.0f32.to_le_bytes());

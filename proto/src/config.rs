@@ -193,10 +193,27 @@ impl HyperConfig {
         self.controllers.iter().any(|c| c.contains(&knob))
     }
 
-    /// Length of every controller's state vector (all controllers see the same state).
-    pub fn state_dim(&self) -> usize {
-        // value loss, policy shift, return, β, G/20, k/k_max
-        6 + usize::from(self.feature_progress) + usize::from(self.feature_model_loss)
+    /// Measured features every controller sees: progress and model loss (each optional), value
+    /// loss, policy shift, return.
+    pub fn measured_features(&self) -> usize {
+        3 + usize::from(self.feature_progress) + usize::from(self.feature_model_loss)
+    }
+
+    /// The knobs whose current values controller `c` sees after the measured features, in head
+    /// order: controller 0's, then, for a later controller, its own (the authors' `runner.py`
+    /// and `mbpo.py` state layout). The model decision has no value to show.
+    pub fn state_knobs(&self, c: usize) -> Vec<Knob> {
+        let valued = |knobs: &[Knob]| knobs.iter().copied().filter(|k| *k != Knob::Model).collect::<Vec<_>>();
+        let mut knobs = self.controllers.first().map(|k| valued(k)).unwrap_or_default();
+        if c > 0 {
+            knobs.extend(self.controllers.get(c).map(|k| valued(k)).unwrap_or_default());
+        }
+        knobs
+    }
+
+    /// Length of controller `c`'s state vector.
+    pub fn state_dim(&self, c: usize) -> usize {
+        self.measured_features() + self.state_knobs(c).len()
     }
 }
 
@@ -210,13 +227,30 @@ pub enum Algorithm {
     Ror,
 }
 
+/// How a controller's layers are initialised (the authors' `CONTROLLERS_INIT`, chosen per env).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerInit {
+    /// Every kernel drawn from N(0, `init_std`²), biases zero (the authors' Hopper and Humanoid).
+    Normal,
+    /// Glorot-uniform kernels, biases zero: TF1's `tf.layers.dense` default (the authors' Ant
+    /// and PyBullet envs).
+    GlorotUniform,
+}
+
 /// PPO hyper-controller and run coordinator (DESIGN.md §6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
     pub hidden: u32,
+    pub init: ControllerInit,
+    /// Standard deviation of the `normal` initialisation.
+    pub init_std: f32,
     pub lr: f64,
     pub clip: f32,
+    /// The first this many controllers act but are not trained: the authors' staged scheme, in
+    /// which they come from an earlier run's `best` (`train --pretrained RUN_DIR` sets it).
+    pub frozen_controllers: u32,
     /// Hyper-episodes per stage.
     pub episodes_per_stage: u32,
     /// Hyper-episodes in the whole run.
@@ -298,7 +332,8 @@ impl Default for MbpoConfig {
         Self {
             epoch_length: 1000,
             n_epochs: 50,
-            eval_epochs: 100,
+            // The authors' eval.py: 95 epochs after 5000 exploration steps, 100k steps in all.
+            eval_epochs: 95,
             init_exploration_steps: 5000,
             real_buffer_capacity: 1_000_000,
             rollout_every: 125,
@@ -359,7 +394,9 @@ impl Default for HyperConfig {
     fn default() -> Self {
         Self {
             hyper_step: 125,
-            controllers: vec![vec![Knob::Model, Knob::Ratio], vec![Knob::Policy], vec![Knob::Rollout]],
+            // The authors' train.py on MuJoCo: one controller; G stays at n_train_repeat and k
+            // follows MBPO's ramp.
+            controllers: vec![vec![Knob::Model, Knob::Ratio]],
             feature_progress: true,
             feature_model_loss: true,
             model_loss_range: [0.0, 0.01],
@@ -386,8 +423,11 @@ impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
             hidden: 256,
+            init: ControllerInit::Normal,
+            init_std: 0.04,
             lr: 3e-4,
             clip: 0.2,
+            frozen_controllers: 0,
             episodes_per_stage: 10,
             total_episodes: 100,
             minibatch_size: 64,
@@ -468,7 +508,8 @@ impl RunConfig {
                 c.hyper.model_loss_range = [0.0, 1.0];
                 c.hyper.value_loss_range = [0.0, 20.0];
                 c.hyper.policy_shift_range = [0.0, 80.0];
-                c.mbpo.eval_epochs = 150;
+                c.mbpo.eval_epochs = 145;
+                c.learner.init = ControllerInit::GlorotUniform;
             }
             "paper-humanoid" => {
                 c.env.name = "Humanoid".into();
@@ -478,7 +519,9 @@ impl RunConfig {
                 c.mbpo.rollout_batch_size = 25_000;
                 c.mbpo.model_pool_epochs = 5;
                 c.mbpo.n_epochs = 100;
-                c.mbpo.eval_epochs = 300;
+                c.mbpo.eval_epochs = 295;
+                // MBPO's Humanoid config trains the model every 1000 steps.
+                c.mbpo.fixed_model_train_every = 1000;
                 c.mbpo.fixed.rollout_epoch_end = 300;
                 c.mbpo.fixed.rollout_max = 25;
                 c.hyper.hyper_step = 500;
@@ -501,8 +544,7 @@ impl RunConfig {
             "paper-halfcheetahbullet" => {
                 pybullet(&mut c, "HalfCheetahBullet", -3.0, [0.0, 0.06], [0.0, 100.0], [0.0, 50.0]);
                 c.mbpo.n_epochs = 20;
-                c.mbpo.eval_epochs = 50;
-                c.mbpo.fixed.policy_updates = 40;
+                c.mbpo.eval_epochs = 45;
                 c.learner.total_episodes = 100;
             }
             "smoke" => smoke(&mut c),
@@ -643,6 +685,12 @@ impl RunConfig {
         check(h.model_decision_bonus.is_finite(), "hyper.model_decision_bonus", "must be finite")?;
         let l = &c.learner;
         check(l.hidden >= 1, "learner.hidden", "must be at least 1")?;
+        check(l.init_std > 0.0 && l.init_std.is_finite(), "learner.init_std", "must be positive and finite")?;
+        check(
+            (l.frozen_controllers as usize) < h.controllers.len(),
+            "learner.frozen_controllers",
+            "must leave at least one controller to train",
+        )?;
         check(positive(l.lr), "learner.lr", "must be positive and finite")?;
         check(l.clip > 0.0 && l.clip < 1.0, "learner.clip", "must be in (0, 1)")?;
         check(l.episodes_per_stage >= 1, "learner.episodes_per_stage", "must be at least 1")?;
@@ -690,6 +738,7 @@ fn pybullet(c: &mut RunConfig, env: &str, entropy: f32, model: [f32; 2], value: 
     c.hyper.rollout_max = 1;
     c.mbpo.fixed.rollout_max = 1;
     c.learner.epsilon_stages = 0;
+    c.learner.init = ControllerInit::GlorotUniform;
 }
 
 /// A run of the whole pipeline in minutes on 2 cores.
@@ -831,17 +880,36 @@ mod tests {
         assert_eq!(hopper.model.hidden, 200);
         assert_eq!(hopper.model.weight_decay, vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4]);
         assert_eq!(hopper.hyper.hyper_step, 125);
-        assert_eq!(hopper.hyper.controllers.len(), 3);
+        assert_eq!(hopper.hyper.controllers, vec![vec![Knob::Model, Knob::Ratio]]);
+        assert_eq!((hopper.learner.init, hopper.learner.init_std), (ControllerInit::Normal, 0.04));
+        assert_eq!((hopper.mbpo.fixed.policy_updates, hopper.mbpo.eval_epochs), (20, 95));
+        assert_eq!(RunConfig::preset("paper-ant").unwrap().learner.init, ControllerInit::GlorotUniform);
         assert_eq!(hopper.mbpo.fixed.rollout_length(20), 1);
         assert_eq!(hopper.mbpo.fixed.rollout_length(150), 15);
         assert_eq!(hopper.mbpo.fixed.rollout_length(85), 8);
         let humanoid = RunConfig::preset("paper-humanoid").unwrap();
         assert_eq!((humanoid.hyper.hyper_step, humanoid.model.hidden, humanoid.mbpo.model_pool_epochs), (500, 400, 5));
         assert_eq!((humanoid.mbpo.rollout_every, humanoid.mbpo.rollout_batch_size), (250, 25_000));
+        assert_eq!(humanoid.mbpo.fixed_model_train_every, 1000);
         let cheetah = RunConfig::preset("paper-halfcheetahbullet").unwrap();
         assert_eq!(cheetah.hyper.controllers, vec![vec![Knob::Model, Knob::Policy, Knob::Ratio]]);
-        assert_eq!((cheetah.mbpo.fixed.policy_updates, cheetah.learner.epsilon_stages), (40, 0));
+        assert_eq!((cheetah.mbpo.fixed.policy_updates, cheetah.learner.epsilon_stages), (20, 0));
+        assert_eq!(cheetah.learner.init, ControllerInit::GlorotUniform);
         assert_eq!(cheetah.hyper.model_loss_range, [0.0, 0.06]);
+    }
+
+    #[test]
+    fn each_controller_sees_controller_zeros_knobs_then_its_own() {
+        let hopper = RunConfig::preset("paper-hopper").unwrap().hyper;
+        assert_eq!((hopper.state_knobs(0), hopper.state_dim(0)), (vec![Knob::Ratio], 6));
+        let bullet = RunConfig::preset("paper-hopperbullet").unwrap().hyper;
+        assert_eq!((bullet.state_knobs(0), bullet.state_dim(0)), (vec![Knob::Policy, Knob::Ratio], 7));
+        let staged = HyperConfig {
+            controllers: vec![vec![Knob::Model, Knob::Ratio], vec![Knob::Policy], vec![Knob::Rollout]],
+            ..hopper
+        };
+        assert_eq!(staged.state_knobs(1), vec![Knob::Ratio, Knob::Policy]);
+        assert_eq!((staged.state_knobs(2), staged.state_dim(2)), (vec![Knob::Ratio, Knob::Rollout], 7));
     }
 
     #[test]

@@ -201,11 +201,19 @@ pub struct ActRequest {
     pub states: Vec<F32s>,
 }
 
-/// One controller's decision: an action index per head and their joint log-prob.
+/// One controller's decision: an action index per head and each head's log-prob of it (PPO
+/// clips a ratio per head, as the authors' `controller.py`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ControllerAction {
     pub heads: Vec<u32>,
-    pub logp: f32,
+    pub logps: Vec<f32>,
+}
+
+impl ControllerAction {
+    /// The joint log-prob of the action (the heads are independent given the state).
+    pub fn logp(&self) -> f32 {
+        self.logps.iter().sum()
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -33,7 +33,10 @@ fn step_reply() -> impl Strategy<Value = EnvStepReply> {
 }
 
 fn action() -> impl Strategy<Value = ControllerAction> {
-    (vec(0u32..3, 1..4), -10.0f32..0.0).prop_map(|(heads, logp)| ControllerAction { heads, logp })
+    vec((0u32..3, -10.0f32..0.0), 1..4).prop_map(|heads| ControllerAction {
+        logps: heads.iter().map(|h| h.1).collect(),
+        heads: heads.into_iter().map(|h| h.0).collect(),
+    })
 }
 
 fn hyper_step() -> impl Strategy<Value = HyperStep> {

@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 DEFAULT_MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 
 _HEADER = struct.Struct("<HH")

@@ -73,7 +73,7 @@ NON_FINITE = [
 SAMPLES_ALL = SAMPLES + NON_FINITE
 
 
-def header(kind: int, version: int = 1) -> bytes:
+def header(kind: int, version: int = codec.FORMAT_VERSION) -> bytes:
     return struct.pack("<HH", version, kind)
 
 
@@ -180,7 +180,7 @@ def expect(code: ErrorCode, buf: bytes, expected=None, **kw) -> DecodeError:
 def test_header_errors():
     expect(ErrorCode.Malformed, b"")
     expect(ErrorCode.Malformed, b"\x01\x00\x1e")
-    expect(ErrorCode.VersionMismatch, header(30, version=2))
+    expect(ErrorCode.VersionMismatch, header(30, version=codec.FORMAT_VERSION + 1))
     expect(ErrorCode.VersionMismatch, header(30, version=0) + b"garbage")
     expect(ErrorCode.WrongKind, EnvResetRequest(1, None).encode(), EnvStepRequest)
     expect(ErrorCode.WrongKind, header(999), EnvStepRequest)

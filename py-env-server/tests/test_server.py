@@ -23,6 +23,7 @@ from autombpo_env_server.codec import (
     EnvStatusRequest,
     EnvStepManyRequest,
     EnvStepReply,
+    FORMAT_VERSION,
     EnvStepRequest,
     ErrorCode,
     ErrorReply,
@@ -162,7 +163,7 @@ def test_step_many_reports_each_item(live):
             e.close()
 
 
-def header(kind: int, version: int = 1) -> bytes:
+def header(kind: int, version: int = FORMAT_VERSION) -> bytes:
     return struct.pack("<HH", version, kind)
 
 
@@ -199,9 +200,9 @@ def test_malformed_fields(live, witness):
 
 def test_version_mismatch(live, witness):
     frame = bytearray(EnvStatusRequest().encode())
-    frame[0:2] = struct.pack("<H", 2)
+    frame[0:2] = struct.pack("<H", FORMAT_VERSION + 1)
     err = raw_error(live, "status", bytes(frame))
-    assert err.code == ErrorCode.VersionMismatch and "version 2" in err.message
+    assert err.code == ErrorCode.VersionMismatch and f"version {FORMAT_VERSION + 1}" in err.message
     step = bytearray(EnvStepRequest(witness, np.zeros(1, np.float32)).encode())
     step[0:2] = struct.pack("<H", 0)
     assert raw_error(live, "step", bytes(step)).code == ErrorCode.VersionMismatch

@@ -184,13 +184,14 @@ fn an_ablation_schedules_one_knob_on_a_reduced_state() {
 
     let log = plain(&train.log_text());
     let line = log.lines().find(|l| l.contains("hyper-controller built")).unwrap_or_else(|| panic!("{log}"));
-    assert_eq!(log_field(line, "state_dim"), Some("6"), "{line}");
+    // progress and model loss ablated: value loss, policy shift, return, and G/20
+    assert_eq!(log_field(line, "state_dims"), Some("[4]"), "{line}");
     assert_eq!(log_field(line, "heads"), Some("[[3]]"), "{line}");
     let t = persisted(&run_dir).into_iter().find(|t| t.complete).expect("a complete episode");
     assert!(!t.steps.is_empty());
     for step in &t.steps {
         assert_eq!(step.states.len(), 1, "one controller");
-        assert_eq!(step.states[0].len(), 6, "the reduced hyper-state");
+        assert_eq!(step.states[0].len(), 4, "the reduced hyper-state");
         assert_eq!(step.actions[0].heads.len(), 1, "one head: G");
         // β, which no controller schedules here, stays at the preset's initial value.
         assert_eq!(step.real_ratio, 0.5);

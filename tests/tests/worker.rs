@@ -14,6 +14,14 @@ use zenoh::Wait;
 
 const BASELINE: [f32; 2] = [10.0, 20.0];
 
+/// The smoke preset with every knob scheduled, by the three controllers of the authors' staged
+/// scheme (`main.py`), so that one run exercises every head.
+fn staged_smoke() -> RunConfig {
+    let mut config = RunConfig::preset("smoke").unwrap();
+    config.hyper.controllers = vec![vec![Knob::Model, Knob::Ratio], vec![Knob::Policy], vec![Knob::Rollout]];
+    config
+}
+
 #[derive(Default)]
 struct State {
     handed_out: bool,
@@ -40,7 +48,7 @@ fn assignment(run: &str) -> Assignment {
         seed: 5,
         epsilon: 0.0,
         n_epochs: 2,
-        config: RunConfig::preset("smoke").unwrap(),
+        config: staged_smoke(),
         baseline: F32s(BASELINE.to_vec()),
     }
 }
@@ -53,7 +61,7 @@ fn scripted_action(config: &RunConfig, hyper_step: u32) -> Vec<ControllerAction>
         .iter()
         .map(|knobs| ControllerAction {
             heads: knobs.iter().map(|k| if *k == Knob::Model { hyper_step % 2 } else { 2 }).collect(),
-            logp: -1.0,
+            logps: vec![-1.0; knobs.len()],
         })
         .collect()
 }
@@ -78,14 +86,14 @@ impl StandIn {
             })
             .wait()
             .unwrap();
-        let config = RunConfig::preset("smoke").unwrap();
+        let config = staged_smoke();
         let act = session
             .declare_queryable(keys.act())
             .callback(move |query| {
                 let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
                 let request: ActRequest = decode(&bytes).expect("worker sends valid act requests");
                 assert_eq!(request.states.len(), config.hyper.controllers.len());
-                assert!(request.states.iter().all(|s| s.len() == config.hyper.state_dim()));
+                assert!(request.states.iter().enumerate().all(|(c, s)| s.len() == config.hyper.state_dim(c)));
                 s2.lock().unwrap().acts += 1;
                 let answer = ActReply { actions: scripted_action(&config, request.hyper_step), policy_version: 5 };
                 reply(&query, codec::encode(&answer));
@@ -189,7 +197,7 @@ fn worker_runs_a_hyper_episode_and_applies_the_actions() {
     let st = state.lock().unwrap();
     assert_eq!(st.submissions.len(), 1, "submitted once");
     let t = &st.submissions[0];
-    let config = RunConfig::preset("smoke").unwrap();
+    let config = staged_smoke();
     let per_epoch = (config.mbpo.epoch_length / config.hyper.hyper_step) as usize;
     assert!(t.complete);
     assert_eq!((t.episode, t.attempt, t.mode), (0, 77, RunMode::Train));
@@ -270,7 +278,7 @@ fn worker_survives_an_env_server_killed_mid_run() {
     let t = &st.submissions[0];
     assert!(t.complete, "the run finished on the other server");
     assert!(t.env_failovers >= 1, "the failover is counted");
-    assert_eq!(t.steps.len(), expected_steps(&RunConfig::preset("smoke").unwrap()));
+    assert_eq!(t.steps.len(), expected_steps(&staged_smoke()));
 }
 
 #[test]
@@ -293,7 +301,7 @@ fn worker_waits_out_an_absent_learner_and_submits_once() {
     assert_eq!(st.submissions.len(), 1, "acknowledged exactly once");
     let t = &st.submissions[0];
     assert!(t.complete);
-    assert_eq!(t.steps.len(), expected_steps(&RunConfig::preset("smoke").unwrap()));
+    assert_eq!(t.steps.len(), expected_steps(&staged_smoke()));
     let unanswered = t.steps.iter().filter(|s| !s.answered).count();
     assert!(unanswered >= 1, "hyper-steps without the learner are marked");
     assert!(t.steps.iter().filter(|s| !s.answered).all(|s| s.actions.iter().all(|a| a.heads.is_empty())));
@@ -314,5 +322,5 @@ fn sigterm_hands_in_an_incomplete_trajectory_and_exits_cleanly() {
     assert_eq!(st.submissions.len(), 1, "the stopped run is handed in");
     let t = &st.submissions[0];
     assert!(!t.complete, "and flagged incomplete");
-    assert!(!t.steps.is_empty() && t.steps.len() < expected_steps(&RunConfig::preset("smoke").unwrap()));
+    assert!(!t.steps.is_empty() && t.steps.len() < expected_steps(&staged_smoke()));
 }

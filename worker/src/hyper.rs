@@ -3,12 +3,17 @@
 //! a hyper-action, apply it to the MBPO knobs and record the hyper-step.
 //!
 //! State features, in order: training progress N_real (optional), model loss
-//! (optional), value loss, policy-shift error, latest evaluation return, then
-//! β (raw), G / G_max, k / k_max. The four measured features are min-max scaled
-//! by the env's ranges, (x − lo) / (hi − lo), and clipped to [−1, 1].
+//! (optional), value loss, policy-shift error, latest evaluation return, then the
+//! current values of the knobs the controller sees ([`HyperConfig::state_knobs`]:
+//! β raw, G / G_max, k / k_max, in head order). The four measured features are
+//! min-max scaled by the env's ranges, (x − lo) / (hi − lo), and clipped to [−1, 1].
 //!
-//! Knobs that no controller schedules follow the preset: β and G stay at their
-//! initial values, k follows plain MBPO's ramp, and the model is trained every
+//! As the authors' `mbpo.py` starts a run, the model is trained and the policy
+//! evaluated once before the first epoch ([`Scheduler::warm_start`]), so the first
+//! hyper-state carries a real model loss and return.
+//!
+//! Knobs that no controller schedules follow plain MBPO's schedule: β and G stay at
+//! its values, k follows its ramp, and the model is trained every
 //! `fixed_model_train_every` steps. That cadence is also the fallback for model
 //! training while the learner does not answer.
 
@@ -36,9 +41,9 @@ fn scale(x: f32, range: [f32; 2]) -> f32 {
     ((x - range[0]) / (range[1] - range[0])).clamp(-1.0, 1.0)
 }
 
-/// The hyper-state vector (the same one for every controller).
-pub fn hyper_state(hyper: &HyperConfig, m: &Measurements, knobs: &Knobs) -> Vec<f32> {
-    let mut state = Vec::with_capacity(hyper.state_dim());
+/// Controller `c`'s hyper-state vector.
+pub fn hyper_state(hyper: &HyperConfig, c: usize, m: &Measurements, knobs: &Knobs) -> Vec<f32> {
+    let mut state = Vec::with_capacity(hyper.state_dim(c));
     if hyper.feature_progress {
         state.push(m.progress.clamp(0.0, 1.0));
     }
@@ -48,9 +53,14 @@ pub fn hyper_state(hyper: &HyperConfig, m: &Measurements, knobs: &Knobs) -> Vec<
     state.push(scale(m.value_loss, hyper.value_loss_range));
     state.push(scale(m.policy_shift, hyper.policy_shift_range));
     state.push(scale(m.eval_return, hyper.return_range));
-    state.push(knobs.real_ratio);
-    state.push(knobs.policy_updates as f32 / hyper.policy_updates_max as f32);
-    state.push(knobs.rollout_length as f32 / hyper.rollout_max as f32);
+    for knob in hyper.state_knobs(c) {
+        state.push(match knob {
+            Knob::Ratio => knobs.real_ratio,
+            Knob::Policy => knobs.policy_updates as f32 / hyper.policy_updates_max as f32,
+            Knob::Rollout => knobs.rollout_length as f32 / hyper.rollout_max as f32,
+            Knob::Model => continue,
+        });
+    }
     state
 }
 
@@ -185,10 +195,17 @@ impl HyperScheduler {
 
 impl Scheduler for HyperScheduler {
     fn initial_knobs(&self) -> Knobs {
+        let fixed = &self.mbpo.fixed;
+        let scheduled = |knob| self.hyper.scheduled(knob);
         Knobs {
-            real_ratio: self.hyper.initial_real_ratio,
-            policy_updates: self.hyper.initial_policy_updates,
-            rollout_length: if self.hyper.scheduled(Knob::Rollout) {
+            real_ratio: if scheduled(Knob::Ratio) { self.hyper.initial_real_ratio } else { fixed.real_ratio },
+            // The authors start G at 10 only when a controller schedules it (`mbpo.py`).
+            policy_updates: if scheduled(Knob::Policy) {
+                self.hyper.initial_policy_updates
+            } else {
+                fixed.policy_updates
+            },
+            rollout_length: if scheduled(Knob::Rollout) {
                 self.hyper.initial_rollout_length
             } else {
                 self.mbpo.fixed.rollout_length(0)
@@ -224,8 +241,9 @@ impl Scheduler for HyperScheduler {
             policy_shift: self.policy_shift,
             eval_return: self.last_eval,
         };
-        let state = hyper_state(&self.hyper, &measurements, knobs);
-        let states: Vec<F32s> = self.hyper.controllers.iter().map(|_| F32s(state.clone())).collect();
+        let states: Vec<F32s> = (0..self.hyper.controllers.len())
+            .map(|c| F32s(hyper_state(&self.hyper, c, &measurements, knobs)))
+            .collect();
         let request = ActRequest {
             episode: self.episode,
             attempt: self.attempt,
@@ -239,7 +257,7 @@ impl Scheduler for HyperScheduler {
             ActOutcome::Answered(reply) if reply.actions.len() == self.hyper.controllers.len() => {
                 let mut recorded = Vec::with_capacity(reply.actions.len());
                 for (knobs_of, action) in self.hyper.controllers.iter().zip(reply.actions) {
-                    if action.heads.len() != knobs_of.len() {
+                    if action.heads.len() != knobs_of.len() || action.logps.len() != knobs_of.len() {
                         return Err(crate::mbpo::Error::invalid("hyper-action", "wrong number of heads"));
                     }
                     for (&knob, &head) in knobs_of.iter().zip(&action.heads) {
@@ -257,7 +275,7 @@ impl Scheduler for HyperScheduler {
                     }
                     // A rollout-only controller acts once per epoch; elsewhere its action has no effect.
                     let inert = !epoch_start && knobs_of.iter().all(|k| *k == Knob::Rollout);
-                    recorded.push(if inert { ControllerAction { heads: vec![], logp: 0.0 } } else { action });
+                    recorded.push(if inert { ControllerAction { heads: vec![], logps: vec![] } } else { action });
                 }
                 (true, reply.policy_version, recorded)
             }
@@ -266,7 +284,7 @@ impl Scheduler for HyperScheduler {
             }
             ActOutcome::Unanswered => {
                 train_model = fixed_train || !agent.model_trained();
-                let empty = self.hyper.controllers.iter().map(|_| ControllerAction { heads: vec![], logp: 0.0 });
+                let empty = self.hyper.controllers.iter().map(|_| ControllerAction { heads: vec![], logps: vec![] });
                 (false, 0, empty.collect())
             }
             ActOutcome::Superseded(why) => return Err(crate::mbpo::Error::Scheduler(Box::new(Superseded(why)))),
@@ -298,6 +316,15 @@ impl Scheduler for HyperScheduler {
             .value("charts/policy_shift", measurements.policy_shift as f64);
         (self.sink)(record);
         Ok(StepDecision { train_model })
+    }
+
+    fn warm_start(&self) -> bool {
+        true
+    }
+
+    fn after_warm_start(&mut self, eval_return: f64) -> crate::mbpo::Result<()> {
+        self.last_eval = eval_return as f32;
+        Ok(())
     }
 
     fn after_epoch(&mut self, epoch: u32, eval_return: f64, stats: &EpochStats) -> crate::mbpo::Result<()> {
@@ -366,19 +393,28 @@ mod tests {
             policy_shift: -1.0,
             eval_return: 1500.0,
         };
-        let state = hyper_state(&hyper, &m, &knobs());
-        // progress, model 0.005/0.01, value 250/100 → clipped 1, shift −0.1, return 0.5, β, G/20, k/15
-        let expected = [0.25, 0.5, 1.0, -0.1, 0.5, 0.05, 0.5, 1.0 / 15.0];
-        assert_eq!(state.len(), hyper.state_dim());
+        let state = hyper_state(&hyper, 0, &m, &knobs());
+        // progress, model 0.005/0.01, value 250/100 → clipped 1, shift −0.1, return 0.5, then
+        // the one knob the [model, ratio] controller schedules: β
+        let expected = [0.25, 0.5, 1.0, -0.1, 0.5, 0.05];
+        assert_eq!(state.len(), hyper.state_dim(0));
         for (got, want) in state.iter().zip(expected) {
             assert!((got - want).abs() < 1e-6, "{state:?} vs {expected:?}");
         }
         let ant = RunConfig::preset("paper-ant").unwrap().hyper;
-        let state = hyper_state(&ant, &Measurements { value_loss: 5.0, policy_shift: 200.0, ..m }, &knobs());
+        let state = hyper_state(&ant, 0, &Measurements { value_loss: 5.0, policy_shift: 200.0, ..m }, &knobs());
         assert!((state[2] - 0.25).abs() < 1e-6 && state[3] == 1.0);
-        assert!((state[7] - 1.0 / 25.0).abs() < 1e-6);
-        let nan = hyper_state(&hyper, &Measurements { value_loss: f32::INFINITY, ..m }, &knobs());
+        let nan = hyper_state(&hyper, 0, &Measurements { value_loss: f32::INFINITY, ..m }, &knobs());
         assert_eq!(nan[2], 1.0);
+        // PyBullet's [model, policy, ratio]: G/20 then β, in head order.
+        let bullet = RunConfig::preset("paper-hopperbullet").unwrap().hyper;
+        assert_eq!(hyper_state(&bullet, 0, &m, &knobs())[5..], [0.5, 0.05]);
+        // A later controller of the staged scheme sees controller 0's knobs, then its own.
+        let staged =
+            HyperConfig { controllers: vec![vec![Knob::Model, Knob::Ratio], vec![Knob::Rollout]], ..ant.clone() };
+        let later = hyper_state(&staged, 1, &m, &knobs());
+        assert_eq!(later.len(), 7);
+        assert!((later[5] - 0.05).abs() < 1e-6 && (later[6] - 1.0 / 25.0).abs() < 1e-6, "{later:?}");
     }
 
     #[test]
@@ -386,8 +422,8 @@ mod tests {
         let mut hyper = RunConfig::preset("paper-hopper").unwrap().hyper;
         hyper.feature_progress = false;
         hyper.feature_model_loss = false;
-        let state = hyper_state(&hyper, &Measurements { eval_return: 3000.0, ..Default::default() }, &knobs());
-        assert_eq!(state.len(), 6);
+        let state = hyper_state(&hyper, 0, &Measurements { eval_return: 3000.0, ..Default::default() }, &knobs());
+        assert_eq!(state.len(), 4);
         assert_eq!(state[2], 1.0);
     }
 

@@ -234,8 +234,8 @@ pub fn history_of(state: &AgentState) -> Vec<f32> {
 /// A run taken up from its snapshot.
 pub struct Resumed {
     pub state: AgentState,
-    /// The epoch to run next.
-    pub first_epoch: u32,
+    /// Where the run goes on.
+    pub start: mbpo::RunStart,
     pub epoch_returns: Vec<f32>,
 }
 
@@ -258,8 +258,17 @@ pub fn resume(link: &SnapshotLink, agent: &mut Agent, episode: u64) -> anyhow::R
         "snapshot {id:?} holds {} epoch returns",
         epoch_returns.len()
     );
-    info!(episode, epoch = id.epoch + 1, "resumed from the run's snapshot");
-    Ok(Some(Resumed { state, first_epoch: id.epoch + 1, epoch_returns }))
+    let epoch = id.epoch + 1;
+    let env_steps = match state.int("run.env_steps") {
+        Ok(steps) => u64::try_from(steps).map_err(|_| anyhow::anyhow!("snapshot {id:?} holds {steps} env steps"))?,
+        // Snapshots written before the exploration ended at a path end: exactly the target.
+        Err(_) => {
+            let m = &agent.config().mbpo;
+            m.init_exploration_steps as u64 + epoch as u64 * m.epoch_length as u64
+        }
+    };
+    info!(episode, epoch, env_steps, "resumed from the run's snapshot");
+    Ok(Some(Resumed { state, start: mbpo::RunStart { epoch, env_steps }, epoch_returns }))
 }
 
 /// Stores a run's snapshots: every `every` epochs (plain MBPO), or when told (PBT).
@@ -291,13 +300,17 @@ impl Checkpoints {
         self.every > 0 && (epoch + 1).is_multiple_of(self.every)
     }
 
-    /// Uploads the agent's state after `epoch`, with the member's knobs when it has any.
-    pub fn store(&self, epoch: u32, agent: &Agent, knobs: Option<&PbtKnobs>) -> mbpo::Result<()> {
+    /// Uploads the agent's state after the epoch of `stats`, with the member's knobs when it
+    /// has any. The transitions of the unfinished path are not in it: a resumed run starts a
+    /// new path, as it cannot have the env's state either.
+    pub fn store(&self, stats: &EpochStats, agent: &Agent, knobs: Option<&PbtKnobs>) -> mbpo::Result<()> {
+        let epoch = stats.epoch;
         let mut state = agent.snapshot()?;
         if let Some(knobs) = knobs {
             put_knobs(&mut state, knobs);
         }
         put_history(&mut state, &self.history);
+        state.put_int("run.env_steps".into(), stats.env_steps as i64);
         let bytes = state.to_bytes();
         let started = Instant::now();
         let id = SnapshotId { episode: self.episode, epoch };
@@ -434,7 +447,7 @@ impl Scheduler for PbtScheduler {
         match action {
             PbtAction::Continue => {}
             PbtAction::Upload => {
-                self.snapshots.store(stats.epoch, agent, Some(&self.knobs))?;
+                self.snapshots.store(stats, agent, Some(&self.knobs))?;
                 self.log.uploads += 1;
             }
             PbtAction::Exploit { from } => {

@@ -203,7 +203,7 @@ impl Scheduler for ReportingFixed {
 
     fn between_epochs(&mut self, stats: &EpochStats, agent: &mut Agent, _: &mut Knobs) -> mbpo::Result<()> {
         if self.checkpoints.due(stats.epoch) {
-            self.checkpoints.store(stats.epoch, agent, None)?;
+            self.checkpoints.store(stats, agent, None)?;
         }
         Ok(())
     }
@@ -288,9 +288,9 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
         RunMode::Fixed | RunMode::Pbt => pbt::resume(&snapshots, &mut agent, a.episode)?,
         RunMode::Train | RunMode::Eval => None,
     };
-    let (first_epoch, history) = match &resumed {
-        Some(r) => (r.first_epoch, r.epoch_returns.clone()),
-        None => (0, Vec::new()),
+    let (start, history) = match &resumed {
+        Some(r) => (r.start, r.epoch_returns.clone()),
+        None => (mbpo::RunStart::FRESH, Vec::new()),
     };
     let (summary, steps, model_errors) = match a.mode {
         RunMode::Fixed => {
@@ -308,8 +308,7 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
                     history.clone(),
                 ),
             };
-            let summary =
-                mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, first_epoch, a.n_epochs, &ctx.stop);
+            let summary = mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, start, a.n_epochs, &ctx.stop);
             (summary, Vec::new(), scheduler.model_errors)
         }
         RunMode::Train | RunMode::Eval => {
@@ -334,8 +333,7 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
             let checkpoints = pbt::Checkpoints::new(snapshots, a.episode, a.attempt, 0, history.clone());
             let mut scheduler =
                 PbtScheduler::new(knobs, a, ctx.keys.pbt(), ctx.settings.act_timeout, checkpoints, sink, tags);
-            let summary =
-                mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, first_epoch, a.n_epochs, &ctx.stop);
+            let summary = mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, start, a.n_epochs, &ctx.stop);
             info!(episode = a.episode, log = ?scheduler.log, "member done");
             (summary, Vec::new(), scheduler.into_model_errors())
         }

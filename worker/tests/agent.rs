@@ -4,8 +4,11 @@
 mod common;
 
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
 use autombpo_proto::config::RunConfig;
+use autombpo_proto::{ActReply, ActRequest, ControllerAction};
+use autombpo_worker::hyper::{ActClient, ActOutcome, HyperScheduler};
 use autombpo_worker::mbpo::agent::pool_capacity;
 use autombpo_worker::mbpo::Env;
 use autombpo_worker::mbpo::{
@@ -79,8 +82,10 @@ fn fixed_schedule_ramps_k_and_the_driver_resizes_the_pool() {
     assert!(summary.epochs.iter().all(|e| e.model_trainings == 1 && e.model_epochs >= 1 && e.rollout_transitions > 0));
     assert_eq!(a.model_pool().capacity(), pool_capacity(&config, 4));
     assert_eq!(pool_capacity(&config, 4), 50 * 4 * 2);
-    assert_eq!(summary.env_steps, 60 + 6 * 40);
-    assert_eq!(a.real_buffer().len() as u64, summary.env_steps);
+    // Exploration ends at the first path end past 60 transitions: one whole 200-step episode.
+    // Then 6 × 40 steps, of which the buffer holds the finished path (steps 200..400).
+    assert_eq!(summary.env_steps, 200 + 6 * 40);
+    assert_eq!(a.real_buffer().len(), 2 * Pendulum::MAX_STEPS as usize, "the unfinished path is not stored");
     assert_eq!(a.sac_updates(), 6 * 40);
     assert!(summary.epochs.iter().all(|e| e.eval_return.is_finite() && e.model_loss.is_some()));
 }
@@ -115,7 +120,7 @@ fn stop_flag_ends_the_run_incomplete() {
     let summary = driver::run(&mut a, &mut Pendulum::new(), &mut eval_set(), &mut scheduler, 5, &stop).unwrap();
     assert!(!summary.complete);
     assert_eq!(summary.epochs.len(), 1);
-    assert_eq!(summary.env_steps, 60 + 40 + 10);
+    assert_eq!(summary.env_steps, 200 + 40 + 10);
 }
 
 /// Pendulum that loses itself on its `lose_at`-th step call and returns NaN on `nan_at`.
@@ -157,9 +162,11 @@ fn lost_env_ends_the_episode_and_the_run_goes_on() {
     let summary = driver::run(&mut a, &mut env, &mut eval_set(), &mut scheduler, 1, &AtomicBool::new(false)).unwrap();
     assert!(summary.complete);
     assert_eq!(summary.failovers, 1);
-    assert_eq!(summary.env_steps, 60 + 40 - 1);
-    assert_eq!(a.real_buffer().len() as u64, summary.env_steps);
-    assert_eq!(env.resets, 2, "the initial reset and the one after the loss (no episode reached 200 steps)");
+    // The loss ends the first path after 24 steps (stored, as truncated); exploration goes on to
+    // the end of the next, whole path, then one epoch of 40 steps on a new path.
+    assert_eq!(summary.env_steps, 24 + 200 + 40);
+    assert_eq!(a.real_buffer().len(), 24 + 200);
+    assert_eq!(env.resets, 3, "the initial reset, the one after the loss, the one after the 200-step path");
 }
 
 #[test]
@@ -281,4 +288,81 @@ fn evaluation_rounds_give_each_episode_its_own_return() {
     for rounds in [eval_return(1), eval_return(3)] {
         assert!((together - rounds).abs() <= 1e-6 * together.abs(), "{together} together, {rounds} in rounds");
     }
+}
+
+/// Watches the real buffer before every step of a plain-MBPO run.
+struct BufferWatch {
+    inner: FixedScheduler,
+    seen: Vec<(u64, usize)>,
+}
+
+impl Scheduler for BufferWatch {
+    fn initial_knobs(&self) -> Knobs {
+        self.inner.initial_knobs()
+    }
+    fn before_step(&mut self, ctx: &StepContext, agent: &mut Agent, knobs: &mut Knobs) -> Result<StepDecision> {
+        self.seen.push((ctx.total_steps, agent.real_buffer().len()));
+        self.inner.before_step(ctx, agent, knobs)
+    }
+    fn after_epoch(&mut self, epoch: u32, eval_return: f64, stats: &EpochStats) -> Result<()> {
+        self.inner.after_epoch(epoch, eval_return, stats)
+    }
+}
+
+/// Softlearning's sampler adds whole paths: the buffer grows only when an episode ends
+/// (Pendulum truncates at 200 steps), never step by step.
+#[test]
+fn real_transitions_enter_the_buffer_when_their_path_ends() {
+    let config = tiny();
+    let mut scheduler = BufferWatch { inner: FixedScheduler::new(&config.mbpo), seen: Vec::new() };
+    let mut a = agent(&config, 9);
+    driver::run(&mut a, &mut Pendulum::new(), &mut eval_set(), &mut scheduler, 6, &AtomicBool::new(false)).unwrap();
+    for &(steps, stored) in &scheduler.seen {
+        let finished_paths = steps as usize / Pendulum::MAX_STEPS as usize;
+        assert_eq!(stored, finished_paths * Pendulum::MAX_STEPS as usize, "after {steps} steps");
+    }
+    assert_eq!(scheduler.seen.first(), Some(&(200, 200)));
+    assert_eq!(scheduler.seen.last(), Some(&(439, 400)));
+}
+
+#[test]
+fn exploration_log_prob_is_the_authors_uniform_policy_one() {
+    let mut a = Agent::new(&tiny(), 3, 3, "Pendulum-v1", Compute::cpu(1), 0).unwrap();
+    let (action, logp) = a.random_action();
+    assert_eq!(action.len(), 3);
+    assert_eq!(logp, -std::f32::consts::LN_2, "log(1/2) for any action dimension");
+}
+
+/// Answers every hyper-state with "skip the model training, keep β", keeping the requests.
+struct Recorder(Arc<Mutex<Vec<ActRequest>>>);
+
+impl ActClient for Recorder {
+    fn act(&mut self, request: &ActRequest) -> ActOutcome {
+        self.0.lock().unwrap().push(request.clone());
+        let keep = ControllerAction { heads: vec![0, 1], logps: vec![-0.7, -1.1] };
+        ActOutcome::Answered(ActReply { actions: vec![keep], policy_version: 1 })
+    }
+}
+
+/// The AutoMBPO code trains the model and evaluates the policy after exploration, before the
+/// first epoch: the first hyper-state carries that model loss and that return.
+#[test]
+fn autombpo_trains_the_model_and_evaluates_before_the_first_epoch() {
+    let mut config = tiny();
+    config.hyper.hyper_step = 20;
+    let requests = Arc::new(Mutex::new(Vec::new()));
+    let client = Box::new(Recorder(requests.clone()));
+    let sink = Box::new(|_: autombpo_proto::MetricsRecord| {});
+    let mut scheduler = HyperScheduler::new(&config, 0, 1, vec![0.0], client, sink);
+    let mut a = agent(&config, 6);
+    driver::run(&mut a, &mut Pendulum::new(), &mut eval_set(), &mut scheduler, 1, &AtomicBool::new(false)).unwrap();
+    let requests = requests.lock().unwrap();
+    assert_eq!(requests.len(), 2, "two hyper-steps in a 40-step epoch");
+    // [progress, model loss, value loss, policy shift, return, β]
+    let first = &requests[0].states[0].0;
+    assert!(first[1] > 0.0, "the warm-start model's holdout loss: {first:?}");
+    assert!(first[4] < 0.0, "the untrained policy's (negative) Pendulum return: {first:?}");
+    assert_eq!(a.model_trainings(), 1, "trained once before the epoch; the controller skipped after");
+    // The first value loss is on one SAC batch of real data: no rollout has run yet.
+    assert!(first[2] > 0.0 && first[2].is_finite());
 }

@@ -35,8 +35,8 @@ fn hyper_step(answered: bool) -> HyperStep {
         env_steps: 5125,
         states: vec![F32s(vec![0.1, -0.5, 1.0]), F32s(vec![0.0, 0.25, -1.0])],
         actions: vec![
-            ControllerAction { heads: vec![1, 2], logp: -1.5 },
-            ControllerAction { heads: vec![0], logp: -0.75 },
+            ControllerAction { heads: vec![1, 2], logps: vec![-0.5, -1.0] },
+            ControllerAction { heads: vec![0], logps: vec![-0.75] },
         ],
         answered,
         policy_version: 4,
@@ -84,7 +84,10 @@ pub fn all() -> Vec<Sample> {
         ),
         sample(
             "act_reply",
-            ActReply { actions: vec![ControllerAction { heads: vec![1, 0], logp: -1.25 }], policy_version: 9 },
+            ActReply {
+                actions: vec![ControllerAction { heads: vec![1, 0], logps: vec![-0.5, -0.75] }],
+                policy_version: 9,
+            },
         ),
         sample(
             "submit_request",

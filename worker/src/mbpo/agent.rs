@@ -144,10 +144,12 @@ impl Agent {
         Ok(Tensor::from_slice(obs).view([rows as i64, self.obs_dim as i64]).to_device(self.device))
     }
 
-    /// A uniform random action in [-1, 1]^act_dim (exploration) and its log-density.
+    /// A uniform random action in [-1, 1]^act_dim (exploration) and the log-prob the authors'
+    /// `UniformPolicy` records for it: log(1/2) whatever the action's dimension (the density
+    /// would be −act_dim·log 2), so the policy-shift feature sees π_old = 0.5 on exploration data.
     pub fn random_action(&mut self) -> (Vec<f32>, f32) {
         let action = self.rng.uniform(self.act_dim, -1.0, 1.0);
-        (action, -(self.act_dim as f32) * std::f32::consts::LN_2)
+        (action, -std::f32::consts::LN_2)
     }
 
     /// A stochastic policy action for `obs` and its log-density under the current policy.
@@ -315,9 +317,14 @@ impl Agent {
 
     /// Hyper-state value loss: the mean of the two SAC Q losses ([`Sac::q_loss_sum`], half the
     /// squared error as in the authors' code) on a `hyper.value_loss_batch` batch drawn at
-    /// `real_ratio`, without updating (evaluated in chunks).
+    /// `real_ratio`, without updating (evaluated in chunks). Before the first rollout, as the
+    /// authors' code, on one SAC batch of real transitions.
     pub fn value_loss(&mut self, real_ratio: f32) -> Result<f64> {
-        let n = self.config.hyper.value_loss_batch as usize;
+        let n = if self.pool.is_empty() {
+            self.config.sac.batch_size as usize
+        } else {
+            self.config.hyper.value_loss_batch as usize
+        };
         let batch = sample_mixed(&self.real, &self.pool, n, real_ratio, &mut self.rng)?;
         let mut sum = 0.0;
         let mut start = 0;

@@ -3,14 +3,21 @@
 //! a [`Scheduler`]: plain MBPO's fixed schedule ([`FixedScheduler`]) or AutoMBPO's
 //! hyper-controller (Lai et al. 2021, §4).
 //!
-//! Per run: `init_exploration_steps` uniform-random steps; then per epoch, per real step:
-//! [`Scheduler::before_step`], model training if decided, a rollout every `rollout_every` steps
-//! once the model exists, one real step with the stochastic policy, G SAC updates at β. At the
-//! end of each epoch a deterministic evaluation over `env.eval_episodes` episodes on the
-//! evaluation set, then [`Scheduler::after_epoch`].
+//! Per run: uniform-random exploration until the real buffer holds `init_exploration_steps`
+//! transitions; for AutoMBPO ([`Scheduler::warm_start`]) one model training and one evaluation
+//! before the first epoch; then per epoch, per real step: [`Scheduler::before_step`], model
+//! training if decided, a rollout every `rollout_every` steps once the model exists, one real
+//! step with the stochastic policy, G SAC updates at β. At the end of each epoch a
+//! deterministic evaluation over `env.eval_episodes` episodes on the evaluation set, then
+//! [`Scheduler::after_epoch`].
 //!
-//! A lost env ([`Error::EnvLost`]) ends the episode as truncated — every stored transition is
-//! kept — counts a failover, and the run goes on after a reset (which re-makes the env).
+//! Real transitions enter the buffer when their path ends — terminated, truncated, or
+//! [`MAX_PATH_LENGTH`] steps long — as softlearning's sampler adds whole paths under both MBPO
+//! and AutoMBPO: model training, rollout starts, SAC's real batches and the hyper-state never
+//! see the unfinished episode. Paths run across epoch boundaries.
+//!
+//! A lost env ([`Error::EnvLost`]) ends the path as truncated — its transitions are stored —
+//! counts a failover, and the run goes on after a reset (which re-makes the env).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -27,6 +34,9 @@ const RESET_TRIES: u32 = 3;
 const EVAL_TRIES: u32 = 3;
 /// Steps after which an evaluation episode counts as truncated (envs have their own limit).
 const EVAL_STEP_CAP: u32 = 100_000;
+/// Longest training path: it ends (stored, truncated) and the env is reset, as the sampler's
+/// `max_path_length` in the MBPO and AutoMBPO code (every served env also truncates there).
+pub const MAX_PATH_LENGTH: usize = 1000;
 
 /// The knobs a scheduler sets (DESIGN.md §1).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -138,6 +148,17 @@ pub trait Scheduler {
     /// Called after each epoch's evaluation.
     fn after_epoch(&mut self, epoch: u32, eval_return: f64, stats: &EpochStats) -> Result<()>;
 
+    /// Whether a fresh run trains the model and evaluates the policy once between exploration
+    /// and the first epoch, as the AutoMBPO code does (plain MBPO does not).
+    fn warm_start(&self) -> bool {
+        false
+    }
+
+    /// Called with that evaluation's return.
+    fn after_warm_start(&mut self, _eval_return: f64) -> Result<()> {
+        Ok(())
+    }
+
     /// Called after [`Scheduler::after_epoch`], before the next epoch: may replace the agent's
     /// whole state (PBT's exploit step) and set the knobs.
     fn between_epochs(&mut self, _stats: &EpochStats, _agent: &mut Agent, _knobs: &mut Knobs) -> Result<()> {
@@ -192,10 +213,28 @@ pub struct RunSummary {
     pub failovers: u32,
 }
 
-/// The running training episode.
+/// The running training episode: its current observation, return so far, and the
+/// transitions not yet stored (the path).
 struct Episode {
     obs: Vec<f32>,
     ret: f64,
+    path: Vec<Step>,
+}
+
+/// One real transition of the running path.
+struct Step {
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    reward: f32,
+    next_obs: Vec<f32>,
+    terminated: bool,
+    logp: f32,
+}
+
+impl Episode {
+    fn new(obs: Vec<f32>) -> Self {
+        Episode { obs, ret: 0.0, path: Vec::new() }
+    }
 }
 
 /// Per-epoch accumulators.
@@ -225,6 +264,14 @@ struct Real<'a> {
 }
 
 impl Real<'_> {
+    /// Stores the running path's transitions (the path has ended).
+    fn end_path(&mut self, agent: &mut Agent) -> Result<()> {
+        for s in self.episode.path.drain(..) {
+            agent.store(&s.obs, &s.act, s.reward, &s.next_obs, s.terminated, s.logp)?;
+        }
+        Ok(())
+    }
+
     /// Resets, retrying while the env is lost.
     fn reset(&mut self, seed: Option<u64>, tally: &mut Tally) -> Result<()> {
         let mut tries = 0;
@@ -232,7 +279,7 @@ impl Real<'_> {
             match self.env.reset(seed) {
                 Ok(obs) => {
                     self.spec.check_obs(&obs)?;
-                    self.episode = Episode { obs, ret: 0.0 };
+                    self.episode = Episode::new(obs);
                     return Ok(());
                 }
                 Err(Error::EnvLost(reason)) if tries + 1 < RESET_TRIES => {
@@ -246,29 +293,40 @@ impl Real<'_> {
         }
     }
 
-    /// One real step with `action` (in [-1, 1]) of log-density `logp`; stores the transition
-    /// and resets at the end of an episode.
+    /// One real step with `action` (in [-1, 1]) of log-density `logp`; adds the transition to
+    /// the path, and at the path's end stores the path and resets.
     fn step(&mut self, agent: &mut Agent, action: &[f32], logp: f32, tally: &mut Tally) -> Result<()> {
         let env_action = self.spec.scale_action(action)?;
         match self.env.step(&env_action) {
             Ok(t) => {
                 t.check(&self.spec)?;
-                agent.store(&self.episode.obs, action, t.reward, &t.obs, t.terminated, logp)?;
                 self.steps += 1;
                 self.episode.ret += t.reward as f64;
-                if t.done() {
+                let done = t.done();
+                let obs = std::mem::replace(&mut self.episode.obs, t.obs.clone());
+                let step = Step {
+                    obs,
+                    act: action.to_vec(),
+                    reward: t.reward,
+                    next_obs: t.obs,
+                    terminated: t.terminated,
+                    logp,
+                };
+                self.episode.path.push(step);
+                if done || self.episode.path.len() >= MAX_PATH_LENGTH {
                     tally.episodes += 1;
                     tally.episode_returns += self.episode.ret;
+                    self.end_path(agent)?;
                     self.reset(None, tally)
                 } else {
-                    self.episode.obs = t.obs;
                     Ok(())
                 }
             }
             Err(Error::EnvLost(reason)) => {
                 self.failovers += 1;
                 tally.failovers += 1;
-                tracing::warn!(%reason, steps = self.steps, "env lost; episode ends as truncated");
+                tracing::warn!(%reason, steps = self.steps, "env lost; the path ends as truncated");
+                self.end_path(agent)?;
                 self.reset(None, tally)
             }
             Err(e) => Err(e),
@@ -287,18 +345,32 @@ pub fn run(
     n_epochs: u32,
     stop: &AtomicBool,
 ) -> Result<RunSummary> {
-    run_from(agent, env, eval_envs, scheduler, 0, n_epochs, stop)
+    run_from(agent, env, eval_envs, scheduler, RunStart::FRESH, n_epochs, stop)
 }
 
-/// [`run`] from epoch `first_epoch` on, for an agent restored from a snapshot taken after
-/// epoch `first_epoch - 1`: the exploration steps are skipped when `first_epoch > 0` (their
-/// transitions are in the restored buffer). The summary holds the epochs run here.
+/// Where a run starts: from scratch, or after the epoch of a snapshot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunStart {
+    /// The first epoch to run.
+    pub epoch: u32,
+    /// Real env steps taken before it, exploration included.
+    pub env_steps: u64,
+}
+
+impl RunStart {
+    pub const FRESH: RunStart = RunStart { epoch: 0, env_steps: 0 };
+}
+
+/// [`run`] from `start` on, for an agent restored from a snapshot taken after epoch
+/// `start.epoch - 1`: exploration and the warm start are skipped when `start.epoch > 0` (their
+/// transitions are in the restored buffer), and a new path begins. The summary holds the
+/// epochs run here.
 pub fn run_from(
     agent: &mut Agent,
     env: &mut dyn Env,
     eval_envs: &mut dyn EnvSet,
     scheduler: &mut dyn Scheduler,
-    first_epoch: u32,
+    start: RunStart,
     n_epochs: u32,
     stop: &AtomicBool,
 ) -> Result<RunSummary> {
@@ -312,14 +384,14 @@ pub fn run_from(
     let eval_episodes = agent.config().env.eval_episodes.max(1);
     let seed = agent.seed();
     let mut summary = RunSummary { complete: false, epochs: Vec::new(), env_steps: 0, failovers: 0 };
-    let mut real = Real { env, spec, episode: Episode { obs: Vec::new(), ret: 0.0 }, steps: 0, failovers: 0 };
+    let mut real = Real { env, spec, episode: Episode::new(Vec::new()), steps: start.env_steps, failovers: 0 };
     let mut tally = Tally::default();
     real.reset(Some(seed), &mut tally)?;
 
-    let exploration = if first_epoch == 0 { mbpo.init_exploration_steps } else { 0 };
-    // Every epoch takes exactly epoch_length real steps, so a resumed run knows its count.
-    real.steps = (mbpo.init_exploration_steps - exploration) as u64 + first_epoch as u64 * mbpo.epoch_length as u64;
-    for _ in 0..exploration {
+    let fresh = start.epoch == 0;
+    // Exploration ends at the first path end that fills the buffer to the target (the
+    // softlearning loop `while pool.size < n_initial_exploration_steps`).
+    while fresh && agent.real_buffer().len() < mbpo.init_exploration_steps as usize {
         if stop.load(Ordering::Relaxed) {
             summary.env_steps = real.steps;
             summary.failovers = real.failovers;
@@ -329,10 +401,28 @@ pub fn run_from(
         real.step(agent, &action, logp, &mut tally)?;
     }
     tracing::info!(steps = real.steps, "exploration done");
+    if fresh && scheduler.warm_start() {
+        let warm = Instant::now();
+        match agent.train_model() {
+            Ok(trained) => tracing::info!(
+                model_loss = trained.model_loss,
+                epochs = trained.epochs,
+                "model trained before the first epoch"
+            ),
+            Err(Error::NotEnoughData { have, .. }) => tracing::debug!(have, "too little real data to train on"),
+            Err(e) => return Err(e),
+        }
+        let mut failovers = 0;
+        let eval_return = evaluate(agent, eval_envs, eval_episodes, seed.wrapping_add(1 << 32), &mut failovers)?;
+        real.failovers += failovers;
+        tracing::info!(eval_return, seconds = warm.elapsed().as_secs_f64(), "policy evaluated before the first epoch");
+        scheduler.after_warm_start(eval_return)?;
+    }
+    tracing::info!(steps = real.steps, "exploration done");
 
     let mut knobs = scheduler.initial_knobs();
     knobs.check()?;
-    for epoch in first_epoch..n_epochs {
+    for epoch in start.epoch..n_epochs {
         let epoch_start = Instant::now();
         tally = Tally::default();
         for t in 0..mbpo.epoch_length {

@@ -5,7 +5,7 @@ VENV := $(ROOT)/.venv
 export LIBTORCH_USE_PYTORCH := 1
 export PATH := $(VENV)/bin:$(PATH)
 
-.PHONY: setup demo test test-rust test-python lint bench bench-learning
+.PHONY: setup demo test test-rust test-python lint bench bench-learning study
 
 setup:
 	@scripts/setup.sh
@@ -31,3 +31,7 @@ bench: setup
 # Long (hours) and resumable: plain MBPO against the published learning curves.
 bench-learning: setup
 	@scripts/bench_learning.sh
+
+# Hours, resumable: does the trained controller beat MBPO's schedule on the study problem?
+study: setup
+	@scripts/study.sh

@@ -491,6 +491,7 @@ pub const PRESETS: &[&str] = &[
     "paper-walker2dbullet",
     "paper-halfcheetahbullet",
     "smoke",
+    "study-pendulum",
 ];
 
 impl RunConfig {
@@ -548,10 +549,11 @@ impl RunConfig {
                 c.learner.total_episodes = 100;
             }
             "smoke" => smoke(&mut c),
+            "study-pendulum" => study_pendulum(&mut c),
             other => return Err(ConfigError::UnknownPreset(other.to_string())),
         }
         // PBT searches the ranges the hyper-controller can reach on this env.
-        if name != "smoke" {
+        if name != "smoke" && name != "study-pendulum" {
             c.pbt.rollout_range = [1, c.hyper.rollout_max];
             c.pbt.policy_updates_range = [c.hyper.policy_updates_min, c.hyper.policy_updates_max];
         }
@@ -574,9 +576,10 @@ impl RunConfig {
         Ok(config)
     }
 
-    /// The config as TOML (written next to every checkpoint).
+    /// The config as TOML, arrays on one line (written next to every checkpoint, printed by
+    /// `autombpo-learner config`).
     pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# config could not be rendered: {e}\n"))
+        toml::to_string(self).unwrap_or_else(|e| format!("# config could not be rendered: {e}\n"))
     }
 
     /// Rejects out-of-range values, naming the field.
@@ -739,6 +742,35 @@ fn pybullet(c: &mut RunConfig, env: &str, entropy: f32, model: [f32; 2], value: 
     c.mbpo.fixed.rollout_max = 1;
     c.learner.epsilon_stages = 0;
     c.learner.init = ControllerInit::GlorotUniform;
+}
+
+/// The compute-scaled study problem: AutoMBPO's algorithm, hyper-MDP and PPO as the PyBullet
+/// presets run them (one `[model, policy, ratio]` controller, no ε-greedy, Glorot
+/// initialisation, k = 1), on gymnasium's Pendulum-v1 (200-step episodes). What sizes the
+/// problem is scaled to a 200-step epoch, a fifth of the paper's: exploration (5 epochs), τ and
+/// the rollout cadence (8 a epoch), plain MBPO's model-training interval (4 a epoch), the
+/// rollout batch, the policy-shift window (5 epochs); the networks are narrower, the runs
+/// shorter, the hyper-episodes fewer. Feature ranges are Pendulum's.
+fn study_pendulum(c: &mut RunConfig) {
+    pybullet(c, "Pendulum-v1", -1.0, [0.0, 0.1], [0.0, 100.0], [0.0, 10.0]);
+    c.hyper.return_range = [-1600.0, 0.0];
+    c.sac.hidden = vec![64, 64];
+    c.model.hidden = 64;
+    c.mbpo.epoch_length = 200;
+    c.mbpo.n_epochs = 10;
+    c.mbpo.eval_epochs = 10;
+    c.mbpo.init_exploration_steps = 1000;
+    c.mbpo.real_buffer_capacity = 20_000;
+    c.mbpo.rollout_every = 25;
+    c.mbpo.rollout_batch_size = 10_000;
+    c.mbpo.fixed_model_train_every = 50;
+    c.hyper.hyper_step = 25;
+    c.hyper.policy_shift_window = 1000;
+    c.learner.total_episodes = 60;
+    c.learner.baseline_runs = 5;
+    c.pbt.rollout_range = [1, 1];
+    c.pbt.policy_updates_range = [c.hyper.policy_updates_min, c.hyper.policy_updates_max];
+    c.pbt.model_train_every = vec![25, 50, 100, 200];
 }
 
 /// A run of the whole pipeline in minutes on 2 cores.
@@ -946,6 +978,13 @@ mod tests {
             Err(ConfigError::Toml(_))
         ));
         assert!(matches!(RunConfig::preset("paper-cartpole"), Err(ConfigError::UnknownPreset(_))));
+    }
+
+    #[test]
+    fn resolved_config_shows_the_trained_controllers() {
+        let shown = |preset: &str| RunConfig::preset(preset).unwrap().to_toml();
+        assert!(shown("paper-hopper").contains(r#"controllers = [["model", "ratio"]]"#), "{}", shown("paper-hopper"));
+        assert!(shown("paper-hopperbullet").contains(r#"controllers = [["model", "policy", "ratio"]]"#));
     }
 
     #[test]

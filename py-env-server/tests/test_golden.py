@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autombpo_env_server.codec import MESSAGES, DecodeError, EnvStepManyReply, EnvStepReply, ErrorCode, ErrorReply, decode
+from autombpo_env_server.codec import FORMAT_VERSION, MESSAGES, DecodeError, EnvStepManyReply, EnvStepReply, ErrorCode, ErrorReply, decode
 
 GOLDEN_DIR = Path(os.environ.get("AUTOMBPO_GOLDEN_DIR", Path(__file__).resolve().parents[2] / "proto" / "golden"))
 PYTHON_KINDS = {1, *range(20, 32)}
@@ -60,8 +60,8 @@ def check_golden(golden_dir: Path) -> tuple[int, list[str]]:
         checked += 1
         frame = (golden_dir / entry["file"]).read_bytes()
         head = struct.unpack_from("<HH", frame) if len(frame) >= 4 else None
-        if head != (1, kind):
-            failures.append(f"{name}: header {head} != (1, {kind})")
+        if head != (FORMAT_VERSION, kind):
+            failures.append(f"{name}: header {head} != ({FORMAT_VERSION}, {kind})")
             continue
         try:
             msg = decode(frame, MESSAGES[kind])
@@ -101,8 +101,9 @@ def write_golden(d: Path, entries: list[tuple[str, bytes, int, object]]) -> None
 def hand_made_entries():
     # Bytes and values written the way the Rust side writes them (serde_json of the message),
     # independently of the codec.
-    step_reply = struct.pack("<HHQQffBB", 1, 25, 7, 4, 0.1, -1.5, 1, 0)
-    many = struct.pack("<HHQI", 1, 27, 2, 0) + struct.pack("<QQfBB", 7, 0, 2.0, 0, 1)
+    V = FORMAT_VERSION
+    step_reply = struct.pack("<HHQQffBB", V, 25, 7, 4, 0.1, -1.5, 1, 0)
+    many = struct.pack("<HHQI", V, 27, 2, 0) + struct.pack("<QQfBB", 7, 0, 2.0, 0, 1)
     many += struct.pack("<IIQ", 1, 5, 3) + b"bad"
     return [
         ("step_reply", step_reply, 25, {"handle": 7, "obs": [0.1], "reward": -1.5, "terminated": True, "truncated": False}),
@@ -117,9 +118,9 @@ def hand_made_entries():
                 ]
             },
         ),
-        ("status_request", struct.pack("<HH", 1, 30), 30, None),
-        ("make_request", struct.pack("<HHQQB", 1, 20, 0, 0, 0), 20, {"client": "", "env": "", "seed": None}),
-        ("assign_request", struct.pack("<HH", 1, 10) + b"ignored", 10, {"anything": 1}),
+        ("status_request", struct.pack("<HH", V, 30), 30, None),
+        ("make_request", struct.pack("<HHQQB", V, 20, 0, 0, 0), 20, {"client": "", "env": "", "seed": None}),
+        ("assign_request", struct.pack("<HH", V, 10) + b"ignored", 10, {"anything": 1}),
     ]
 
 

@@ -181,7 +181,8 @@ fn every_queryable_refuses_bad_input_and_a_run_beside_it_finishes() {
     let many = EnvStepManyRequest { steps: vec![EnvStepRequest { handle: h ^ 1, action: F32s(vec![0.0; 3]) }] };
     check(&env_keys::step_many("envF"), variants(&many, &mut rng), true);
     check(&env_keys::close("envF"), variants(&EnvCloseRequest { handle: h ^ 7 }, &mut rng), true);
-    check(&env_keys::status("envF"), vec![rng.bytes(3), vec![0u8; 70_000], vec![2, 0, 30, 0]], false);
+    let other_version = [(codec::FORMAT_VERSION + 1).to_le_bytes().as_slice(), &[30, 0]].concat();
+    check(&env_keys::status("envF"), vec![rng.bytes(3), vec![0u8; 70_000], other_version], false);
 
     assert!(env_server.child.try_wait().unwrap().is_none(), "env server died:\n{}", env_server.log_text());
     assert!(learner.child.try_wait().unwrap().is_none() || learner.log_text().contains("stage done"));

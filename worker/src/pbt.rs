@@ -464,6 +464,7 @@ impl Scheduler for PbtScheduler {
                         put_knobs(&mut again, &next);
                         put_history(&mut again, &history_of(&copied));
                         again.put_int("agent.seed".into(), copied.int("agent.seed")?);
+                        again.put_int("run.env_steps".into(), copied.int("run.env_steps")?);
                         let state_crc32 = checksum(&again.to_bytes());
                         info!(
                             epoch = stats.epoch,

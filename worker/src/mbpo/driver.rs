@@ -418,7 +418,6 @@ pub fn run_from(
         tracing::info!(eval_return, seconds = warm.elapsed().as_secs_f64(), "policy evaluated before the first epoch");
         scheduler.after_warm_start(eval_return)?;
     }
-    tracing::info!(steps = real.steps, "exploration done");
 
     let mut knobs = scheduler.initial_knobs();
     knobs.check()?;

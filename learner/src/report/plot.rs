@@ -1,0 +1,243 @@
+//! The drawings of a report: learning curves (mean and 95 % band), the schedules a controller
+//! chose, stage returns, model-error histograms; every one written as PNG and SVG.
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use super::stats::mean_ci95;
+use super::Curves;
+use crate::error::{Error, Result};
+
+/// Fonts tried for the PNG text (SVG text needs none).
+const FONTS: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+];
+
+pub const COLORS: [RGBColor; 7] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(255, 127, 14),
+    RGBColor(140, 86, 75),
+    RGBColor(23, 190, 207),
+];
+
+pub fn register_font() -> bool {
+    for path in FONTS {
+        if let Ok(bytes) = std::fs::read(path) {
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                return true;
+            }
+        }
+    }
+    false
+}
+
+pub fn plot_err<E: std::fmt::Debug>(e: E) -> Error {
+    Error::Usage(format!("plotting: {e:?}"))
+}
+
+/// Writes `name`.png and `name`.svg with the same drawing (`$draw` sees `$root` as each backend's area).
+macro_rules! both {
+    ($out:expr, $name:expr, $size:expr, |$root:ident| $draw:expr) => {{
+        let png = $out.join(format!("{}.png", $name));
+        let svg = $out.join(format!("{}.svg", $name));
+        {
+            let $root = BitMapBackend::new(&png, $size).into_drawing_area();
+            $root.fill(&WHITE).map_err(plot_err)?;
+            $draw?;
+            $root.present().map_err(plot_err)?;
+        }
+        {
+            let $root = SVGBackend::new(&svg, $size).into_drawing_area();
+            $root.fill(&WHITE).map_err(plot_err)?;
+            $draw?;
+            $root.present().map_err(plot_err)?;
+        }
+        vec![png, svg]
+    }};
+}
+pub(crate) use both;
+
+fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if !lo.is_finite() || !hi.is_finite() {
+        return (0.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.05).max(1e-3);
+    (lo - pad, hi + pad)
+}
+
+/// Per x: (x, mean, 95 % half-width, n) over the series that reach it (`series[i][j]` is the
+/// j-th point of series i; shorter series drop out where they end).
+pub fn band(series: &[Vec<(f64, f64)>]) -> Vec<(f64, f64, f64, usize)> {
+    let len = series.iter().map(Vec::len).max().unwrap_or(0);
+    (0..len)
+        .filter_map(|j| {
+            let points: Vec<(f64, f64)> = series.iter().filter_map(|s| s.get(j).copied()).collect();
+            let ys: Vec<f64> = points.iter().map(|p| p.1).filter(|y| y.is_finite()).collect();
+            let x = points.iter().map(|p| p.0).sum::<f64>() / points.len() as f64;
+            mean_ci95(&ys).map(|(m, h)| (x, m, h, ys.len()))
+        })
+        .collect()
+}
+
+/// The legend of a set of runs: n, and where it falls when some runs are shorter.
+fn legend(label: &str, stats: &[(f64, f64, f64, usize)], unit: &str) -> String {
+    let first = stats.first().map(|s| s.3).unwrap_or(0);
+    match stats.iter().position(|s| s.3 < first) {
+        Some(j) => format!("{label} (n = {first}, {} from {unit} {j})", stats[stats.len() - 1].3),
+        None => format!("{label} (n = {first})"),
+    }
+}
+
+/// A chart's mean lines and 95 % bands; `dashed` sets are drawn without a band, as references.
+fn draw_bands<DB: DrawingBackend>(
+    chart: &mut ChartContext<
+        '_,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    color: RGBColor,
+    label: Option<String>,
+    stats: &[(f64, f64, f64, usize)],
+) -> Result<()> {
+    let mut area: Vec<(f64, f64)> = stats.iter().map(|(x, m, h, _)| (*x, m + h)).collect();
+    area.extend(stats.iter().rev().map(|(x, m, h, _)| (*x, m - h)));
+    chart.draw_series(std::iter::once(Polygon::new(area, color.mix(0.2)))).map_err(plot_err)?;
+    let line = chart
+        .draw_series(LineSeries::new(stats.iter().map(|(x, m, _, _)| (*x, *m)), color.stroke_width(2)))
+        .map_err(plot_err)?;
+    if let Some(label) = label {
+        line.label(label).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+    }
+    Ok(())
+}
+
+/// Learning curves: per set, the mean evaluation return per epoch and its 95 % band.
+pub fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, sets: &[Curves]) -> Result<()> {
+    let stats: Vec<Vec<(f64, f64, f64, usize)>> = sets.iter().map(Curves::per_epoch).collect();
+    let epochs = stats.iter().map(Vec::len).max().unwrap_or(1).max(2);
+    let (lo, hi) = range(stats.iter().flatten().flat_map(|(_, m, h, _)| [m - h, m + h]));
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..(epochs - 1) as f64, lo..hi)
+        .map_err(plot_err)?;
+    chart.configure_mesh().x_desc("epoch").y_desc("evaluation return").draw().map_err(plot_err)?;
+    for (i, (set, stat)) in sets.iter().zip(&stats).enumerate() {
+        draw_bands(&mut chart, COLORS[i % COLORS.len()], Some(legend(&set.label, stat, "epoch")), stat)?;
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(plot_err)?;
+    Ok(())
+}
+
+/// One knob of the schedules figure: the controller's runs (points over real steps) and the
+/// fixed schedule's values at the same steps.
+pub struct Knob {
+    pub name: &'static str,
+    pub runs: Vec<Vec<(f64, f64)>>,
+    pub fixed: Vec<(f64, f64)>,
+}
+
+/// The schedules: per knob, the controller's mean over its runs with a 95 % band, and MBPO's
+/// fixed schedule dashed.
+pub fn draw_schedules<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, method: &str, knobs: &[Knob]) -> Result<()> {
+    let panels = root.split_evenly((knobs.len(), 1));
+    for (panel, knob) in panels.iter().zip(knobs) {
+        let stats = band(&knob.runs);
+        let max_x = stats.iter().map(|s| s.0).chain(knob.fixed.iter().map(|p| p.0)).fold(1.0, f64::max);
+        let (lo, hi) =
+            range(stats.iter().flat_map(|(_, m, h, _)| [m - h, m + h]).chain(knob.fixed.iter().map(|p| p.1)));
+        let mut chart = ChartBuilder::on(panel)
+            .caption(knob.name, ("sans-serif", 18))
+            .margin(8)
+            .x_label_area_size(30)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0f64..max_x, lo..hi)
+            .map_err(plot_err)?;
+        chart.configure_mesh().x_desc("real steps").draw().map_err(plot_err)?;
+        draw_bands(&mut chart, COLORS[0], Some(legend(method, &stats, "point")), &stats)?;
+        if !knob.fixed.is_empty() {
+            let color = COLORS[1];
+            chart
+                .draw_series(DashedLineSeries::new(knob.fixed.iter().copied(), 6, 4, color.stroke_width(2)))
+                .map_err(plot_err)?
+                .label("MBPO (fixed)")
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_err)?;
+    }
+    Ok(())
+}
+
+pub fn draw_stages<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, means: &[(u32, f64)]) -> Result<()> {
+    let n = means.len().max(2);
+    let (lo, hi) = range(means.iter().map(|(_, m)| *m));
+    let mut chart = ChartBuilder::on(root)
+        .caption("mean return of each stage", ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..(n - 1) as f64, lo..hi)
+        .map_err(plot_err)?;
+    chart.configure_mesh().x_desc("stage").y_desc("mean evaluation return").draw().map_err(plot_err)?;
+    let points: Vec<(f64, f64)> = means.iter().map(|(s, m)| (*s as f64, *m)).collect();
+    chart.draw_series(LineSeries::new(points.clone(), COLORS[0].stroke_width(2))).map_err(plot_err)?;
+    chart.draw_series(points.into_iter().map(|p| Circle::new(p, 4, COLORS[0].filled()))).map_err(plot_err)?;
+    Ok(())
+}
+
+/// Model-error histograms (share of transitions per bin), one colour per set.
+pub fn draw_histogram<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, sets: &[(String, Vec<f32>)]) -> Result<()> {
+    const BINS: usize = 30;
+    let mut all: Vec<f32> = sets.iter().flat_map(|(_, e)| e.iter().copied()).filter(|x| x.is_finite()).collect();
+    all.sort_by(f32::total_cmp);
+    // The top 1% would stretch the axis over a long thin tail.
+    let hi = all.get(all.len().saturating_sub(1) * 99 / 100).copied().unwrap_or(1.0).max(1e-6) as f64;
+    let width = hi / BINS as f64;
+    let shares: Vec<Vec<f64>> = sets
+        .iter()
+        .map(|(_, errors)| {
+            let mut counts = vec![0.0; BINS];
+            for e in errors.iter().filter(|x| x.is_finite()) {
+                counts[((*e as f64 / width) as usize).min(BINS - 1)] += 1.0;
+            }
+            let n = errors.len().max(1) as f64;
+            counts.into_iter().map(|c| c / n).collect()
+        })
+        .collect();
+    let top = shares.iter().flatten().copied().fold(0.0, f64::max).max(1e-3) * 1.1;
+    let mut chart = ChartBuilder::on(root)
+        .caption("model error ‖ŝ′ − s′‖ on fresh real transitions", ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..hi, 0f64..top)
+        .map_err(plot_err)?;
+    chart.configure_mesh().x_desc("‖ŝ′ − s′‖").y_desc("share of transitions").draw().map_err(plot_err)?;
+    for (i, ((label, errors), share)) in sets.iter().zip(&shares).enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        chart
+            .draw_series(share.iter().enumerate().map(|(b, s)| {
+                Rectangle::new([(b as f64 * width, 0.0), ((b + 1) as f64 * width, *s)], color.mix(0.45).filled())
+            }))
+            .map_err(plot_err)?
+            .label(format!("{label} (n = {})", errors.len()))
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], color.mix(0.45).filled()));
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(plot_err)?;
+    Ok(())
+}

@@ -1,0 +1,130 @@
+#!/usr/bin/env bash
+# make study: does AutoMBPO's trained controller schedule MBPO better than MBPO's fixed
+# schedule, on the compute-scaled study problem (preset study-pendulum)? Resumable: every phase
+# skips what is already done and continues what was interrupted; run it again to go on.
+#
+#   grid      headroom first: fixed schedules β ∈ {0.05, 0.5} × G ∈ {1, 5, 20} × model training
+#             every {τ, 4τ} steps, STUDY_GRID_SEEDS seeds each (seeds 0, 1, ...)
+#   baseline  plain MBPO with MBPO's own schedule scaled to the problem (the preset's fixed
+#             schedule), on the preset's baseline_runs seeds: the reward baseline
+#   train     AutoMBPO: PPO over the preset's hyper-episodes, STUDY_SLOTS at a time (seeds 100+)
+#   eval      the `best` controller and the fixed schedule on held-out seeds 1000+
+#   report    plots and summary.md of the evaluation (`autombpo-learner report`), the grid table
+#
+#   STUDY_PHASES      phases to run (default: "grid baseline train eval report")
+#   STUDY_PRESET      default study-pendulum
+#   STUDY_GRID_SEEDS  default 3
+#   STUDY_EVAL_SEEDS  default 8
+#   STUDY_SLOTS       hyper-episodes at once (default 2), STUDY_THREADS libtorch threads (default 2)
+#
+# Results under study-results/ (run dirs and logs; commit only the small summaries).
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
+PHASES="${STUDY_PHASES:-grid baseline train eval report}"
+PRESET="${STUDY_PRESET:-study-pendulum}"
+GRID_SEEDS="${STUDY_GRID_SEEDS:-3}"
+EVAL_SEEDS="${STUDY_EVAL_SEEDS:-8}"
+SLOTS="${STUDY_SLOTS:-2}"
+THREADS="${STUDY_THREADS:-2}"
+PORT="${STUDY_PORT:-7471}"
+ENDPOINT="tcp/127.0.0.1:$PORT"
+OUT="$ROOT/study-results"
+BIN="$ROOT/target/release"
+mkdir -p "$OUT/logs"
+
+cargo build --release --quiet -p autombpo-learner -p autombpo-worker
+
+source "$ROOT/scripts/procs.sh"
+trap 'echo; echo "study: stopped; run it again to continue"; stop_all; exit 130' INT TERM
+trap stop_all EXIT
+
+say() { echo "study: $*"; echo "$(date -u +%FT%TZ) $*" >>"$OUT/progress.log"; }
+
+# One learner run (its arguments) with an env server and a worker, watched by the monitor.
+phase() {
+    local name="$1"; shift
+    local run="study-$name"
+    "$BIN/autombpo-learner" "$@" --run "$run" --zenoh-mode router --listen "$ENDPOINT" \
+        >>"$OUT/logs/learner-$name.log" 2>&1 &
+    local learner=$!
+    pids+=("$learner")
+    wait_for_port "$PORT" 300 "study: the learner did not open $ENDPOINT (see $OUT/logs)"
+    autombpo-env-server --connect "$ENDPOINT" --mode client --id "study-env" >>"$OUT/logs/env-$name.log" 2>&1 &
+    pids+=($!)
+    "$BIN/autombpo-worker" --run "$run" --id study-worker --connect "$ENDPOINT" --zenoh-mode client \
+        --slots "$SLOTS" --threads "$THREADS" >>"$OUT/logs/worker-$name.log" 2>&1 &
+    pids+=($!)
+    "$BIN/autombpo-monitor" --run "$run" --connect "$ENDPOINT" --zenoh-mode client --until-learner-exits || true
+    if ! wait "$learner"; then
+        echo "study: the learner of $name failed; its log:" >&2
+        tail -n 20 "$OUT/logs/learner-$name.log" >&2
+        exit 1
+    fi
+    stop_all
+}
+
+# Plain-MBPO runs into DIR (DIR/baseline.json when done), resumed where a run dir exists.
+fixed_runs() {
+    local name="$1" dir="$2" runs="$3"; shift 3
+    if [ -f "$dir/baseline.json" ]; then
+        say "$name: done"
+        return
+    fi
+    local resume=()
+    [ -f "$dir/baseline/state.json" ] && resume=(--resume)
+    say "$name: $runs run(s) ${resume[*]}"
+    phase "$name" baseline --preset "$PRESET" --runs "$runs" --run-dir "$dir" \
+        --set mbpo.checkpoint_every=1 "$@" "${resume[@]}"
+}
+
+for p in $PHASES; do
+    case "$p" in
+        grid)
+            for beta in 0.05 0.5; do
+                for g in 1 5 20; do
+                    for every in 25 100; do
+                        cell="b$beta-g$g-m$every"
+                        fixed_runs "grid-$cell" "$OUT/grid/$cell" "$GRID_SEEDS" \
+                            --set "mbpo.fixed.real_ratio=$beta" --set "mbpo.fixed.policy_updates=$g" \
+                            --set "mbpo.fixed_model_train_every=$every"
+                    done
+                done
+            done
+            ;;
+        baseline)
+            fixed_runs baseline "$OUT/train" "$("$BIN/autombpo-learner" config --preset "$PRESET" |
+                awk -F' = ' '$1 == "baseline_runs" {print $2}')"
+            ;;
+        train)
+            if [ -f "$OUT/train/state.json" ] && grep -q '"finished": true' "$OUT/train/state.json"; then
+                say "train: done"
+            elif [ -f "$OUT/train/state.json" ]; then
+                say "train: resuming"
+                phase train train --resume "$OUT/train"
+            else
+                say "train: starting"
+                phase train train --preset "$PRESET" --run-dir "$OUT/train" --seed 100
+            fi
+            ;;
+        eval)
+            if [ -f "$OUT/eval/eval.json" ]; then
+                say "eval: done"
+            else
+                # An interrupted evaluation starts over: its episodes are not checkpointed.
+                rm -rf "$OUT/eval"
+                seeds="$(seq -s, 1000 $((999 + EVAL_SEEDS)))"
+                say "eval: seeds $seeds"
+                phase eval eval --preset "$PRESET" --controller "$OUT/train/best" --seeds "$seeds" \
+                    --run-dir "$OUT/eval" --baseline "$OUT/train/baseline.json"
+            fi
+            ;;
+        report)
+            "$BIN/autombpo-learner" report "$OUT/eval" --out "$OUT/report"
+            python3 "$ROOT/scripts/study_grid.py" "$OUT/grid" "$OUT/train/baseline.json" >"$OUT/grid.md"
+            say "report: $OUT/report/summary.md, $OUT/grid.md"
+            ;;
+        *) echo "study: unknown phase $p (grid baseline train eval report)" >&2; exit 1 ;;
+    esac
+done

@@ -42,9 +42,12 @@ trap stop_all EXIT
 
 say() { echo "study: $*"; echo "$(date -u +%FT%TZ) $*" >>"$OUT/progress.log"; }
 
-# One learner run (its arguments) with an env server and a worker, watched by the monitor.
+# One learner run (its arguments) with an env server and a worker, watched by the monitor; its
+# wall time is added to durations.tsv (the summary's hours).
 phase() {
     local name="$1"; shift
+    local started
+    started=$(date +%s)
     local run="study-$name"
     "$BIN/autombpo-learner" "$@" --run "$run" --zenoh-mode router --listen "$ENDPOINT" \
         >>"$OUT/logs/learner-$name.log" 2>&1 &
@@ -63,6 +66,7 @@ phase() {
         exit 1
     fi
     stop_all
+    printf '%s\t%s\n' "${name%%-*}" $(( $(date +%s) - started )) >>"$OUT/durations.tsv"
 }
 
 # Plain-MBPO runs into DIR (DIR/baseline.json when done), resumed where a run dir exists.
@@ -121,9 +125,16 @@ for p in $PHASES; do
             fi
             ;;
         report)
+            # The evaluation's report (it finds the training run through the controller), the
+            # grid's table and the summary, copied into docs/study/ as the study's record.
             "$BIN/autombpo-learner" report "$OUT/eval" --out "$OUT/report"
-            python3 "$ROOT/scripts/study_grid.py" "$OUT/grid" "$OUT/train/baseline.json" >"$OUT/grid.md"
-            say "report: $OUT/report/summary.md, $OUT/grid.md"
+            python3 "$ROOT/scripts/study_grid.py" "$OUT/grid" "$OUT/train/baseline.json" >"$OUT/report/grid.md"
+            python3 "$ROOT/scripts/study_summary.py" "$OUT" >"$OUT/report/summary-study.json"
+            mkdir -p "$ROOT/docs/study"
+            cp "$OUT"/report/*.png "$OUT"/report/*.svg "$OUT/report/grid.md" "$ROOT/docs/study/"
+            cp "$OUT/report/summary.md" "$ROOT/docs/study/report.md"
+            cp "$OUT/report/summary-study.json" "$ROOT/docs/study/summary.json"
+            say "report: docs/study/ (summary.json, report.md, grid.md, plots)"
             ;;
         *) echo "study: unknown phase $p (grid baseline train eval report)" >&2; exit 1 ;;
     esac

@@ -67,6 +67,8 @@ pub async fn bench_act(
         controller: None,
         pretrained: None,
         resume: false,
+        // A fresh temporary dir per process.
+        force: true,
         seed: 0,
         max_payload: codec::DEFAULT_MAX_PAYLOAD,
         linger: Duration::from_secs(1),

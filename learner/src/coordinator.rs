@@ -276,6 +276,13 @@ impl Coordinator {
         }
     }
 
+    /// A refused submission's episode runs again (a new attempt), as an incomplete one does.
+    pub fn refused(&mut self, episode: u64, attempt: u64) {
+        if matches!(self.slots.get(&episode), Some(Slot::Running { attempt: a, .. }) if *a == attempt) {
+            self.slots.insert(episode, Slot::Pending);
+        }
+    }
+
     /// Restores counted episodes of the current stage from disk (resume).
     pub fn restore(&mut self, trajectories: Vec<Trajectory>) -> usize {
         let mut restored = 0;

@@ -27,6 +27,11 @@ pub enum Error {
          (or pass --baseline FILE)"
     )]
     MissingBaseline { path: PathBuf, preset: String, dir: PathBuf },
+    #[error(
+        "{dir} already holds a run (state.json): continue it with --resume, or start over in it with --force \
+         (its trajectories, stages and checkpoints are overwritten), or choose a new --run-dir"
+    )]
+    RunExists { dir: PathBuf },
     #[error("{0}")]
     Usage(String),
 }

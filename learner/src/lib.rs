@@ -12,6 +12,7 @@ pub mod report;
 pub mod ror;
 pub mod server;
 pub mod store;
+pub mod validate;
 
 pub use error::{Error, Result};
 pub use server::{run, LearnerSettings};

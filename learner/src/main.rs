@@ -170,6 +170,10 @@ struct RunArgs {
     /// Seconds to keep answering "finished" after the run ends.
     #[arg(long, default_value_t = 5)]
     linger_secs: u64,
+    /// Start over in a run dir that already holds a run, overwriting it (without it, such a
+    /// dir is refused: continue it with --resume).
+    #[arg(long)]
+    force: bool,
     /// libtorch threads for the hyper-controller (one is enough for its small networks).
     #[arg(long, default_value_t = 1)]
     threads: usize,
@@ -191,6 +195,7 @@ impl RunArgs {
             controller: None,
             pretrained: None,
             resume: false,
+            force: self.force,
             seed: self.seed,
             max_payload: self.max_payload,
             linger: Duration::from_secs(self.linger_secs),

@@ -46,6 +46,8 @@ pub struct LearnerSettings {
     /// Controllers of an earlier run that lead this run's and are not trained (staged scheme).
     pub pretrained: Option<Pretrained>,
     pub resume: bool,
+    /// Start over in a run dir that already holds a run (refused without it).
+    pub force: bool,
     pub seed: u64,
     pub max_payload: usize,
     /// How long to keep answering `Finished` after the run ends.
@@ -82,6 +84,8 @@ struct Shared {
     run_state: RunState,
     workers: BTreeSet<String>,
     stage_running: bool,
+    /// Submitted trajectories refused for a value no sane worker sends.
+    refused_submissions: u64,
 }
 
 struct Ctx {
@@ -120,7 +124,15 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
 
     let mut controller = HyperController::new(&config.hyper, &config.learner, settings.seed)?;
     info!(state_dims = ?controller.state_dims(), heads = ?controller.heads(), "hyper-controller built");
-    let mut run_state = if settings.resume { dir.read_state()?.unwrap_or_default() } else { RunState::default() };
+    let stored = dir.read_state()?;
+    if stored.is_some() && !settings.resume && !settings.force {
+        return Err(Error::RunExists { dir: settings.run_dir.clone() });
+    }
+    if settings.resume && stored.as_ref().is_some_and(|s| s.finished) {
+        info!(dir = %settings.run_dir.display(), "the run is finished: nothing to resume");
+        return Ok(());
+    }
+    let mut run_state = if settings.resume { stored.unwrap_or_default() } else { RunState::default() };
     run_state.run = settings.run.clone();
     run_state.seed = settings.seed;
     if settings.resume && dir.checkpoint("current").exists() {
@@ -195,6 +207,7 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
             run_state,
             workers: BTreeSet::new(),
             stage_running: false,
+            refused_submissions: 0,
         }),
         policy: policy_tx,
         session: session.clone(),
@@ -441,6 +454,18 @@ async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
         Verdict::Duplicate => SubmitStatus::Duplicate,
         Verdict::Stale => SubmitStatus::Stale,
         Verdict::Count | Verdict::Incomplete => {
+            if let Err(why) = crate::validate::check_trajectory(&ctx.settings.config, &trajectory) {
+                {
+                    let mut shared = lock(ctx);
+                    shared.refused_submissions += 1;
+                    shared.coordinator.refused(trajectory.episode, trajectory.attempt);
+                }
+                return reply_error(
+                    &query,
+                    ErrorCode::InvalidArgument,
+                    format!("episode {} refused, not stored (it runs again): {why}", trajectory.episode),
+                );
+            }
             if let Err(e) = ctx.dir.write_trajectory(&trajectory, &frame) {
                 // Not persisted, so not acknowledged: the worker keeps it and retries.
                 return reply_error(&query, ErrorCode::Unavailable, format!("could not persist the trajectory: {e}"));
@@ -851,6 +876,7 @@ async fn publish_status(ctx: &Ctx) {
             .value("charts/episodes_running", running as f64)
             .value("charts/episodes_done", done as f64)
             .value("charts/workers_alive", shared.workers.len() as f64)
+            .value("charts/submissions_refused", shared.refused_submissions as f64)
             .value("charts/best_return", shared.run_state.best_return.unwrap_or(f64::NAN))
             .value("charts/policy_version", shared.run_state.policy_version as f64)
             .tag("finished", shared.coordinator.is_finished().to_string())

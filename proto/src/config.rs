@@ -750,15 +750,17 @@ fn pybullet(c: &mut RunConfig, env: &str, entropy: f32, model: [f32; 2], value: 
 /// problem is scaled to a 200-step epoch, a fifth of the paper's: exploration (5 epochs), τ and
 /// the rollout cadence (8 a epoch), plain MBPO's model-training interval (4 a epoch), the
 /// rollout batch, the policy-shift window (5 epochs); the networks are narrower, the runs
-/// shorter, the hyper-episodes fewer. Feature ranges are Pendulum's.
+/// shorter, the hyper-episodes fewer. Six epochs: plain MBPO reaches Pendulum's ceiling
+/// (about −150) near 2400 real steps, so a run of 2200 ends while the schedule still decides
+/// its return. Feature ranges are Pendulum's (the model loss as measured in such a run).
 fn study_pendulum(c: &mut RunConfig) {
-    pybullet(c, "Pendulum-v1", -1.0, [0.0, 0.1], [0.0, 100.0], [0.0, 10.0]);
+    pybullet(c, "Pendulum-v1", -1.0, [0.0, 0.2], [0.0, 100.0], [0.0, 10.0]);
     c.hyper.return_range = [-1600.0, 0.0];
     c.sac.hidden = vec![64, 64];
     c.model.hidden = 64;
     c.mbpo.epoch_length = 200;
-    c.mbpo.n_epochs = 10;
-    c.mbpo.eval_epochs = 10;
+    c.mbpo.n_epochs = 6;
+    c.mbpo.eval_epochs = 6;
     c.mbpo.init_exploration_steps = 1000;
     c.mbpo.real_buffer_capacity = 20_000;
     c.mbpo.rollout_every = 25;

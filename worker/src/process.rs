@@ -391,6 +391,10 @@ fn submit_until_acked(ctx: &Ctx, trajectory: Trajectory) {
                 warn!(episode, %reply, "the learner does not know this episode; dropping the trajectory");
                 return;
             }
+            Err(QueryError::Refused { reply, .. }) if reply.code == ErrorCode::InvalidArgument => {
+                warn!(episode, %reply, "the learner refused the trajectory's values; dropping it");
+                return;
+            }
             Err(e) => warn!(episode, error = %e, "submission not acknowledged; retrying"),
         }
         if stopped(ctx) {

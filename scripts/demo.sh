@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
-# The main job on one machine: the learner (as the Zenoh router, on loopback),
-# one env server and one worker on the `smoke` preset, with a live view.
-# Makes the reward baseline first when there is none; an interrupted run
-# (Ctrl-C) is resumed by running this again. Set RUN_DIR, PORT or PRESET to change them.
+# The main job on one machine: the learner (as the Zenoh router, on loopback), one env server
+# and one worker with two slots, with a live view, on a slice of the study problem
+# (`study-pendulum`): plain MBPO once (the reward baseline, whose return rises from about
+# −1300 to a few hundred), then AutoMBPO's PPO over 4 hyper-episodes in 2 stages. `make study`
+# is the whole of it. An interrupted run (Ctrl-C) is resumed by running this again. Set
+# RUN_DIR, PORT, PRESET (e.g. smoke), DEMO_EPISODES or DEMO_BASELINE_RUNS to change them.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-PRESET="${PRESET:-smoke}"
+PRESET="${PRESET:-study-pendulum}"
+EPISODES="${DEMO_EPISODES:-4}"
+BASELINE_RUNS="${DEMO_BASELINE_RUNS:-1}"
 RUN="${RUN:-demo}"
 RUN_DIR="${RUN_DIR:-$ROOT/runs/demo}"
 PORT="${PORT:-7447}"
@@ -35,7 +39,8 @@ phase() {
     wait_for_port "$PORT" 100 "demo: the learner did not open $ENDPOINT (see $LOGS)"
     "$ROOT/.venv/bin/autombpo-env-server" --connect "$ENDPOINT" --mode client --id "demo-env" >"$LOGS/env-$name.log" 2>&1 &
     pids+=($!)
-    "$BIN/autombpo-worker" --run "$RUN" --id demo-worker --connect "$ENDPOINT" --zenoh-mode client >"$LOGS/worker-$name.log" 2>&1 &
+    "$BIN/autombpo-worker" --run "$RUN" --id demo-worker --connect "$ENDPOINT" --zenoh-mode client \
+        --slots 2 --threads 2 >"$LOGS/worker-$name.log" 2>&1 &
     pids+=($!)
     "$BIN/autombpo-monitor" --run "$RUN" --connect "$ENDPOINT" --zenoh-mode client --until-learner-exits || true
     if ! wait "$learner"; then
@@ -49,8 +54,10 @@ phase() {
 start=$(date +%s)
 if [ ! -f "$RUN_DIR/baseline.json" ]; then
     echo "demo: no baseline yet: plain MBPO on $PRESET first"
-    phase baseline baseline --preset "$PRESET" --run-dir "$RUN_DIR"
+    phase baseline baseline --preset "$PRESET" --run-dir "$RUN_DIR" --runs "$BASELINE_RUNS" \
+        $([ -f "$RUN_DIR/baseline/state.json" ] && echo --resume)
 fi
+slice=(--set "learner.total_episodes=$EPISODES" --set "learner.episodes_per_stage=$(( (EPISODES + 1) / 2 ))")
 if [ -f "$RUN_DIR/state.json" ] && grep -q '"finished": false' "$RUN_DIR/state.json"; then
     echo "demo: resuming the run in $RUN_DIR"
     phase train train --resume "$RUN_DIR"
@@ -61,9 +68,9 @@ elif [ -f "$RUN_DIR/state.json" ]; then
     cp "$RUN_DIR/baseline.json" "$fresh/baseline.json"
     RUN_DIR="$fresh"
     LOGS="$fresh/logs"
-    phase train train --preset "$PRESET" --run-dir "$RUN_DIR"
+    phase train train --preset "$PRESET" --run-dir "$RUN_DIR" "${slice[@]}"
 else
-    phase train train --preset "$PRESET" --run-dir "$RUN_DIR"
+    phase train train --preset "$PRESET" --run-dir "$RUN_DIR" "${slice[@]}"
 fi
 
 echo
@@ -81,3 +88,6 @@ print(f"  checkpoints: {sorted(p.name for p in (run / 'checkpoints').iterdir())}
 PY
 "$BIN/autombpo-learner" report "$RUN_DIR"
 echo "demo: open $RUN_DIR/report/summary.md for the plots"
+echo "demo: this was a slice; \`make study\` (hours, resumable) runs the whole study: a headroom grid of fixed" \
+    "schedules, PPO over 60 hyper-episodes, then the best controller against MBPO on 8 held-out seeds" \
+    "(Welch's t-test); its last result is docs/study/summary.json, its write-up docs/study/README.md"

@@ -17,7 +17,10 @@
 #   STUDY_EVAL_SEEDS  default 8
 #   STUDY_SLOTS       hyper-episodes at once (default 2), STUDY_THREADS libtorch threads (default 2)
 #
-# Results under study-results/ (run dirs and logs; commit only the small summaries).
+# Results under study-results/ (run dirs and logs; commit only the small summaries). The fixed
+# schedules' curves (grid cells and the baseline, a few kB each) are also kept in
+# docs/study/record/ beside the resolved config they were run with, and a study on a fresh
+# checkout with the same config starts from them instead of running them again.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -41,6 +44,32 @@ trap 'echo; echo "study: stopped; run it again to continue"; stop_all; exit 130'
 trap stop_all EXIT
 
 say() { echo "study: $*"; echo "$(date -u +%FT%TZ) $*" >>"$OUT/progress.log"; }
+
+RECORD="$ROOT/docs/study/record"
+# Where a recorded curve file lives in study-results/.
+recorded_path() {
+    case "$1" in
+        grid-*) echo "$OUT/grid/${1#grid-}/baseline.json" ;;
+        baseline) echo "$OUT/train/baseline.json" ;;
+    esac
+}
+"$BIN/autombpo-learner" config --preset "$PRESET" >"$OUT/config.toml"
+mkdir -p "$RECORD"
+if [ -f "$RECORD/config.toml" ] && ! cmp -s "$RECORD/config.toml" "$OUT/config.toml"; then
+    say "docs/study/record/ holds runs of another config: starting a new record"
+    rm -f "$RECORD"/*.json
+fi
+cp "$OUT/config.toml" "$RECORD/config.toml"
+for file in "$RECORD"/*.json; do
+    [ -e "$file" ] || continue
+    name="$(basename "$file" .json)"
+    target="$(recorded_path "$name")"
+    if [ -n "$target" ] && [ ! -f "$target" ]; then
+        mkdir -p "$(dirname "$target")"
+        cp "$file" "$target"
+        say "$name: restored from docs/study/record/"
+    fi
+done
 
 # One learner run (its arguments) with an env server and a worker, watched by the monitor; its
 # wall time is added to durations.tsv (the summary's hours).
@@ -74,6 +103,7 @@ fixed_runs() {
     local name="$1" dir="$2" runs="$3"; shift 3
     if [ -f "$dir/baseline.json" ]; then
         say "$name: done"
+        [ -f "$RECORD/$name.json" ] || cp "$dir/baseline.json" "$RECORD/$name.json"
         return
     fi
     local resume=()
@@ -81,6 +111,7 @@ fixed_runs() {
     say "$name: $runs run(s) ${resume[*]}"
     phase "$name" baseline --preset "$PRESET" --runs "$runs" --run-dir "$dir" \
         --set mbpo.checkpoint_every=1 "$@" "${resume[@]}"
+    cp "$dir/baseline.json" "$RECORD/$name.json"
 }
 
 for p in $PHASES; do

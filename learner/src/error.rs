@@ -32,6 +32,8 @@ pub enum Error {
          (its trajectories, stages and checkpoints are overwritten), or choose a new --run-dir"
     )]
     RunExists { dir: PathBuf },
+    #[error("could not serialise {what}: {message}")]
+    Serialize { what: &'static str, message: String },
     #[error("{0}")]
     Usage(String),
 }
@@ -39,6 +41,10 @@ pub enum Error {
 impl Error {
     pub fn io(path: &Path, source: std::io::Error) -> Self {
         Error::Io { path: path.to_path_buf(), source }
+    }
+
+    pub fn serialize(what: &'static str, err: impl std::fmt::Display) -> Self {
+        Error::Serialize { what, message: err.to_string() }
     }
 
     pub fn zenoh(err: impl std::fmt::Display) -> Self {

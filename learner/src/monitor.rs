@@ -60,8 +60,7 @@ pub async fn run(settings: MonitorSettings, shutdown: CancellationToken) -> Resu
     let keys = RunKeys::new(&settings.run)?;
     let session = open_session(&settings.zenoh).await?;
     let metrics = session.declare_subscriber(keys.metrics_all()).await.map_err(Error::zenoh)?;
-    let alive_key = format!("autombpo/{}/alive/**", keys.run());
-    let alive = session.liveliness().declare_subscriber(alive_key).history(true).await.map_err(Error::zenoh)?;
+    let alive = session.liveliness().declare_subscriber(keys.alive_any()).history(true).await.map_err(Error::zenoh)?;
 
     let multi = MultiProgress::new();
     let learner_bar = multi.add(ProgressBar::new(1));

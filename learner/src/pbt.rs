@@ -100,18 +100,41 @@ impl Population {
         }
     }
 
-    /// A population saved by [`Population::to_json`], for `config`.
+    /// A population saved by [`Population::to_json`], for `config`; refused unless every
+    /// per-member and per-epoch table has the population's and the run's size, so no handler
+    /// can index out of bounds after a resume.
     pub fn from_json(text: &str, config: &RunConfig) -> Result<Self> {
         let mut p: Population = serde_json::from_str(text).map_err(|e| Error::Corrupt(format!("pbt state: {e}")))?;
         if p.initial.len() != config.pbt.population as usize || p.n_epochs != config.mbpo.n_epochs {
             return Err(Error::Corrupt("pbt state is for another population size or run length".into()));
         }
+        p.check().map_err(|why| Error::Corrupt(format!("pbt state: {why}")))?;
         p.config = Some(config.clone());
         Ok(p)
     }
 
-    pub fn to_json(&self) -> String {
-        serde_json::to_string_pretty(self).unwrap_or_default()
+    fn check(&self) -> std::result::Result<(), String> {
+        let (members, epochs) = (self.initial.len(), self.n_epochs as usize);
+        if self.knobs.len() != members {
+            return Err(format!("{} current knob sets for {members} members", self.knobs.len()));
+        }
+        if self.reports.len() != members || self.reports.iter().any(|r| r.len() != epochs) {
+            return Err(format!("the reports are not {members} members × {epochs} epochs"));
+        }
+        if self.reports.iter().flatten().flatten().any(|r| !r.eval_return.is_finite()) {
+            return Err("a reported return is not finite".into());
+        }
+        if let Some((epoch, d)) = self.decisions.iter().find(|(e, d)| **e as usize >= epochs || d.len() != members) {
+            return Err(format!("the decision of epoch {epoch} has {} members or is beyond the run", d.len()));
+        }
+        if let Some(e) = self.events.iter().find(|e| e.member as usize >= members || e.epoch as usize >= epochs) {
+            return Err(format!("an event names member {} at epoch {}", e.member, e.epoch));
+        }
+        Ok(())
+    }
+
+    pub fn to_json(&self) -> Result<String> {
+        serde_json::to_string_pretty(self).map_err(|e| Error::serialize("the pbt state", e))
     }
 
     pub fn members(&self) -> usize {
@@ -463,14 +486,32 @@ mod tests {
         report(&mut p, 0, 0, 1.0);
         report(&mut p, 1, 0, 5.0);
         let third = report(&mut p, 2, 0, 3.0);
-        let mut back = Population::from_json(&p.to_json(), &c).unwrap();
+        let mut back = Population::from_json(&p.to_json().unwrap(), &c).unwrap();
         assert_eq!(report(&mut back, 2, 0, 3.0), third);
         let PbtReply::Go { action, knobs, .. } = report(&mut back, 0, 0, 1.0) else { panic!() };
         assert_eq!(action, PbtAction::Exploit { from: 1 });
         let again = back.report(&PbtReport { episode: 0, attempt: 99, epoch: 0, eval_return: 2.0 }).unwrap();
         assert_eq!(again, PbtReply::Go { epoch: 0, action: PbtAction::Continue, knobs });
         assert_eq!(back.curves()[1], vec![5.0]);
-        assert!(Population::from_json(&p.to_json(), &config(4)).is_err());
+        assert!(Population::from_json(&p.to_json().unwrap(), &config(4)).is_err());
+        // A state whose tables do not fit the population is refused, naming what is wrong.
+        let spoiled = |spoil: &dyn Fn(&mut serde_json::Value)| {
+            let mut v: serde_json::Value = serde_json::from_str(&p.to_json().unwrap()).unwrap();
+            spoil(&mut v);
+            match Population::from_json(&v.to_string(), &c) {
+                Err(Error::Corrupt(why)) => why,
+                other => panic!("{other:?}"),
+            }
+        };
+        assert!(spoiled(&|v| drop(v["knobs"].as_array_mut().unwrap().pop())).contains("knob sets"));
+        assert!(spoiled(&|v| drop(v["reports"].as_array_mut().unwrap().pop())).contains("reports"));
+        assert!(spoiled(&|v| drop(v["reports"][0].as_array_mut().unwrap().pop())).contains("reports"));
+        let stray_event = |v: &mut serde_json::Value| {
+            let knobs = v["initial"][0].clone();
+            let event = serde_json::json!({"epoch": 0, "member": 99, "action": "Continue", "knobs": knobs});
+            v["events"].as_array_mut().unwrap().push(event);
+        };
+        assert!(spoiled(&stray_event).contains("member 99"));
     }
 
     #[test]

@@ -168,10 +168,13 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
         Plan::Pbt { .. } => {
             let state_path = pbt_state_path(&dir);
             let population = match std::fs::read_to_string(&state_path) {
-                Ok(text) if settings.resume => Population::from_json(&text, &config)?,
+                Ok(text) if settings.resume => Population::from_json(&text, &config).map_err(|e| match e {
+                    Error::Corrupt(why) => Error::Corrupt(format!("{}: {why}", state_path.display())),
+                    other => other,
+                })?,
                 _ => Population::new(&config, settings.seed),
             };
-            write_atomic(&state_path, population.to_json().as_bytes())?;
+            write_atomic(&state_path, population.to_json()?.as_bytes())?;
             plan = Plan::Pbt { initial: population.initial_knobs().to_vec() };
             info!(members = population.members(), initial = ?population.initial_knobs(), "pbt population");
             Some(population)
@@ -515,7 +518,7 @@ async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
         let Some(population) = shared.population.as_mut() else { return not_pbt(&query) };
         // Only a decision changes what must survive a restart; a Wait is not worth a write.
         let outcome = population.report(&report).map(|reply| {
-            let state = matches!(reply, PbtReply::Go { .. }).then(|| population.to_json());
+            let state = matches!(reply, PbtReply::Go { .. }).then(|| population.to_json()).transpose();
             (reply, state)
         });
         let (pending, running, _) = shared.coordinator.counts();
@@ -530,7 +533,8 @@ async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
         outcome
     };
     match outcome {
-        Ok((reply, state)) => {
+        Ok((_, Err(e))) => reply_error(&query, ErrorCode::Internal, e.to_string()),
+        Ok((reply, Ok(state))) => {
             if let Some(state) = state {
                 // Decisions are persisted before any member acts on them.
                 if let Err(e) = write_atomic(&pbt_state_path(&ctx.dir), state.as_bytes()) {
@@ -826,7 +830,8 @@ fn write_eval(ctx: &Ctx, trajectories: &[&Trajectory]) -> Result<()> {
         "fixed_runs": curves(RunMode::Fixed),
     });
     let path = ctx.dir.root().join("eval.json");
-    crate::store::write_atomic(&path, serde_json::to_string_pretty(&report).unwrap_or_default().as_bytes())?;
+    let text = serde_json::to_string_pretty(&report).map_err(|e| Error::serialize("eval.json", e))?;
+    crate::store::write_atomic(&path, text.as_bytes())?;
     info!(path = %path.display(), "evaluation curves written");
     Ok(())
 }
@@ -852,7 +857,8 @@ fn write_pbt(ctx: &Ctx, trajectories: &[&Trajectory]) -> Result<()> {
         })
     };
     let path = ctx.dir.root().join("pbt.json");
-    write_atomic(&path, serde_json::to_string_pretty(&report).unwrap_or_default().as_bytes())?;
+    let text = serde_json::to_string_pretty(&report).map_err(|e| Error::serialize("pbt.json", e))?;
+    write_atomic(&path, text.as_bytes())?;
     info!(path = %path.display(), "pbt curves written");
     Ok(())
 }

@@ -109,6 +109,11 @@ impl RunKeys {
         format!("{ROOT}/{}/alive/{}/*", self.run, role.as_str())
     }
 
+    /// Liveliness tokens of every process of the run, whatever its role.
+    pub fn alive_any(&self) -> String {
+        format!("{ROOT}/{}/alive/**", self.run)
+    }
+
     /// The id in a liveliness key of this run and `role`.
     pub fn id_from_alive<'a>(&self, role: Role, key: &'a str) -> Option<&'a str> {
         let prefix = format!("{ROOT}/{}/alive/{}/", self.run, role.as_str());
@@ -169,6 +174,7 @@ mod tests {
         assert_eq!(keys.act(), "autombpo/demo/learner/act");
         assert_eq!(keys.alive(Role::Worker, "w1"), "autombpo/demo/alive/worker/w1");
         assert_eq!(keys.id_from_alive(Role::Worker, "autombpo/demo/alive/worker/w1"), Some("w1"));
+        assert_eq!(keys.alive_any(), "autombpo/demo/alive/**");
         assert_eq!(keys.id_from_alive(Role::Worker, "autombpo/other/alive/worker/w1"), None);
         assert_eq!(env::step_many("s1"), "autombpo/env/s1/step_many");
         assert_eq!(env::server_from_alive(&env::alive("s1")), Some("s1"));

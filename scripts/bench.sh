@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# make bench: every figure of DESIGN.md §8 measured on this machine in one run, each side by
+# make bench: every figure of docs/ARCHITECTURE.md §8 measured on this machine in one run, each side by
 # side with its peer (interleaved where a figure has rounds), then the `make bench` section of
 # BENCHMARKS.md rewritten from the raw JSON lines (kept in bench-results/<time>.jsonl).
 # BENCH_THREADS (default 1) is the thread count both sides of every figure get.

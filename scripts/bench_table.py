@@ -71,7 +71,7 @@ def main():
             text = f"{us:.0f} µs" if us <= 160 else f"**{us:.0f} µs** (above)"
             flags = f", server `{r['server_flags']}`" if r.get("server_flags") else ""
             rows.append((f"bare query/reply to the env server ({r['env']} session{flags}, 4-byte status)", text, "-", "-",
-                         "115–160 µs (DESIGN §8)", f"`autombpo-worker bench-env --rounds {r['rounds']}`"))
+                         "115–160 µs (docs/ARCHITECTURE.md §8)", f"`autombpo-worker bench-env --rounds {r['rounds']}`"))
     for r in lines:
         if r.get("figure") == "learner_act_latency":
             ok = r["p99_ms"] < 5.0

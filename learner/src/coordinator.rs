@@ -114,7 +114,7 @@ impl Coordinator {
         self.finished
     }
 
-    /// ε of a stage: max(0, 1 − stage / epsilon_stages), 0 when disabled (DESIGN.md §6).
+    /// ε of a stage: max(0, 1 − stage / epsilon_stages), 0 when disabled (docs/ARCHITECTURE.md §6).
     /// RoR never explores less than `ror_min_epsilon` (see `ror.rs`).
     pub fn epsilon_for(config: &RunConfig, stage: u32) -> f32 {
         let stages = config.learner.epsilon_stages;

@@ -127,7 +127,7 @@ enum Command {
 #[derive(Args)]
 struct ConfigArgs {
     /// Preset: paper-hopper, paper-ant, paper-humanoid, paper-hopperbullet, paper-walker2dbullet,
-    /// paper-halfcheetahbullet or smoke.
+    /// paper-halfcheetahbullet, study-pendulum or smoke.
     #[arg(long, default_value = "smoke")]
     preset: String,
     /// TOML file of config overrides.

@@ -1,5 +1,5 @@
 //! Live view of a run from any machine: subscribes to the run's metrics and
-//! liveliness tokens over Zenoh (DESIGN.md §2) and shows the learner's stage
+//! liveliness tokens over Zenoh (docs/ARCHITECTURE.md §2) and shows the learner's stage
 //! and one line per worker.
 
 use std::collections::BTreeMap;

@@ -1,5 +1,5 @@
 //! The learner process: Zenoh queryables for assign / act / submit, worker
-//! liveliness tracking, stage-end PPO updates and checkpoints (DESIGN.md §2, §6).
+//! liveliness tracking, stage-end PPO updates and checkpoints (docs/ARCHITECTURE.md §2, §6).
 //!
 //! The controller lives on one policy thread: act queries that arrive together
 //! are answered from one forward pass, and PPO updates run between stages on

@@ -1,4 +1,4 @@
-//! Run configuration shared by learner and workers (DESIGN.md §4–7).
+//! Run configuration shared by learner and workers (docs/ARCHITECTURE.md §4–7).
 //!
 //! One serde struct per component, defaults in one place (the `paper_hopper`
 //! numbers are the defaults), one `preset` constructor per published setting.
@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ConfigError, Result};
 
-/// Hyperparameters the hyper-controller can schedule (DESIGN.md §1).
+/// Hyperparameters the hyper-controller can schedule (docs/ARCHITECTURE.md §1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Knob {
@@ -58,7 +58,7 @@ pub struct EnvConfig {
     pub eval_episodes: u32,
 }
 
-/// The MBPO loop around SAC and the model (DESIGN.md §4).
+/// The MBPO loop around SAC and the model (docs/ARCHITECTURE.md §4).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MbpoConfig {
@@ -66,7 +66,7 @@ pub struct MbpoConfig {
     pub epoch_length: u32,
     /// Epochs in one training run (one hyper-MDP episode).
     pub n_epochs: u32,
-    /// Epochs of an evaluation run (`eval` mode, DESIGN.md §6).
+    /// Epochs of an evaluation run (`eval` mode, docs/ARCHITECTURE.md §6).
     pub eval_epochs: u32,
     /// Uniform-random exploration steps before the first epoch.
     pub init_exploration_steps: u32,
@@ -80,10 +80,10 @@ pub struct MbpoConfig {
     pub model_pool_epochs: u32,
     /// Plain MBPO only: real steps between model trainings.
     pub fixed_model_train_every: u32,
-    /// Plain MBPO schedule (fixed mode).
     /// Plain-MBPO runs store a snapshot of the whole worker state every this many epochs, and
     /// a re-assigned run resumes from its newest one (0: never; for long runs).
     pub checkpoint_every: u32,
+    /// Plain MBPO's schedule (fixed mode), and the knobs no controller schedules.
     pub fixed: FixedSchedule,
 }
 
@@ -117,7 +117,7 @@ impl FixedSchedule {
     }
 }
 
-/// Soft Actor-Critic (DESIGN.md §4).
+/// Soft Actor-Critic (docs/ARCHITECTURE.md §4).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SacConfig {
@@ -131,7 +131,7 @@ pub struct SacConfig {
     pub init_alpha: f32,
 }
 
-/// Probabilistic ensemble dynamics model and its trainer (DESIGN.md §4).
+/// Probabilistic ensemble dynamics model and its trainer (docs/ARCHITECTURE.md §4).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
@@ -151,7 +151,7 @@ pub struct ModelConfig {
     pub max_train_epochs: u32,
 }
 
-/// Hyper-MDP (DESIGN.md §5): state features, their scaling, actions, rewards.
+/// Hyper-MDP (docs/ARCHITECTURE.md §5): state features, their scaling, actions, rewards.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct HyperConfig {
@@ -221,7 +221,7 @@ impl HyperConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Algorithm {
-    /// AutoMBPO's PPO (DESIGN.md §6).
+    /// AutoMBPO's PPO (docs/ARCHITECTURE.md §6).
     Ppo,
     /// RoR: value-based learning of the schedule (after Dong et al.), see `learner/src/ror.rs`.
     Ror,
@@ -238,7 +238,7 @@ pub enum ControllerInit {
     GlorotUniform,
 }
 
-/// PPO hyper-controller and run coordinator (DESIGN.md §6).
+/// PPO hyper-controller and run coordinator (docs/ARCHITECTURE.md §6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
@@ -495,7 +495,7 @@ pub const PRESETS: &[&str] = &[
 ];
 
 impl RunConfig {
-    /// The named preset (DESIGN.md §4–7), or [`ConfigError::UnknownPreset`].
+    /// The named preset (docs/ARCHITECTURE.md §4–7), or [`ConfigError::UnknownPreset`].
     pub fn preset(name: &str) -> Result<Self> {
         let mut c = RunConfig { preset: name.to_string(), ..RunConfig::default() };
         match name {

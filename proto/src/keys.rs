@@ -1,7 +1,7 @@
-//! The key-expression scheme, in one place (DESIGN.md §2).
+//! The key-expression scheme, in one place (docs/ARCHITECTURE.md §2).
 //!
 //! ```text
-//! autombpo/<run>/learner/{assign,act,submit}   learner queryables
+//! autombpo/<run>/learner/{assign,act,submit,pbt,snapshot}   learner queryables
 //! autombpo/<run>/metrics/<role>/<id>           JSON telemetry (put)
 //! autombpo/<run>/alive/<role>/<id>             liveliness of learner and workers
 //! autombpo/env/<server>/{make,reset,step,step_many,close,status}

@@ -1,4 +1,4 @@
-//! Every message of the data flow in DESIGN.md §2, as serde types.
+//! Every message of the data flow in docs/ARCHITECTURE.md §2, as serde types.
 //!
 //! The byte layout is specified in `proto/WIRE.md`; [`crate::codec`] frames
 //! these bodies. Numeric arrays are [`F32s`]: contiguous little-endian `f32`.
@@ -140,7 +140,7 @@ impl std::fmt::Display for ErrorReply {
 
 // ---- learner: assignments -------------------------------------------------
 
-/// What a hyper-episode is run for (DESIGN.md §6).
+/// What a hyper-episode is run for (docs/ARCHITECTURE.md §6).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum RunMode {
     /// Controller actions; the trajectory trains the controller.

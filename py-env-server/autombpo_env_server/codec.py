@@ -1,4 +1,4 @@
-"""The AutoMBPO wire format (proto/WIRE.md, format version 1) for the env-server messages.
+"""The AutoMBPO wire format (proto/WIRE.md, format version 2) for the env-server messages.
 
 A frame is ``u16 LE version | u16 LE kind | body``; the body is bincode 2 with fixed-width
 little-endian integers.  Every message is a dataclass whose layout is declared once, as a list

@@ -1,4 +1,4 @@
-"""Environment construction: the six paper environments (DESIGN.md §3) and plain gymnasium ids.
+"""Environment construction: the six paper environments (docs/ARCHITECTURE.md §3) and plain gymnasium ids.
 
 ``make_env`` returns a :class:`ServedEnv`, the small state machine the server drives: it owns
 the gymnasium env, converts observations to float32, remembers whether the episode needs a
@@ -45,7 +45,7 @@ class EnvError(Exception):
 
 @dataclass(frozen=True)
 class PaperEnv:
-    """One row of DESIGN.md §3."""
+    """One row of docs/ARCHITECTURE.md §3."""
 
     name: str
     base_id: str

@@ -99,7 +99,7 @@ def test_bullet_reward_is_the_paper_formula_from_simulator_state(envs, name):
 
 
 def rust_bullet_walker_terminated(next_obs: np.ndarray) -> bool:
-    """The worker's termination function for the PyBullet walkers (DESIGN.md §3), in float32 as
+    """The worker's termination function for the PyBullet walkers (docs/ARCHITECTURE.md §3), in float32 as
     the Rust side computes it."""
     height = np.float32(next_obs[0]) + np.float32(1.25)
     return not (height > np.float32(0.8) and abs(np.float32(next_obs[7])) < np.float32(1.0))

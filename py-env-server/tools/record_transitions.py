@@ -63,7 +63,7 @@ def styles_for(name: str) -> list[str]:
 
 
 def terminated_by_known_rules(name: str, o: np.ndarray) -> bool:
-    """The termination functions of DESIGN.md §3, as the worker writes them (a self-check)."""
+    """The termination functions of docs/ARCHITECTURE.md §3, as the worker writes them (a self-check)."""
     finite = bool(np.isfinite(o).all())
     if name == "Hopper":
         return not (finite and np.all(np.abs(o[1:]) < 100) and o[0] > 0.7 and abs(o[1]) < 0.2)

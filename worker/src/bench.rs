@@ -1,4 +1,4 @@
-//! Timings of the MBPO core's hot loops (DESIGN.md §8): one SAC update, one ensemble training
+//! Timings of the MBPO core's hot loops (docs/ARCHITECTURE.md §8): one SAC update, one ensemble training
 //! step, one model rollout. Each figure warms up, then times `iters` operations and prints one
 //! JSON line `{"figure", "ms_per_op", "ops_per_sec", <shapes>, "threads", "device"}`.
 //! Defaults are the Hopper shapes; `worker/tests/bench_peer/mbrl_peer.py` times mbrl-lib at the

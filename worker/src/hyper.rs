@@ -1,5 +1,5 @@
 //! The worker's side of the hyper-MDP (Lai et al. 2021, §4.1 and Appendix C;
-//! DESIGN.md §5): every τ real steps build the hyper-state, ask the learner for
+//! docs/ARCHITECTURE.md §5): every τ real steps build the hyper-state, ask the learner for
 //! a hyper-action, apply it to the MBPO knobs and record the hyper-step.
 //!
 //! State features, in order: training progress N_real (optional), model loss

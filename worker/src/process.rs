@@ -1,4 +1,4 @@
-//! The worker process (DESIGN.md §2): join a run, take hyper-episodes from the
+//! The worker process (docs/ARCHITECTURE.md §2): join a run, take hyper-episodes from the
 //! learner, run each as a whole MBPO instance against remote env servers, and
 //! submit the trajectory until the learner acknowledges it.
 //!

@@ -38,7 +38,7 @@ const EVAL_STEP_CAP: u32 = 100_000;
 /// `max_path_length` in the MBPO and AutoMBPO code (every served env also truncates there).
 pub const MAX_PATH_LENGTH: usize = 1000;
 
-/// The knobs a scheduler sets (DESIGN.md §1).
+/// The knobs a scheduler sets (docs/ARCHITECTURE.md §1).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Knobs {
     /// β: share of real transitions in each SAC batch, in (0, 1].

@@ -1,4 +1,4 @@
-"""Rust MBPO hot loops against mbrl-lib's, side by side, as ratios (DESIGN.md section 8).
+"""Rust MBPO hot loops against mbrl-lib's, side by side, as ratios (docs/ARCHITECTURE.md §8).
 
 Runs the Rust bench (``autombpo-worker bench``, or the test harness that calls the same code)
 and ``mbrl_peer.py`` alternately, ``--rounds`` times per figure, at the same shapes and thread

@@ -1,4 +1,4 @@
-"""One paper-hopper MBPO epoch with mbrl-lib 0.2.0, end to end (DESIGN.md section 8).
+"""One paper-hopper MBPO epoch with mbrl-lib 0.2.0, end to end (docs/ARCHITECTURE.md §8).
 
 The peer of ``scripts/bench_epoch.sh``: the same epoch the Rust worker runs for the
 ``paper-hopper`` preset (``proto/src/config.rs``), with mbrl-lib's pieces on PyTorch, Hopper

@@ -106,12 +106,15 @@ mod tests {
         }
     }
 
+    /// What a refusal must name, and how to spoil a good trajectory.
+    type Case = (&'static str, fn(&mut Trajectory));
+
     #[test]
     fn every_non_finite_or_out_of_range_value_is_refused_with_its_place() {
         let config = RunConfig::preset("study-pendulum").unwrap();
         let good = trajectory(&config);
         assert_eq!(check_trajectory(&config, &good), Ok(()));
-        let cases: Vec<(&str, fn(&mut Trajectory))> = vec![
+        let cases: Vec<Case> = vec![
             ("reward", |t| t.steps[0].reward = f32::NAN),
             ("reward", |t| t.steps[0].reward = 1e9),
             ("log-prob", |t| t.steps[0].actions[0].logps[1] = 0.5),

@@ -68,7 +68,11 @@ def still_serving(live, witness) -> None:
 
 def test_status_and_token_key(live):
     st = live.client.status()
-    assert st == EnvStatusReply(server=live.server_id, envs_open=st.envs_open, max_envs=64)
+    assert (st.server, st.max_envs) == (live.server_id, 64) and st.envs_open >= 0
+    h = live.client.make("Pendulum-v1").handle
+    assert live.client.status() == EnvStatusReply(server=live.server_id, envs_open=st.envs_open + 1, max_envs=64)
+    live.client.close(h)
+    assert live.client.status().envs_open == st.envs_open
     replies = list(live.session.liveliness().get(keys.env_alive_key(live.server_id), timeout=5))
     assert [str(r.ok.key_expr) for r in replies if r.ok] == [f"autombpo/alive/env/{live.server_id}"]
 

@@ -174,6 +174,17 @@ pub fn wait_for_env_server(session: &zenoh::Session, id: &str, timeout: Duration
     wait_until(timeout, &format!("env server {id}"), || env_servers(session).iter().any(|s| s == id));
 }
 
+/// A test that cannot get what it needs from this machine (a tmpfs mount, network namespaces):
+/// under `CI=true` that is a failure, since CI's machine has them; elsewhere the test returns
+/// after saying so on stdout and stderr (`cargo test -- --nocapture` shows it).
+pub fn missing_capability(what: &str) {
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("CI=true and {what}: this test must run in CI");
+    }
+    println!("SKIPPED: {what}");
+    eprintln!("SKIPPED: {what}");
+}
+
 /// A run dir at `dir` holding a made-up smoke baseline, so `train` can start
 /// without first running `baseline` (the pipeline test covers that command).
 pub fn smoke_run_dir(dir: &Path) -> PathBuf {

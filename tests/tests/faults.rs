@@ -95,7 +95,7 @@ fn a_full_disk_is_reported_and_nothing_unpersisted_is_acknowledged() {
         .status()
         .is_ok_and(|s| s.success());
     if !mounted {
-        eprintln!("SKIPPED: cannot mount a tmpfs here (needs root)");
+        missing_capability("cannot mount a tmpfs here (needs root)");
         return;
     }
     let _mount = Mount(mount_point.clone());

@@ -71,7 +71,7 @@ fn a_smoke_run_completes_across_network_namespaces() {
     let tag = format!("am{}", std::process::id() % 100_000);
     let subnet = (std::process::id() % 200) as u8 + 20;
     let Some(_hosts) = Hosts::make(&tag, &["router", "worker", "env"], subnet) else {
-        eprintln!("SKIPPED: network namespaces cannot be made here (needs root and iproute2)");
+        missing_capability("network namespaces cannot be made here (needs root and iproute2)");
         return;
     };
     let router_ip = format!("10.77.{subnet}.1");

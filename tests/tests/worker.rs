@@ -27,6 +27,18 @@ struct State {
     handed_out: bool,
     acts: u32,
     submissions: Vec<Trajectory>,
+    /// What the stand-in's callbacks found wrong: a panic there would be lost on a Zenoh
+    /// thread, so each check lands here and the test thread asserts the list is empty.
+    violations: Vec<String>,
+}
+
+/// The stand-in's state once the worker is done, failing the test on any violation its
+/// callbacks recorded. Checked by hand once: expecting one state feature more than the worker
+/// sends makes `worker_runs_a_hyper_episode_and_applies_the_actions` fail here.
+fn settled(state: &Arc<Mutex<State>>) -> std::sync::MutexGuard<'_, State> {
+    let st = state.lock().unwrap();
+    assert!(st.violations.is_empty(), "the learner stand-in saw: {:?}", st.violations);
+    st
 }
 
 /// A learner stand-in on its own session, so it can go away and come back.
@@ -91,10 +103,20 @@ impl StandIn {
             .declare_queryable(keys.act())
             .callback(move |query| {
                 let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let request: ActRequest = decode(&bytes).expect("worker sends valid act requests");
-                assert_eq!(request.states.len(), config.hyper.controllers.len());
-                assert!(request.states.iter().enumerate().all(|(c, s)| s.len() == config.hyper.state_dim(c)));
-                s2.lock().unwrap().acts += 1;
+                let mut st = s2.lock().unwrap();
+                let request: ActRequest = match decode(&bytes) {
+                    Ok(r) => r,
+                    Err(e) => return st.violations.push(format!("an act request that does not decode: {e}")),
+                };
+                let dims: Vec<usize> = request.states.iter().map(|s| s.len()).collect();
+                let expected: Vec<usize> =
+                    (0..config.hyper.controllers.len()).map(|c| config.hyper.state_dim(c)).collect();
+                if dims != expected {
+                    st.violations
+                        .push(format!("hyper-step {}: state sizes {dims:?}, not {expected:?}", request.hyper_step));
+                }
+                st.acts += 1;
+                drop(st);
                 let answer = ActReply { actions: scripted_action(&config, request.hyper_step), policy_version: 5 };
                 reply(&query, codec::encode(&answer));
             })
@@ -104,7 +126,12 @@ impl StandIn {
             .declare_queryable(keys.submit())
             .callback(move |query| {
                 let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let request: SubmitRequest = decode(&bytes).expect("worker sends valid submissions");
+                let request: SubmitRequest = match decode(&bytes) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        return s3.lock().unwrap().violations.push(format!("a submission that does not decode: {e}"))
+                    }
+                };
                 let t = request.trajectory;
                 let ack = SubmitAck { episode: t.episode, attempt: t.attempt, status: SubmitStatus::Accepted };
                 s3.lock().unwrap().submissions.push(t);
@@ -194,7 +221,7 @@ fn worker_runs_a_hyper_episode_and_applies_the_actions() {
     assert!(status.success(), "worker failed:\n{}", worker.log_text());
     standin.stop();
 
-    let st = state.lock().unwrap();
+    let st = settled(&state);
     assert_eq!(st.submissions.len(), 1, "submitted once");
     let t = &st.submissions[0];
     let config = staged_smoke();
@@ -273,7 +300,7 @@ fn worker_survives_an_env_server_killed_mid_run() {
     servers[victim].kill();
     let status = worker.wait(Duration::from_secs(300)).unwrap_or_else(|| panic!("worker hung:\n{}", worker.log_text()));
     assert!(status.success(), "worker failed:\n{}", worker.log_text());
-    let st = state.lock().unwrap();
+    let st = settled(&state);
     assert_eq!(st.submissions.len(), 1);
     let t = &st.submissions[0];
     assert!(t.complete, "the run finished on the other server");
@@ -297,7 +324,7 @@ fn worker_waits_out_an_absent_learner_and_submits_once() {
     let _back = StandIn::start(&rig.hub_endpoint, run, state.clone());
     let status = worker.wait(Duration::from_secs(120)).unwrap_or_else(|| panic!("worker hung:\n{}", worker.log_text()));
     assert!(status.success(), "worker failed:\n{}", worker.log_text());
-    let st = state.lock().unwrap();
+    let st = settled(&state);
     assert_eq!(st.submissions.len(), 1, "acknowledged exactly once");
     let t = &st.submissions[0];
     assert!(t.complete);
@@ -318,7 +345,7 @@ fn sigterm_hands_in_an_incomplete_trajectory_and_exits_cleanly() {
     let status =
         worker.terminate(Duration::from_secs(60)).unwrap_or_else(|| panic!("worker hung:\n{}", worker.log_text()));
     assert!(status.success(), "SIGTERM exits 0:\n{}", worker.log_text());
-    let st = state.lock().unwrap();
+    let st = settled(&state);
     assert_eq!(st.submissions.len(), 1, "the stopped run is handed in");
     let t = &st.submissions[0];
     assert!(!t.complete, "and flagged incomplete");

@@ -67,25 +67,9 @@ for entry in $PRESETS; do
     else
         echo "bench-learning: $preset, $seeds run(s) x $EPOCHS epochs, in $dir"
     fi
-    run="bench-$preset"
-    "$BIN/autombpo-learner" baseline --preset "$preset" --runs "$seeds" --run-dir "$dir" --run "$run" \
-        --set "mbpo.n_epochs=$EPOCHS" --set mbpo.checkpoint_every=1 "${resume[@]}" \
-        --zenoh-mode router --listen "$ENDPOINT" >>"$logs/learner.log" 2>&1 &
-    learner=$!
-    pids+=("$learner")
-    wait_for_port "$PORT" 300 "bench-learning: the learner did not open $ENDPOINT"
-    autombpo-env-server --connect "$ENDPOINT" --mode client --id "bench-env" >>"$logs/env.log" 2>&1 &
-    pids+=($!)
-    "$BIN/autombpo-worker" --run "$run" --id bench-worker --connect "$ENDPOINT" --zenoh-mode client \
-        --threads "$THREADS" --slots "$SLOTS" >>"$logs/worker.log" 2>&1 &
-    pids+=($!)
-    "$BIN/autombpo-monitor" --run "$run" --connect "$ENDPOINT" --zenoh-mode client --until-learner-exits || true
-    if ! wait "$learner"; then
-        echo "bench-learning: the learner failed; its log:" >&2
-        tail -n 20 "$logs/learner.log" >&2
-        exit 1
-    fi
-    stop_all
+    local_run "$logs" baseline "bench-$preset" --threads "$THREADS" --slots "$SLOTS" -- \
+        baseline --preset "$preset" --runs "$seeds" --run-dir "$dir" \
+        --set "mbpo.n_epochs=$EPOCHS" --set mbpo.checkpoint_every=1 "${resume[@]}" || exit 1
 done
 
 table="$("$BIN/autombpo-learner" learning-report "${report_args[@]}" --reference reference/mbpo_curves.csv --out "$OUT")"

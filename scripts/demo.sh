@@ -30,25 +30,10 @@ trap interrupted INT TERM
 trap stop_all EXIT
 
 
-# One phase: the learner with the given arguments, plus an env server and a worker.
+# One phase: the learner with the given arguments, plus an env server and a worker (two slots).
 phase() {
     local name="$1"; shift
-    "$BIN/autombpo-learner" "$@" --run "$RUN" --zenoh-mode router --listen "$ENDPOINT" >"$LOGS/learner-$name.log" 2>&1 &
-    local learner=$!
-    pids+=("$learner")
-    wait_for_port "$PORT" 100 "demo: the learner did not open $ENDPOINT (see $LOGS)"
-    "$ROOT/.venv/bin/autombpo-env-server" --connect "$ENDPOINT" --mode client --id "demo-env" >"$LOGS/env-$name.log" 2>&1 &
-    pids+=($!)
-    "$BIN/autombpo-worker" --run "$RUN" --id demo-worker --connect "$ENDPOINT" --zenoh-mode client \
-        --slots 2 --threads 2 >"$LOGS/worker-$name.log" 2>&1 &
-    pids+=($!)
-    "$BIN/autombpo-monitor" --run "$RUN" --connect "$ENDPOINT" --zenoh-mode client --until-learner-exits || true
-    if ! wait "$learner"; then
-        echo "demo: the learner failed; its log:" >&2
-        tail -n 20 "$LOGS/learner-$name.log" >&2
-        exit 1
-    fi
-    stop_all
+    local_run "$LOGS" "$name" "$RUN" --slots 2 --threads 2 -- "$@" || exit 1
 }
 
 start=$(date +%s)

@@ -20,3 +20,34 @@ wait_for_port() {
     echo "$3" >&2
     exit 1
 }
+
+# local_run LOG_DIR TAG RUN [WORKER_FLAG ...] -- LEARNER_ARG ...: one learner (the Zenoh router
+# on $ENDPOINT, port $PORT, binaries in $BIN) running LEARNER_ARGs for run RUN, with one env
+# server (from $ROOT/.venv) and one worker (with WORKER_FLAGs) as its clients and the monitor
+# in the foreground until the learner exits. Logs: LOG_DIR/{learner,env,worker}-TAG.log.
+# Returns non-zero, after showing the learner's log tail, when the learner fails.
+local_run() {
+    local logs="$1" tag="$2" run="$3"; shift 3
+    local worker_flags=()
+    while [ "$#" -gt 0 ] && [ "$1" != "--" ]; do worker_flags+=("$1"); shift; done
+    [ "$#" -gt 0 ] && shift
+    "$BIN/autombpo-learner" "$@" --run "$run" --zenoh-mode router --listen "$ENDPOINT" \
+        >>"$logs/learner-$tag.log" 2>&1 &
+    local learner=$!
+    pids+=("$learner")
+    wait_for_port "$PORT" 300 "the learner did not open $ENDPOINT (see $logs/learner-$tag.log)"
+    "$ROOT/.venv/bin/autombpo-env-server" --connect "$ENDPOINT" --mode client --id "$run-env" \
+        >>"$logs/env-$tag.log" 2>&1 &
+    pids+=($!)
+    "$BIN/autombpo-worker" --run "$run" --id "$run-worker" --connect "$ENDPOINT" --zenoh-mode client \
+        "${worker_flags[@]}" >>"$logs/worker-$tag.log" 2>&1 &
+    pids+=($!)
+    "$BIN/autombpo-monitor" --run "$run" --connect "$ENDPOINT" --zenoh-mode client --until-learner-exits || true
+    if ! wait "$learner"; then
+        echo "the learner of $run failed; its log ($logs/learner-$tag.log):" >&2
+        tail -n 20 "$logs/learner-$tag.log" >&2
+        stop_all
+        return 1
+    fi
+    stop_all
+}

@@ -53,10 +53,14 @@ recorded_path() {
         baseline) echo "$OUT/train/baseline.json" ;;
     esac
 }
+# The fixed schedules' curves depend on the env and the MBPO core only, so the record is reused
+# while those sections of the resolved config are unchanged ([hyper], [learner] and [pbt] are
+# the controller's).
+fixed_part() { awk '/^\[/ { keep = ($1 !~ /^\[(hyper|learner|pbt)/) } keep' "$1"; }
 "$BIN/autombpo-learner" config --preset "$PRESET" >"$OUT/config.toml"
 mkdir -p "$RECORD"
-if [ -f "$RECORD/config.toml" ] && ! cmp -s "$RECORD/config.toml" "$OUT/config.toml"; then
-    say "docs/study/record/ holds runs of another config: starting a new record"
+if [ -f "$RECORD/config.toml" ] && ! cmp -s <(fixed_part "$RECORD/config.toml") <(fixed_part "$OUT/config.toml"); then
+    say "docs/study/record/ holds runs of another env or MBPO config: starting a new record"
     rm -f "$RECORD"/*.json
 fi
 cp "$OUT/config.toml" "$RECORD/config.toml"
@@ -77,24 +81,7 @@ phase() {
     local name="$1"; shift
     local started
     started=$(date +%s)
-    local run="study-$name"
-    "$BIN/autombpo-learner" "$@" --run "$run" --zenoh-mode router --listen "$ENDPOINT" \
-        >>"$OUT/logs/learner-$name.log" 2>&1 &
-    local learner=$!
-    pids+=("$learner")
-    wait_for_port "$PORT" 300 "study: the learner did not open $ENDPOINT (see $OUT/logs)"
-    autombpo-env-server --connect "$ENDPOINT" --mode client --id "study-env" >>"$OUT/logs/env-$name.log" 2>&1 &
-    pids+=($!)
-    "$BIN/autombpo-worker" --run "$run" --id study-worker --connect "$ENDPOINT" --zenoh-mode client \
-        --slots "$SLOTS" --threads "$THREADS" >>"$OUT/logs/worker-$name.log" 2>&1 &
-    pids+=($!)
-    "$BIN/autombpo-monitor" --run "$run" --connect "$ENDPOINT" --zenoh-mode client --until-learner-exits || true
-    if ! wait "$learner"; then
-        echo "study: the learner of $name failed; its log:" >&2
-        tail -n 20 "$OUT/logs/learner-$name.log" >&2
-        exit 1
-    fi
-    stop_all
+    local_run "$OUT/logs" "$name" "study-$name" --slots "$SLOTS" --threads "$THREADS" -- "$@" || exit 1
     printf '%s\t%s\n' "${name%%-*}" $(( $(date +%s) - started )) >>"$OUT/durations.tsv"
 }
 

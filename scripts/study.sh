@@ -146,12 +146,16 @@ for p in $PHASES; do
             # The evaluation's report (it finds the training run through the controller), the
             # grid's table and the summary, copied into docs/study/ as the study's record.
             "$BIN/autombpo-learner" report "$OUT/eval" --out "$OUT/report"
+            "$BIN/autombpo-learner" report "$OUT/train" --out "$OUT/report-training"
             python3 "$ROOT/scripts/study_grid.py" "$OUT/grid" "$OUT/train/baseline.json" >"$OUT/report/grid.md"
             python3 "$ROOT/scripts/study_summary.py" "$OUT" >"$OUT/report/summary-study.json"
             mkdir -p "$ROOT/docs/study"
             cp "$OUT"/report/*.png "$OUT"/report/*.svg "$OUT/report/grid.md" "$ROOT/docs/study/"
             cp "$OUT/report/summary.md" "$ROOT/docs/study/report.md"
             cp "$OUT/report/summary-study.json" "$ROOT/docs/study/summary.json"
+            mkdir -p "$ROOT/docs/study/training"
+            cp "$OUT"/report-training/*.png "$OUT"/report-training/*.svg "$OUT/report-training/summary.md" \
+                "$ROOT/docs/study/training/"
             say "report: docs/study/ (summary.json, report.md, grid.md, plots)"
             ;;
         *) echo "study: unknown phase $p (grid baseline train eval report)" >&2; exit 1 ;;

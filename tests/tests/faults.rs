@@ -14,27 +14,17 @@ use autombpo_proto::codec::decode_with_limit;
 use autombpo_proto::SubmitRequest;
 use autombpo_tests::*;
 
-fn strings(items: &[&str]) -> Vec<String> {
-    items.iter().map(|s| s.to_string()).collect()
-}
-
-fn learner(logs: &Path, run_dir: &Path, hub: &str, run: &str, extra: &[&str]) -> Proc {
+/// A smoke training run of one stage (2 episodes) in `run_dir`, on the harness's learner.
+fn smoke_learner(logs: &Path, run_dir: &Path, hub: &str, run: &str) -> Proc {
     smoke_run_dir(run_dir);
     let dir = run_dir.to_string_lossy().into_owned();
-    let mut args = strings(&["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir]);
-    args.extend(strings(&["--run", run, "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "2"]));
-    args.extend(strings(extra));
-    Proc::spawn("learner", &bin("autombpo-learner"), &args, logs)
-}
-
-fn worker(logs: &Path, id: &str, connect: &str, run: &str, slots: &str) -> Proc {
-    let args = strings(&["--run", run, "--id", id, "--connect", connect, "--zenoh-mode", "client", "--slots", slots]);
-    Proc::spawn(id, &bin("autombpo-worker"), &args, logs)
-}
-
-fn finish(proc: &mut Proc, timeout: Duration) {
-    let status = proc.wait(timeout).unwrap_or_else(|| panic!("{} hung:\n{}", proc.name, proc.log_text()));
-    assert!(status.success(), "{} failed:\n{}", proc.name, proc.log_text());
+    learner(
+        logs,
+        "learner",
+        &["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir],
+        hub,
+        run,
+    )
 }
 
 /// Complete persisted trajectories per episode.
@@ -65,11 +55,11 @@ fn a_killed_worker_s_episode_is_reassigned_and_the_stage_completes() {
     let hub = endpoint(port);
     let _env = spawn_env_server("envK", &hub, logs.path());
     let run_dir = logs.path().join("run");
-    let mut l = learner(logs.path(), &run_dir, &hub, "kw", &[]);
-    let mut victim = worker(logs.path(), "victim", &hub, "kw", "1");
+    let mut l = smoke_learner(logs.path(), &run_dir, &hub, "kw");
+    let mut victim = worker(logs.path(), "victim", &hub, "kw", 1);
     wait_until(Duration::from_secs(120), "the victim's first epoch", || victim.log_text().contains("epoch done"));
     victim.kill();
-    let mut rescuer = worker(logs.path(), "rescuer", &hub, "kw", "2");
+    let mut rescuer = worker(logs.path(), "rescuer", &hub, "kw", 2);
     finish(&mut rescuer, Duration::from_secs(300));
     finish(&mut l, Duration::from_secs(60));
     assert!(l.log_text().contains("worker left; its episodes go back to the queue"));
@@ -104,8 +94,8 @@ fn a_full_disk_is_reported_and_nothing_unpersisted_is_acknowledged() {
     let hub = endpoint(port);
     let _env = spawn_env_server("envD", &hub, logs.path());
     let run_dir = mount_point.join("run");
-    let mut l = learner(logs.path(), &run_dir, &hub, "df", &[]);
-    let mut w = worker(logs.path(), "wdisk", &hub, "df", "1");
+    let mut l = smoke_learner(logs.path(), &run_dir, &hub, "df");
+    let mut w = worker(logs.path(), "wdisk", &hub, "df", 1);
     wait_until(Duration::from_secs(60), "the learner's files", || run_dir.join("state.json").exists());
     // Fill what is left of the disk.
     let filler = mount_point.join("filler");
@@ -181,9 +171,9 @@ fn a_worker_cut_off_past_the_lease_reconnects_and_nothing_is_counted_twice() {
     let hub = endpoint(port);
     let _env = spawn_env_server("envN", &hub, logs.path());
     let run_dir = logs.path().join("run");
-    let mut l = learner(logs.path(), &run_dir, &hub, "nc", &[]);
+    let mut l = smoke_learner(logs.path(), &run_dir, &hub, "nc");
     let relay = Relay::start(port);
-    let mut w = worker(logs.path(), "wcut", &endpoint(relay.port), "nc", "1");
+    let mut w = worker(logs.path(), "wcut", &endpoint(relay.port), "nc", 1);
     wait_until(Duration::from_secs(120), "the worker's first epoch", || w.log_text().contains("epoch done"));
     relay.cut();
     // Longer than the default Zenoh lease (10 s): the learner sees the worker leave.

@@ -32,6 +32,11 @@ def machine() -> str:
 def main() -> None:
     out = Path(sys.argv[1])
     summary = json.loads((out / "report" / "summary.json").read_text())
+    # Paths relative to the repository, so the committed summary names no machine's folders.
+    root = out.resolve().parent
+    for key in ("run_dir", "training_run"):
+        if summary.get(key):
+            summary[key] = os.path.relpath(summary[key], root)
     seconds = {}
     durations = out / "durations.tsv"
     if durations.exists():

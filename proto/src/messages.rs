@@ -276,7 +276,8 @@ pub enum SubmitStatus {
     Accepted,
     /// Already counted earlier (a retried submit whose ack was lost).
     Duplicate,
-    /// The attempt was superseded (re-assigned); kept on disk, not counted.
+    /// The attempt was superseded (re-assigned): acknowledged so the worker stops retrying, not
+    /// counted, and not stored (unless it raced a counted submission of the same episode).
     Stale,
 }
 

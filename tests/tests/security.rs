@@ -1,7 +1,8 @@
 //! The deploy router config (TLS, user/password, access control) on loopback:
 //! a session without credentials cannot reach the learner's or env servers'
 //! queryables, one with them can, and a worker's credentials cannot serve
-//! learner keys.
+//! learner keys (each refusal beside the same query answered with the right credentials); the
+//! monitor role reads metrics and reaches no queryable.
 
 use std::collections::HashMap;
 use std::process::Command;
@@ -108,6 +109,34 @@ fn credentials_gate_every_queryable_and_roles_are_kept_apart() {
     std::thread::sleep(Duration::from_millis(500));
     let other_worker = c.client(Some("worker")).unwrap();
     assert!(!answered(&other_worker, &rogue_keys.act()), "a worker must not serve learner keys");
-    // And an env server's credentials cannot reach the learner.
+    // Positive control: the same query is answered once the learner serves that key.
+    let _served = serve(&learner, &rogue_keys.act());
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(answered(&other_worker, &rogue_keys.act()), "the learner's credentials serve learner keys");
+    // And an env server's credentials cannot reach the learner (a worker's can, above).
     assert!(!answered(&env, &keys.act()), "env servers have no business with the learner");
+}
+
+#[test]
+fn the_monitor_role_reads_metrics_and_reaches_no_queryable() {
+    let c = cluster();
+    let keys = RunKeys::new("mon").unwrap();
+    let learner = c.client(Some("learner")).expect("the learner's credentials are accepted");
+    let monitor = c.client(Some("monitor")).expect("the monitor's credentials are accepted");
+    let worker = c.client(Some("worker")).expect("a worker's credentials are accepted");
+    let _act = serve(&learner, &keys.act());
+    let (tx, rx) = std::sync::mpsc::channel();
+    let _metrics = monitor
+        .declare_subscriber(keys.metrics_all())
+        .callback(move |sample| {
+            let _ = tx.send(sample.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let record = b"{\"event\": \"status\"}".to_vec();
+    learner.put(keys.metrics(autombpo_proto::keys::Role::Learner, "l1"), record.clone()).wait().unwrap();
+    assert_eq!(rx.recv_timeout(Duration::from_secs(5)).ok(), Some(record), "the monitor sees the learner's metrics");
+    assert!(!answered(&monitor, &keys.act()), "the monitor cannot query the learner");
+    assert!(answered(&worker, &keys.act()), "positive control: a worker's query is answered");
 }

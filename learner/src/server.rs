@@ -104,6 +104,15 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
     let dir = RunDir::open(&settings.run_dir)?;
     let config = settings.config.clone();
     config.validate()?;
+    // Before any start-up work: a used run dir is refused, a finished one resumed is done.
+    let stored = dir.read_state()?;
+    if stored.is_some() && !settings.resume && !settings.force {
+        return Err(Error::RunExists { dir: settings.run_dir.clone() });
+    }
+    if settings.resume && stored.as_ref().is_some_and(|s| s.finished) {
+        info!(dir = %settings.run_dir.display(), "the run is finished: nothing to resume");
+        return Ok(());
+    }
 
     let baseline = match (&settings.plan, &settings.baseline) {
         (Plan::Baseline { .. } | Plan::Pbt { .. }, _) => Vec::new(),
@@ -124,14 +133,6 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
 
     let mut controller = HyperController::new(&config.hyper, &config.learner, settings.seed)?;
     info!(state_dims = ?controller.state_dims(), heads = ?controller.heads(), "hyper-controller built");
-    let stored = dir.read_state()?;
-    if stored.is_some() && !settings.resume && !settings.force {
-        return Err(Error::RunExists { dir: settings.run_dir.clone() });
-    }
-    if settings.resume && stored.as_ref().is_some_and(|s| s.finished) {
-        info!(dir = %settings.run_dir.display(), "the run is finished: nothing to resume");
-        return Ok(());
-    }
     let mut run_state = if settings.resume { stored.unwrap_or_default() } else { RunState::default() };
     run_state.run = settings.run.clone();
     run_state.seed = settings.seed;

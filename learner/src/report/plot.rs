@@ -1,6 +1,7 @@
 //! The drawings of a report: learning curves (mean and 95 % band), the schedules a controller
 //! chose, stage returns, model-error histograms; every one written as PNG and SVG.
 
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -96,13 +97,30 @@ fn legend(label: &str, stats: &[(f64, f64, f64, usize)], unit: &str) -> String {
     }
 }
 
+/// A chart with f64 axes, as every plot here draws on.
+type Chart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A titled chart over `x` × `y` with its mesh and axis names drawn.
+fn chart<'a, DB: DrawingBackend>(
+    root: &'a DrawingArea<DB, Shift>,
+    (title, size): (&str, u32),
+    (x, y): (std::ops::Range<f64>, std::ops::Range<f64>),
+    (x_desc, y_desc): (&str, &str),
+) -> Result<Chart<'a, DB>> {
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", size))
+        .margin(if size > 20 { 12 } else { 8 })
+        .x_label_area_size(if size > 20 { 40 } else { 30 })
+        .y_label_area_size(if size > 20 { 60 } else { 50 })
+        .build_cartesian_2d(x, y)
+        .map_err(plot_err)?;
+    chart.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw().map_err(plot_err)?;
+    Ok(chart)
+}
+
 /// A chart's mean lines and 95 % bands; `dashed` sets are drawn without a band, as references.
 fn draw_bands<DB: DrawingBackend>(
-    chart: &mut ChartContext<
-        '_,
-        DB,
-        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
-    >,
+    chart: &mut Chart<'_, DB>,
     color: RGBColor,
     label: Option<String>,
     stats: &[(f64, f64, f64, usize)],
@@ -124,14 +142,7 @@ pub fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &st
     let stats: Vec<Vec<(f64, f64, f64, usize)>> = sets.iter().map(Curves::per_epoch).collect();
     let epochs = stats.iter().map(Vec::len).max().unwrap_or(1).max(2);
     let (lo, hi) = range(stats.iter().flatten().flat_map(|(_, m, h, _)| [m - h, m + h]));
-    let mut chart = ChartBuilder::on(root)
-        .caption(title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0f64..(epochs - 1) as f64, lo..hi)
-        .map_err(plot_err)?;
-    chart.configure_mesh().x_desc("epoch").y_desc("evaluation return").draw().map_err(plot_err)?;
+    let mut chart = chart(root, (title, 22), (0f64..(epochs - 1) as f64, lo..hi), ("epoch", "evaluation return"))?;
     for (i, (set, stat)) in sets.iter().zip(&stats).enumerate() {
         draw_bands(&mut chart, COLORS[i % COLORS.len()], Some(legend(&set.label, stat, "epoch")), stat)?;
     }
@@ -156,14 +167,7 @@ pub fn draw_schedules<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, method:
         let max_x = stats.iter().map(|s| s.0).chain(knob.fixed.iter().map(|p| p.0)).fold(1.0, f64::max);
         let (lo, hi) =
             range(stats.iter().flat_map(|(_, m, h, _)| [m - h, m + h]).chain(knob.fixed.iter().map(|p| p.1)));
-        let mut chart = ChartBuilder::on(panel)
-            .caption(knob.name, ("sans-serif", 18))
-            .margin(8)
-            .x_label_area_size(30)
-            .y_label_area_size(50)
-            .build_cartesian_2d(0f64..max_x, lo..hi)
-            .map_err(plot_err)?;
-        chart.configure_mesh().x_desc("real steps").draw().map_err(plot_err)?;
+        let mut chart = chart(panel, (knob.name, 18), (0f64..max_x, lo..hi), ("real steps", ""))?;
         draw_bands(&mut chart, COLORS[0], Some(legend(method, &stats, "point")), &stats)?;
         if !knob.fixed.is_empty() {
             let color = COLORS[1];
@@ -186,14 +190,12 @@ pub fn draw_schedules<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, method:
 pub fn draw_stages<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, means: &[(u32, f64)]) -> Result<()> {
     let n = means.len().max(2);
     let (lo, hi) = range(means.iter().map(|(_, m)| *m));
-    let mut chart = ChartBuilder::on(root)
-        .caption("mean return of each stage", ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0f64..(n - 1) as f64, lo..hi)
-        .map_err(plot_err)?;
-    chart.configure_mesh().x_desc("stage").y_desc("mean evaluation return").draw().map_err(plot_err)?;
+    let mut chart = chart(
+        root,
+        ("mean return of each stage", 22),
+        (0f64..(n - 1) as f64, lo..hi),
+        ("stage", "mean evaluation return"),
+    )?;
     let points: Vec<(f64, f64)> = means.iter().map(|(s, m)| (*s as f64, *m)).collect();
     chart.draw_series(LineSeries::new(points.clone(), COLORS[0].stroke_width(2))).map_err(plot_err)?;
     chart.draw_series(points.into_iter().map(|p| Circle::new(p, 4, COLORS[0].filled()))).map_err(plot_err)?;
@@ -220,14 +222,12 @@ pub fn draw_histogram<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, sets: &
         })
         .collect();
     let top = shares.iter().flatten().copied().fold(0.0, f64::max).max(1e-3) * 1.1;
-    let mut chart = ChartBuilder::on(root)
-        .caption("model error ‖ŝ′ − s′‖ on fresh real transitions", ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0f64..hi, 0f64..top)
-        .map_err(plot_err)?;
-    chart.configure_mesh().x_desc("‖ŝ′ − s′‖").y_desc("share of transitions").draw().map_err(plot_err)?;
+    let mut chart = chart(
+        root,
+        ("model error ‖ŝ′ − s′‖ on fresh real transitions", 22),
+        (0f64..hi, 0f64..top),
+        ("‖ŝ′ − s′‖", "share of transitions"),
+    )?;
     for (i, ((label, errors), share)) in sets.iter().zip(&shares).enumerate() {
         let color = COLORS[i % COLORS.len()];
         chart

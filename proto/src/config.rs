@@ -753,6 +753,12 @@ fn pybullet(c: &mut RunConfig, env: &str, entropy: f32, model: [f32; 2], value: 
 /// shorter, the hyper-episodes fewer. Six epochs: plain MBPO reaches Pendulum's ceiling
 /// (about −150) near 2400 real steps, so a run of 2200 ends while the schedule still decides
 /// its return. Feature ranges are Pendulum's (the model loss as measured in such a run).
+///
+/// G starts at its maximum, 20 (MBPO's value), not the authors' 10: their walk of ±1 a
+/// hyper-step from 10 takes 1 % of a paper run's ~800 hyper-steps but a fifth of a study run's
+/// 48, and the first study run (docs/study/README.md) lost its return there. The paper's own
+/// ablation varies these starting values. Stages of 20 hyper-episodes, as a run's final return
+/// is bimodal and a stage mean of 10 could not tell stages apart.
 fn study_pendulum(c: &mut RunConfig) {
     pybullet(c, "Pendulum-v1", -1.0, [0.0, 0.2], [0.0, 100.0], [0.0, 10.0]);
     c.hyper.return_range = [-1600.0, 0.0];
@@ -768,7 +774,9 @@ fn study_pendulum(c: &mut RunConfig) {
     c.mbpo.fixed_model_train_every = 50;
     c.hyper.hyper_step = 25;
     c.hyper.policy_shift_window = 1000;
-    c.learner.total_episodes = 60;
+    c.hyper.initial_policy_updates = 20;
+    c.learner.total_episodes = 100;
+    c.learner.episodes_per_stage = 20;
     c.learner.baseline_runs = 5;
     c.pbt.rollout_range = [1, 1];
     c.pbt.policy_updates_range = [c.hyper.policy_updates_min, c.hyper.policy_updates_max];

@@ -64,9 +64,10 @@ path, threads, learner, worker, env = sys.argv[1], int(sys.argv[2]), *map(int, s
 epoch = None
 for line in open(path):
     try:
-        r = json.loads(line)
+        line = json.loads(line)
     except ValueError:
         continue
+    r = line.get("record", {}) if line.get("kind") == "metrics" else {}
     if r.get("event") == "epoch" and r.get("role") == "worker":
         epoch = r["values"]
 if epoch is None:

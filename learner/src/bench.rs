@@ -73,6 +73,7 @@ pub async fn bench_act(
         max_payload: codec::DEFAULT_MAX_PAYLOAD,
         linger: Duration::from_secs(1),
         threads: 1,
+        record: false,
     };
     let shutdown = CancellationToken::new();
     let learner = tokio::spawn(run(settings, shutdown.clone()));

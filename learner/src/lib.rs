@@ -1,6 +1,6 @@
 //! AutoMBPO learner: the PPO hyper-controller ([`controller`]), the run
 //! coordinator ([`coordinator`]), persistence ([`store`]) and the Zenoh
-//! process around them ([`server`]).
+//! process around them ([`server`]); run records on disk ([`record`]).
 
 pub mod bench;
 pub mod controller;
@@ -8,6 +8,7 @@ pub mod coordinator;
 pub mod error;
 pub mod monitor;
 pub mod pbt;
+pub mod record;
 pub mod report;
 pub mod ror;
 pub mod server;

@@ -177,6 +177,9 @@ struct RunArgs {
     /// libtorch threads for the hyper-controller (one is enough for its small networks).
     #[arg(long, default_value_t = 1)]
     threads: usize,
+    /// Do not record the run's metrics into <run-dir>/tensorboard and <run-dir>/csv.
+    #[arg(long)]
+    no_record: bool,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -200,6 +203,7 @@ impl RunArgs {
             max_payload: self.max_payload,
             linger: Duration::from_secs(self.linger_secs),
             threads: self.threads,
+            record: !self.no_record,
         })
     }
 }

@@ -1,8 +1,9 @@
 //! Live view of a run from any machine: subscribes to the run's metrics and
 //! liveliness tokens over Zenoh (docs/ARCHITECTURE.md §2) and shows the learner's stage
-//! and one line per worker.
+//! and one line per worker; it can also record the run to disk ([`crate::record`]).
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::time::Duration;
 
 use autombpo_proto::keys::{Role, RunKeys};
@@ -12,14 +13,18 @@ use tokio_util::sync::CancellationToken;
 use zenoh::sample::SampleKind;
 
 use crate::error::{Error, Result};
+use crate::record::Recorder;
 use crate::server::open_session;
 
 #[derive(Debug, Clone)]
 pub struct MonitorSettings {
     pub run: String,
     pub zenoh: autombpo_proto::connect::ZenohArgs,
-    /// Print raw JSON records (and liveliness events) instead of the live view.
+    /// Print one tagged JSON line per metric record and per liveliness change instead of the
+    /// live view.
     pub json: bool,
+    /// Also record the run's metrics as TensorBoard event files and CSVs under this directory.
+    pub record: Option<PathBuf>,
     /// Return once a learner has been seen and its liveliness token is gone.
     pub until_learner_exits: bool,
 }
@@ -51,8 +56,18 @@ impl WorkerLine {
     }
 }
 
-fn json_line(kind: &str, key: &str) -> String {
-    serde_json::json!({"event": kind, "key": key}).to_string()
+/// `--json`'s two kinds of line: `{"kind":"liveliness","change":"alive"|"gone","key":...}`.
+fn liveliness_line(change: &str, key: &str) -> String {
+    serde_json::json!({"kind": "liveliness", "change": change, "key": key}).to_string()
+}
+
+/// `{"kind":"metrics","key":...,"record":{...}}`, the record as it was received; a payload
+/// that is no JSON is `{"kind":"malformed","key":...}`.
+fn metrics_line(key: &str, payload: &[u8]) -> String {
+    match serde_json::from_slice::<serde_json::Value>(payload) {
+        Ok(record) => serde_json::json!({"kind": "metrics", "key": key, "record": record}).to_string(),
+        Err(_) => serde_json::json!({"kind": "malformed", "key": key}).to_string(),
+    }
 }
 
 /// Runs the monitor until `shutdown` (or, with `until_learner_exits`, the learner leaves).
@@ -73,6 +88,7 @@ pub async fn run(settings: MonitorSettings, shutdown: CancellationToken) -> Resu
     let worker_style =
         ProgressStyle::with_template("[{bar:20}] {pos}/{len} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar());
     let mut workers: BTreeMap<String, WorkerLine> = BTreeMap::new();
+    let mut recorder = settings.record.as_deref().map(Recorder::new);
     let mut learner_seen = false;
     let mut tick = tokio::time::interval(Duration::from_secs(1));
 
@@ -90,7 +106,7 @@ pub async fn run(settings: MonitorSettings, shutdown: CancellationToken) -> Resu
                 let key = sample.key_expr().as_str().to_string();
                 let gone = sample.kind() == SampleKind::Delete;
                 if settings.json {
-                    println!("{}", json_line(if gone { "gone" } else { "alive" }, &key));
+                    println!("{}", liveliness_line(if gone { "gone" } else { "alive" }, &key));
                 }
                 if let Some(id) = keys.id_from_alive(Role::Worker, &key) {
                     let line = workers.entry(id.to_string()).or_insert_with(|| new_line(&multi, &worker_style));
@@ -110,10 +126,17 @@ pub async fn run(settings: MonitorSettings, shutdown: CancellationToken) -> Resu
                 let Ok(sample) = sample else { break };
                 let bytes = sample.payload().to_bytes();
                 if settings.json {
-                    println!("{}", String::from_utf8_lossy(&bytes));
-                    continue;
+                    println!("{}", metrics_line(sample.key_expr().as_str(), &bytes));
                 }
                 let Ok(record) = MetricsRecord::from_json(&bytes) else { continue };
+                if let Some(recorder) = recorder.as_mut() {
+                    if let Err(e) = recorder.record(&record) {
+                        tracing::warn!(error = %e, "recording metrics failed");
+                    }
+                }
+                if settings.json {
+                    continue;
+                }
                 let v = |name: &str| record.values.get(name).copied();
                 if record.role == Role::Learner.as_str() {
                     if let (Some(stage), Some(total)) = (v("charts/stage"), v("charts/stages_total")) {

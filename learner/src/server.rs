@@ -56,6 +56,8 @@ pub struct LearnerSettings {
     /// threads than one only spin in OpenMP between batches and take the CPU
     /// from the Zenoh threads that carry the answers.
     pub threads: usize,
+    /// Record the run's metrics into `<run_dir>/tensorboard` and `<run_dir>/csv` ([`crate::record`]).
+    pub record: bool,
 }
 
 /// An earlier run whose controllers, from one of its checkpoints, lead a new run's.
@@ -232,6 +234,11 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
         .await
         .map_err(Error::zenoh)?;
     info!(assign = %keys.assign(), "learner serving");
+    let recording = CancellationToken::new();
+    let recorder = settings.record.then(|| {
+        let dir = settings.run_dir.clone();
+        tokio::spawn(crate::record::record_run(session.clone(), keys.clone(), dir, recording.clone()))
+    });
 
     // A resumed run whose stage was complete on disk trains on it right away.
     maybe_finish_stage(&ctx);
@@ -272,6 +279,14 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
         }
     };
     publish_status(&ctx).await;
+    recording.cancel();
+    if let Some(recorder) = recorder {
+        match recorder.await {
+            Ok(Err(e)) => warn!(error = %e, "the metrics recorder stopped"),
+            Err(e) => warn!(error = %e, "the metrics recorder failed"),
+            Ok(Ok(())) => {}
+        }
+    }
     // The policy thread ends when the last sender (inside `ctx`) is dropped.
     drop(policy_thread);
     drop(ctx);
@@ -785,6 +800,7 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
     info!(stage, mean_return = mean, ppo_loss = stats.loss, clip_fraction = stats.clip_fraction, "stage done");
     let metrics = MetricsRecord::new(&ctx.settings.run, Role::Learner.as_str(), &ctx.settings.id, "stage")
         .value("charts/stage", stage as f64)
+        .value("charts/hyper_episodes", record.episodes.iter().map(|e| e + 1).max().unwrap_or(0) as f64)
         .value("charts/epsilon", epsilon as f64)
         .value("charts/stage_mean_return", mean)
         .value("charts/best_return", record.best_return)

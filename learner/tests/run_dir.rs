@@ -29,6 +29,7 @@ fn settings(dir: &Path, plan: Plan) -> LearnerSettings {
         max_payload: codec::DEFAULT_MAX_PAYLOAD,
         linger: Duration::from_secs(0),
         threads: 1,
+        record: false,
     }
 }
 

@@ -4,12 +4,19 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+/// The version of [`MetricsRecord`]'s JSON form; it goes up when a field changes meaning or
+/// goes away (new optional fields and new metric names keep it). Records without the field
+/// come from before it existed and read as 0.
+pub const SCHEMA_VERSION: u32 = 1;
+
 /// One telemetry record on `autombpo/<run>/metrics/<role>/<id>`.
 ///
 /// `values` uses namespaced names (`charts/eval_return`, `losses/q`, ...);
 /// `tags` carries strings (env, mode, episode id).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MetricsRecord {
+    #[serde(default)]
+    pub schema: u32,
     pub run: String,
     pub role: String,
     pub source: String,
@@ -32,6 +39,7 @@ impl MetricsRecord {
     pub fn new(run: &str, role: &str, source: &str, event: &str) -> Self {
         let time_ms = now_ms();
         Self {
+            schema: SCHEMA_VERSION,
             run: run.into(),
             role: role.into(),
             source: source.into(),

@@ -271,6 +271,7 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
         ("mode".to_string(), format!("{:?}", a.mode).to_lowercase()),
         ("slot".to_string(), slot.to_string()),
         ("episode".to_string(), a.episode.to_string()),
+        ("attempt".to_string(), a.attempt.to_string()),
         ("n_epochs".to_string(), a.n_epochs.to_string()),
     ];
     let sink = metrics_sink(ctx, a.n_epochs);

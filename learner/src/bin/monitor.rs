@@ -11,9 +11,14 @@ struct Cli {
     /// Run name, as the learner's --run.
     #[arg(long, default_value = "autombpo")]
     run: String,
-    /// Print the raw JSON records, one per line, for scripts.
+    /// Print one JSON line per metric record ({"kind":"metrics",...}) and per liveliness
+    /// change ({"kind":"liveliness",...}), for scripts.
     #[arg(long)]
     json: bool,
+    /// Record the run's metrics under DIR: TensorBoard event files (DIR/tensorboard) and one CSV
+    /// per hyper-episode (DIR/csv), as the learner does into its run dir.
+    #[arg(long, value_name = "DIR")]
+    record: Option<std::path::PathBuf>,
     /// Exit when the learner's liveliness token goes away.
     #[arg(long)]
     until_learner_exits: bool,
@@ -38,6 +43,7 @@ async fn main() -> anyhow::Result<()> {
         run: cli.run,
         zenoh: cli.zenoh,
         json: cli.json,
+        record: cli.record,
         until_learner_exits: cli.until_learner_exits,
     };
     run(settings, shutdown).await?;

@@ -72,7 +72,7 @@ fn fixed_runs(dir: &Path) -> Result<(Vec<Vec<f32>>, usize)> {
 /// the per-epoch gap. `runs` are (env, baseline run dir) pairs.
 pub fn learning_report(runs: &[(String, PathBuf)], reference: &Path, out: &Path) -> Result<(String, Vec<PathBuf>)> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    register_font();
+    register_font()?;
     let mut md = String::new();
     let mut plots = Vec::new();
     for (env, dir) in runs {

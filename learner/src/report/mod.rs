@@ -267,9 +267,7 @@ pub fn render(run_dir: &Path, out: Option<&Path>, compare: &[(String, PathBuf)])
     let dir = RunDir::open(run_dir)?;
     let out = out.map(Path::to_path_buf).unwrap_or_else(|| run_dir.join("report"));
     std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
-    if !register_font() {
-        tracing::warn!("no TrueType font found: PNG plots carry no text (SVGs do)");
-    }
+    register_font()?;
     let trajectories = dir.load_trajectories()?;
     let stages = dir.read_stages()?;
     let baseline = read_baseline(&dir.baseline_path())?;

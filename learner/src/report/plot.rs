@@ -9,14 +9,6 @@ use super::stats::mean_ci95;
 use super::Curves;
 use crate::error::{Error, Result};
 
-/// Fonts tried for the PNG text (SVG text needs none).
-const FONTS: &[&str] = &[
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
-];
-
 pub const COLORS: [RGBColor; 7] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
@@ -27,16 +19,11 @@ pub const COLORS: [RGBColor; 7] = [
     RGBColor(23, 190, 207),
 ];
 
-pub fn register_font() -> bool {
-    for path in FONTS {
-        if let Ok(bytes) = std::fs::read(path) {
-            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-            if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
-                return true;
-            }
-        }
-    }
-    false
+/// Registers the font of the PNG text (SVG text needs none): DejaVu Sans, compiled into the
+/// binary (the `dejavu` crate), so plots carry text on a machine with no fonts installed.
+pub fn register_font() -> Result<()> {
+    plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular())
+        .map_err(|_| Error::Usage("plotting: the embedded DejaVu Sans font did not load".into()))
 }
 
 pub fn plot_err<E: std::fmt::Debug>(e: E) -> Error {

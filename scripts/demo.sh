@@ -72,7 +72,8 @@ print(f"  baseline (plain MBPO) per epoch: {[round(x, 1) for x in base['curve']]
 print(f"  checkpoints: {sorted(p.name for p in (run / 'checkpoints').iterdir())}")
 PY
 "$BIN/autombpo-learner" report "$RUN_DIR"
-echo "demo: open $RUN_DIR/report/summary.md for the plots"
+echo "demo: open $RUN_DIR/report/summary.md for the plots;" \
+    "\`.venv/bin/tensorboard --logdir $RUN_DIR/tensorboard\` for every run's curves (CSVs in $RUN_DIR/csv)"
 echo "demo: this was a slice; \`make study\` (hours, resumable) runs the whole study: a headroom grid of fixed" \
-    "schedules, PPO over 60 hyper-episodes, then the best controller against MBPO on 8 held-out seeds" \
+    "schedules, PPO over 100 hyper-episodes, then the best controller against MBPO on 16 held-out seeds" \
     "(Welch's t-test); its last result is docs/study/summary.json, its write-up docs/study/README.md"

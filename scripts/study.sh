@@ -14,7 +14,7 @@
 #   STUDY_PHASES      phases to run (default: "grid baseline train eval report")
 #   STUDY_PRESET      default study-pendulum
 #   STUDY_GRID_SEEDS  default 3
-#   STUDY_EVAL_SEEDS  default 8
+#   STUDY_EVAL_SEEDS  default 16
 #   STUDY_SLOTS       hyper-episodes at once (default 2), STUDY_THREADS libtorch threads (default 2)
 #
 # Results under study-results/ (run dirs and logs; commit only the small summaries). The fixed
@@ -28,7 +28,7 @@ export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
 PHASES="${STUDY_PHASES:-grid baseline train eval report}"
 PRESET="${STUDY_PRESET:-study-pendulum}"
 GRID_SEEDS="${STUDY_GRID_SEEDS:-3}"
-EVAL_SEEDS="${STUDY_EVAL_SEEDS:-8}"
+EVAL_SEEDS="${STUDY_EVAL_SEEDS:-16}"
 SLOTS="${STUDY_SLOTS:-2}"
 THREADS="${STUDY_THREADS:-2}"
 PORT="${STUDY_PORT:-7471}"

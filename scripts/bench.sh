@@ -52,6 +52,10 @@ done
 echo "bench: learner action latency, 256 simulated workers"
 RUST_LOG=error target/release/autombpo-learner bench-act --workers 256 --requests 100 | tee -a "$out"
 
+echo "bench: peak memory of a paper-hopper MBPO instance with a full model pool (k = 15)"
+cargo test --release --quiet -p autombpo-worker --test memory -- --ignored --nocapture 2>/dev/null \
+    | grep '^{"figure"' | tee -a "$out"
+
 python3 scripts/bench_table.py "$out" BENCHMARKS.md "$machine, $THREADS thread(s) a side, $(( $(date +%s) - started )) s in all" \
     "BENCH_THREADS=$THREADS make bench"
 echo "bench: results in $out; BENCHMARKS.md updated"

@@ -79,6 +79,14 @@ def main():
             rows.append((f"learner act latency, {r['workers']} simulated workers every {r['interval_ms']:.0f} ms",
                          f"p50 {r['p50_ms']:.2f} ms, p99 {p99}", "-", "-", "p99 < 5 ms",
                          f"`autombpo-learner bench-act --workers {r['workers']}` ({r['requests']} answers)"))
+    for r in lines:
+        if r.get("figure") == "peak_rss_full_pool":
+            ok = r["peak_mib"] < 2048
+            peak = f"{r['peak_mib']:.0f} MiB" if ok else f"**{r['peak_mib']:.0f} MiB** (above)"
+            rows.append((f"peak RSS, paper-hopper MBPO instance with a full model pool ({r['pool_transitions']:,} "
+                         f"transitions at k = 15; {r['after_data_mib']:.0f} MiB after the real data, "
+                         f"{r['after_training_mib']:.0f} after model training)", peak, "-", "-", "< 2048 MiB",
+                         "`cargo test --release -p autombpo-worker --test memory -- --ignored`"))
     if "rust" in epoch:
         ours = epoch["rust"]
         parts = {k: v for k, v in ours.get("parts", {}).items() if k != "eta_seconds"}

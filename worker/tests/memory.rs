@@ -1,6 +1,7 @@
 //! Peak memory of a paper-hopper-sized MBPO instance with a full model pool at k = 15.
 //!
-//! `cargo test --release -p autombpo-worker --test memory -- --ignored --nocapture`
+//! `cargo test --release -p autombpo-worker --test memory -- --ignored --nocapture` (`make bench`
+//! runs it and puts its JSON line in BENCHMARKS.md)
 
 use std::time::Instant;
 
@@ -59,6 +60,14 @@ fn paper_hopper_peak_rss_with_a_full_pool() {
          peak RSS: after data {rss_data:.0} MiB, after training {rss_train:.0} MiB, full pool {rss_pool:.0} MiB, \
          final {peak:.0} MiB; {:.0} s",
         agent.model_pool().len(),
+        agent.model_pool().capacity(),
+        start.elapsed().as_secs_f64()
+    );
+    // The line `make bench` puts in BENCHMARKS.md.
+    println!(
+        "{{\"figure\": \"peak_rss_full_pool\", \"peak_mib\": {peak:.0}, \"after_data_mib\": {rss_data:.0}, \
+         \"after_training_mib\": {rss_train:.0}, \"full_pool_mib\": {rss_pool:.0}, \"pool_transitions\": {}, \
+         \"seconds\": {:.0}}}",
         agent.model_pool().capacity(),
         start.elapsed().as_secs_f64()
     );

@@ -350,18 +350,22 @@ class EnvService:
 # -- Zenoh ---------------------------------------------------------------------------------
 
 
-def zenoh_config(mode: str, listen: list[str], connect: list[str], scouting: bool, config_file: str | None = None):
-    """A Zenoh config for the server and for test/bench clients.  Multicast scouting is off
-    unless asked for: on a shared cluster network it would join unrelated sessions."""
+def zenoh_config(mode: str | None, listen: list[str], connect: list[str], scouting: bool, config_file: str | None = None):
+    """A Zenoh config for the server and for test/bench clients: the config file's (if any),
+    with what the flags gave over it.  Without a file the mode is peer and multicast scouting
+    is off unless asked for (on a shared cluster network it would join unrelated sessions);
+    with one, its mode and scouting stand unless a flag is given."""
     import zenoh
 
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
+    if mode is not None or not config_file:
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(scouting)))
+    if scouting or not config_file:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(scouting)))
     return conf
 
 
@@ -441,7 +445,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--listen", nargs="+", action="extend", default=[], metavar="ENDPOINT", help="Zenoh endpoints to listen on, e.g. tcp/0.0.0.0:7447")
     p.add_argument("--connect", nargs="+", action="extend", default=[], metavar="ENDPOINT", help="Zenoh endpoints (routers or peers) to connect to")
-    p.add_argument("--mode", choices=["peer", "client", "router"], default="peer", help="Zenoh session mode (default peer)")
+    p.add_argument("--mode", choices=["peer", "client", "router"], default=None, help="Zenoh session mode (default: the config file's, else peer)")
     p.add_argument("--id", dest="server_id", default=None, help="server id in the key expressions (default <host>-<pid>)")
     p.add_argument("--max-envs", type=int, default=64, help="most envs hosted at once (default 64)")
     p.add_argument(
@@ -459,7 +463,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--scouting", action="store_true", help="enable Zenoh multicast scouting (off by default)")
     p.add_argument("--max-payload-bytes", type=int, default=DEFAULT_MAX_PAYLOAD_BYTES, help="largest request frame accepted (default 16 MiB)")
-    p.add_argument("--config", default=None, metavar="FILE", help="Zenoh JSON5 config file to start from; the flags above override it")
+    p.add_argument(
+        "--config",
+        default=os.environ.get("ZENOH_CONFIG") or None,
+        metavar="FILE",
+        help="Zenoh JSON5 config file to start from (default: $ZENOH_CONFIG, Zenoh's own variable); the flags above override it",
+    )
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log level (default INFO)")
     args = p.parse_args(argv)
     if args.server_id is None:

@@ -72,11 +72,17 @@ pub struct Proc {
 
 impl Proc {
     pub fn spawn(name: &str, program: &Path, args: &[String], log_dir: &Path) -> Self {
+        Self::spawn_with_env(name, program, args, &[], log_dir)
+    }
+
+    /// As [`Proc::spawn`], with `env` added to the child's environment.
+    pub fn spawn_with_env(name: &str, program: &Path, args: &[String], env: &[(&str, &str)], log_dir: &Path) -> Self {
         let log = log_dir.join(format!("{name}.log"));
         let out = std::fs::File::create(&log).expect("log file");
         let err = out.try_clone().expect("log file");
         let child = Command::new(program)
             .args(args)
+            .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stdout(out)
             .stderr(err)

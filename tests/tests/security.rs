@@ -2,13 +2,14 @@
 //! a session without credentials cannot reach the learner's or env servers'
 //! queryables, one with them can, and a worker's credentials cannot serve
 //! learner keys (each refusal beside the same query answered with the right credentials); the
-//! monitor role reads metrics and reaches no queryable.
+//! monitor role reads metrics and reaches no queryable, and can neither put a record nor
+//! declare a liveliness token.
 
 use std::collections::HashMap;
 use std::process::Command;
 use std::time::Duration;
 
-use autombpo_proto::keys::{env as env_keys, RunKeys};
+use autombpo_proto::keys::{env as env_keys, Role, RunKeys};
 use autombpo_tests::*;
 use zenoh::Wait;
 
@@ -118,7 +119,7 @@ fn credentials_gate_every_queryable_and_roles_are_kept_apart() {
 }
 
 #[test]
-fn the_monitor_role_reads_metrics_and_reaches_no_queryable() {
+fn the_monitor_role_reads_metrics_and_can_neither_query_put_nor_declare() {
     let c = cluster();
     let keys = RunKeys::new("mon").unwrap();
     let learner = c.client(Some("learner")).expect("the learner's credentials are accepted");
@@ -135,8 +136,49 @@ fn the_monitor_role_reads_metrics_and_reaches_no_queryable() {
         .unwrap();
     std::thread::sleep(Duration::from_millis(500));
     let record = b"{\"event\": \"status\"}".to_vec();
-    learner.put(keys.metrics(autombpo_proto::keys::Role::Learner, "l1"), record.clone()).wait().unwrap();
+    learner.put(keys.metrics(Role::Learner, "l1"), record.clone()).wait().unwrap();
     assert_eq!(rx.recv_timeout(Duration::from_secs(5)).ok(), Some(record), "the monitor sees the learner's metrics");
     assert!(!answered(&monitor, &keys.act()), "the monitor cannot query the learner");
     assert!(answered(&worker, &keys.act()), "positive control: a worker's query is answered");
+
+    // Read-only: a record put with the monitor's credentials reaches no other session (the
+    // learner's subscriber here), a worker's does.
+    let (seen_tx, seen_rx) = std::sync::mpsc::channel();
+    let _seen = learner
+        .declare_subscriber(keys.metrics_all())
+        .callback(move |sample| {
+            let _ = seen_tx.send(sample.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let forged = b"{\"event\": \"epoch\", \"forged\": true}".to_vec();
+    monitor.put(keys.metrics(Role::Worker, "w1"), forged.clone()).wait().unwrap();
+    assert_eq!(seen_rx.recv_timeout(Duration::from_secs(2)).ok(), None, "the monitor cannot put metrics");
+    worker.put(keys.metrics(Role::Worker, "w1"), forged.clone()).wait().unwrap();
+    assert_eq!(
+        seen_rx.recv_timeout(Duration::from_secs(5)).ok(),
+        Some(forged),
+        "positive control: a worker puts metrics"
+    );
+
+    // Nor can it declare a live worker: the learner sees the worker's token, not the monitor's.
+    let (alive_tx, alive_rx) = std::sync::mpsc::channel();
+    let _alive = learner
+        .liveliness()
+        .declare_subscriber(keys.alive_all(Role::Worker))
+        .callback(move |sample| {
+            let _ = alive_tx.send(sample.key_expr().as_str().to_string());
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let _fake = monitor.liveliness().declare_token(keys.alive(Role::Worker, "fake")).wait();
+    assert_eq!(alive_rx.recv_timeout(Duration::from_secs(2)).ok(), None, "the monitor cannot fake a live worker");
+    let _real = worker.liveliness().declare_token(keys.alive(Role::Worker, "real")).wait().unwrap();
+    assert_eq!(
+        alive_rx.recv_timeout(Duration::from_secs(5)).ok(),
+        Some(keys.alive(Role::Worker, "real")),
+        "positive control: a worker's token is seen"
+    );
 }

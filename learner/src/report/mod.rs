@@ -9,8 +9,13 @@
 //! evaluation run (`eval.json`) finds its training run through the controller it evaluated.
 //! Other runs — PBT (`pbt.json`), RoR or any other controller — are drawn beside them with
 //! `--compare LABEL=DIR`.
+//!
+//! This module holds the curves, the schedules and [`render`]; `load.rs` reads the run dirs'
+//! JSON and curves, `markdown.rs` writes the stage tables.
 
 mod learning;
+mod load;
+mod markdown;
 mod plot;
 mod stats;
 
@@ -21,11 +26,14 @@ use autombpo_proto::{RunConfig, RunMode, Trajectory};
 use plotters::prelude::*;
 
 pub use learning::{learning_report, reference_curve};
+pub use load::comparison_curves;
+use load::{curves_of, pbt_curves, read_json, training_dir};
+use markdown::{mean_std_of, stage_table};
 use plot::{both, draw_curves, draw_histogram, draw_schedules, draw_stages, plot_err, register_font, Knob};
 pub use stats::{mean_ci95, mean_var, welch};
 
 use crate::error::{Error, Result};
-use crate::store::{read_baseline, RunDir, StageRecord};
+use crate::store::{read_baseline, RunDir};
 
 /// What the report wrote.
 #[derive(Debug, Clone, PartialEq)]
@@ -64,82 +72,6 @@ impl Curves {
     fn finals(&self) -> Vec<f64> {
         self.runs.iter().filter_map(|r| r.last().map(|x| *x as f64)).collect()
     }
-}
-
-fn curves_of(value: &serde_json::Value) -> Vec<Vec<f32>> {
-    value
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|r| r.get("returns").unwrap_or(r).as_array())
-                .map(|r| r.iter().filter_map(|x| x.as_f64()).map(|x| x as f32).collect())
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
-fn read_json(path: &Path) -> Result<Option<serde_json::Value>> {
-    match std::fs::read_to_string(path) {
-        Ok(text) => {
-            serde_json::from_str(&text).map(Some).map_err(|e| Error::Corrupt(format!("{}: {e}", path.display())))
-        }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(Error::io(path, e)),
-    }
-}
-
-/// A PBT run's curves: the population's best member at each epoch, and every member.
-fn pbt_curves(label: &str, pbt: &serde_json::Value) -> Vec<Curves> {
-    let best: Vec<f32> = pbt["best_curve"]
-        .as_array()
-        .map(|a| a.iter().filter_map(|x| x.as_f64()).map(|x| x as f32).collect())
-        .unwrap_or_default();
-    vec![
-        Curves { label: format!("{label} (best member)"), runs: vec![best] },
-        Curves { label: format!("{label} (members)"), runs: curves_of(&pbt["members"]) },
-    ]
-}
-
-/// The curves another run dir contributes to the comparison, labelled `label`.
-pub fn comparison_curves(label: &str, dir: &Path) -> Result<Vec<Curves>> {
-    let sets = if let Some(pbt) = read_json(&dir.join("pbt.json"))? {
-        pbt_curves(label, &pbt)
-    } else if let Some(eval) = read_json(&dir.join("eval.json"))? {
-        vec![Curves { label: format!("{label} (eval)"), runs: curves_of(&eval["controller_runs"]) }]
-    } else if dir.join("stages.jsonl").is_file() {
-        let run = RunDir::open(dir)?;
-        let last: Vec<u64> = run.read_stages()?.last().map(|s| s.episodes.clone()).unwrap_or_default();
-        let runs = run
-            .load_trajectories()?
-            .into_iter()
-            .filter(|t| t.complete && t.mode == RunMode::Train && last.contains(&t.episode))
-            .map(|t| t.epoch_returns.0)
-            .collect();
-        vec![Curves { label: format!("{label} (last stage)"), runs }]
-    } else {
-        Vec::new()
-    };
-    let sets: Vec<Curves> = sets.into_iter().filter(|c| !c.runs.is_empty()).collect();
-    if sets.is_empty() {
-        return Err(Error::Usage(format!(
-            "{} has no learning curves (no pbt.json, eval.json or finished stage)",
-            dir.display()
-        )));
-    }
-    Ok(sets)
-}
-
-/// The run that trained the controller an evaluation used: the nearest directory above its
-/// `controller` path (`D/best`, `D/current`, a checkpoint file) that holds stages.
-fn training_dir(run_dir: &Path, eval: Option<&serde_json::Value>) -> Option<PathBuf> {
-    let controller = eval.and_then(|e| e["controller"].as_str()).map(PathBuf::from);
-    let Some(controller) = controller else {
-        return run_dir.join("stages.jsonl").is_file().then(|| run_dir.to_path_buf());
-    };
-    controller
-        .ancestors()
-        .find(|d| d.join("stages.jsonl").is_file() && d.join("trajectories").is_dir())
-        .map(Path::to_path_buf)
 }
 
 /// The training hyper-episodes (complete, in episode order) in five consecutive parts of
@@ -217,48 +149,6 @@ fn knobs(runs: &[&Trajectory], config: Option<&RunConfig>) -> Vec<Knob> {
             fixed: fixed(&|c, _| 1000.0 / c.mbpo.fixed_model_train_every.max(1) as f64),
         },
     ]
-}
-
-/// The schedule a stage's hyper-episodes ran: mean β, mean G and model trainings per 1000 real
-/// steps over all their hyper-steps (`None` without hyper-steps).
-fn stage_schedule(runs: &[Trajectory], episodes: &[u64], hyper_step: u32) -> Option<(f64, f64, f64)> {
-    let steps: Vec<&autombpo_proto::HyperStep> =
-        runs.iter().filter(|t| episodes.contains(&t.episode)).flat_map(|t| t.steps.iter()).collect();
-    if steps.is_empty() {
-        return None;
-    }
-    let n = steps.len() as f64;
-    let mean = |get: &dyn Fn(&autombpo_proto::HyperStep) -> f64| steps.iter().map(|s| get(s)).sum::<f64>() / n;
-    let trained = mean(&|s| s.model_trained as u8 as f64);
-    Some((
-        mean(&|s| s.real_ratio as f64),
-        mean(&|s| s.policy_updates as f64),
-        trained * 1000.0 / hyper_step.max(1) as f64,
-    ))
-}
-
-/// A stage table: returns, PPO statistics and (from `runs`) the schedule each stage ran.
-fn stage_table(md: &mut String, title: &str, stages: &[StageRecord], runs: &[Trajectory], hyper_step: u32) {
-    md.push_str(&format!(
-        "## {title}\n\n| stage | episodes | ε | mean return | best so far | PPO loss | clip fraction | mean β | mean G | model trainings / 1000 steps |\n|---|---|---|---|---|---|---|---|---|---|\n"
-    ));
-    for s in stages {
-        let schedule = stage_schedule(runs, &s.episodes, hyper_step)
-            .map(|(b, g, m)| format!("{b:.3} | {g:.1} | {m:.1}"))
-            .unwrap_or_else(|| "- | - | -".into());
-        md.push_str(&format!(
-            "| {} | {:?} | {:.2} | {:.1} | {:.1} | {:.4} | {:.3} | {schedule} |\n",
-            s.stage, s.episodes, s.epsilon, s.mean_return, s.best_return, s.ppo_loss, s.clip_fraction
-        ));
-    }
-    md.push('\n');
-}
-
-fn mean_std_of(xs: &[f64]) -> (Option<f64>, Option<f64>) {
-    match mean_var(xs) {
-        Some((m, v)) => (Some(m), Some(v.sqrt())),
-        None => (None, None),
-    }
 }
 
 /// Renders the report of `run_dir` into `out` (default `<run_dir>/report`), with the curves of
@@ -458,6 +348,8 @@ pub fn render(run_dir: &Path, out: Option<&Path>, compare: &[(String, PathBuf)])
 #[cfg(test)]
 mod tests {
     use autombpo_proto::{codec, F32s, HyperStep, SubmitRequest};
+
+    use crate::store::StageRecord;
 
     use super::*;
 

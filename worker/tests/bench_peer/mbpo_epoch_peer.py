@@ -1,14 +1,14 @@
 """One paper-hopper MBPO epoch with mbrl-lib 0.2.0, end to end (docs/ARCHITECTURE.md §8).
 
 The peer of ``scripts/bench_epoch.sh``: the same epoch the Rust worker runs for the
-``paper-hopper`` preset (``proto/src/config.rs``), with mbrl-lib's pieces on PyTorch, Hopper
+``paper-hopper`` preset (``proto/src/config/defaults.rs``), with mbrl-lib's pieces on PyTorch, Hopper
 stepped in-process (gymnasium 0.26.3 ``Hopper-v4`` on ``mujoco`` 2.3.3). Prints one JSON line.
 
 Not timed: ``--exploration-steps`` (5000) uniform random steps into the real buffer, through
 ``mbrl.util.common.rollout_agent_trajectories`` with a ``RandomAgent``.
 
 Timed: one epoch of ``--epoch-steps`` (1000) real steps, in the Rust driver's order
-(``worker/src/mbpo/driver.rs``), per step ``t``:
+(``worker/src/mbpo/driver/mod.rs``), per step ``t``:
 
 1. every 250 steps from ``t = 0`` (``mbpo.fixed_model_train_every``): train the model to
    convergence, ``mbrl.util.common.train_model_and_save_model_and_data`` with a
@@ -83,7 +83,7 @@ from mbrl.planning.sac_wrapper import SACAgent
 from mbrl.third_party.pytorch_sac import VideoRecorder
 from mbrl.third_party.pytorch_sac_pranz24.sac import SAC
 
-# RunConfig::preset("paper-hopper") and its Default impls (proto/src/config.rs).
+# RunConfig::preset("paper-hopper") and its Default impls (proto/src/config/presets.rs, defaults.rs).
 PAPER_HOPPER = {
     "eval_episodes": 10,
     "real_buffer_capacity": 1_000_000,

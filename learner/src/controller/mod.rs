@@ -1,0 +1,252 @@
+//! The hyper-controller and its PPO update (Lai et al. 2021, §4 and Appendix C; PPO's clipped
+//! objective from Schulman et al. 2017, §3), as the authors' `controller.py` computes it.
+//!
+//! Each controller schedules a few knobs; each knob has its own network (one hidden layer of
+//! tanh units → logits). A controller's action is one index per head, and PPO takes a
+//! probability ratio per head, clips each one and sums the clipped terms over the heads. As in
+//! the paper there is no value function and no entropy bonus: the advantage is the
+//! undiscounted return-to-go of the hyper-episode. A learned value baseline and advantage
+//! normalisation are options, off by default.
+//!
+//! This module holds the controller and its acting; `net.rs` the per-head networks, `ppo.rs`
+//! the PPO update, `checkpoint.rs` saving, loading and parameter snapshots.
+
+mod checkpoint;
+mod net;
+mod ppo;
+
+use autombpo_proto::config::{Algorithm, HyperConfig, LearnerConfig};
+use autombpo_proto::ControllerAction;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use tch::nn::{self, Module, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+use crate::error::{Error, Result};
+
+pub(crate) use net::build_nets;
+pub use ppo::clipped_surrogate;
+
+/// One training sample of one controller: a state, the action taken there, each head's
+/// log-prob of it when taken, and the return-to-go that followed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    pub controller: usize,
+    pub state: Vec<f32>,
+    pub heads: Vec<u32>,
+    pub old_logps: Vec<f32>,
+    pub return_to_go: f32,
+}
+
+/// What one PPO update did.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PpoStats {
+    pub loss: f64,
+    /// Share of the (sample, head) ratios outside the clip range.
+    pub clip_fraction: f64,
+    pub value_loss: f64,
+    pub steps: usize,
+}
+
+pub(crate) struct ControllerNet {
+    pub(crate) heads: Vec<nn::Sequential>,
+    pub(crate) n_actions: Vec<i64>,
+    value: Option<nn::Sequential>,
+}
+
+/// All controllers of a run, their optimiser and a policy version.
+pub struct HyperController {
+    pub(crate) vs: nn::VarStore,
+    pub(crate) nets: Vec<ControllerNet>,
+    pub(crate) opt: nn::Optimizer,
+    /// State length of each controller.
+    pub(crate) state_dims: Vec<usize>,
+    /// The leading controllers that act but are not trained (the staged scheme).
+    frozen: usize,
+    clip: f64,
+    normalize_advantage: bool,
+    pub(crate) version: u64,
+    pub(crate) rng: StdRng,
+    /// RoR's value learner state; `None` for PPO, whose heads are policies.
+    pub(crate) ror: Option<crate::ror::RorState>,
+}
+
+impl HyperController {
+    pub fn new(hyper: &HyperConfig, learner: &LearnerConfig, seed: u64) -> Result<Self> {
+        tch::manual_seed(seed as i64);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let nets = build_nets(&vs, hyper, learner);
+        let opt = nn::Adam::default().build(&vs, learner.lr)?;
+        let ror = match learner.algorithm {
+            Algorithm::Ppo => None,
+            Algorithm::Ror => Some(crate::ror::RorState::new(&vs, hyper, learner)?),
+        };
+        Ok(Self {
+            vs,
+            nets,
+            opt,
+            state_dims: (0..hyper.controllers.len()).map(|c| hyper.state_dim(c)).collect(),
+            frozen: learner.frozen_controllers as usize,
+            clip: learner.clip as f64,
+            normalize_advantage: learner.normalize_advantage,
+            version: 0,
+            rng: StdRng::seed_from_u64(seed ^ 0x5eed),
+            ror,
+        })
+    }
+
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Actions of each head, per controller.
+    pub fn heads(&self) -> Vec<Vec<i64>> {
+        self.nets.iter().map(|n| n.n_actions.clone()).collect()
+    }
+
+    pub fn n_controllers(&self) -> usize {
+        self.nets.len()
+    }
+
+    /// State length of each controller.
+    pub fn state_dims(&self) -> &[usize] {
+        &self.state_dims
+    }
+
+    /// Samples actions for a batch of hyper-states in one forward pass per head.
+    ///
+    /// `requests[r][c]` is request r's state for controller c; `epsilon[r]` its ε-greedy rate.
+    /// ε is drawn once per controller: when it fires, all the controller's heads act at random
+    /// together, and their log-probs are the controller's own (the authors' `mbpo.py`).
+    pub fn act_batch(&mut self, requests: &[Vec<Vec<f32>>], epsilon: &[f32]) -> Result<Vec<Vec<ControllerAction>>> {
+        for (r, states) in requests.iter().enumerate() {
+            if states.len() != self.nets.len() {
+                return Err(Error::BadState(format!(
+                    "request {r} has {} states, the run has {} controllers",
+                    states.len(),
+                    self.nets.len()
+                )));
+            }
+            for (state, &dim) in states.iter().zip(&self.state_dims) {
+                if state.len() != dim {
+                    return Err(Error::BadState(format!(
+                        "state has {} features, the controller takes {dim}",
+                        state.len()
+                    )));
+                }
+                if state.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::BadState("state has a non-finite feature".into()));
+                }
+            }
+        }
+        let mut out: Vec<Vec<ControllerAction>> =
+            requests.iter().map(|_| Vec::with_capacity(self.nets.len())).collect();
+        if requests.is_empty() {
+            return Ok(out);
+        }
+        for c in 0..self.nets.len() {
+            let flat: Vec<f32> = requests.iter().flat_map(|states| states[c].iter().copied()).collect();
+            let states = Tensor::from_slice(&flat).reshape([requests.len() as i64, self.state_dims[c] as i64]);
+            let log_probs: Vec<Vec<f32>> = tch::no_grad(|| {
+                self.nets[c]
+                    .heads
+                    .iter()
+                    .map(|head| Vec::<f32>::try_from(head.forward(&states).log_softmax(-1, Kind::Float).flatten(0, -1)))
+                    .collect::<std::result::Result<_, _>>()
+            })?;
+            for (r, actions) in out.iter_mut().enumerate() {
+                let random = self.rng.random::<f32>() < epsilon[r];
+                let mut heads = Vec::with_capacity(log_probs.len());
+                let mut logps = Vec::with_capacity(log_probs.len());
+                for (h, lp) in log_probs.iter().enumerate() {
+                    let n = self.nets[c].n_actions[h] as usize;
+                    let row = &lp[r * n..(r + 1) * n];
+                    let choice = if random {
+                        self.rng.random_range(0..n)
+                    } else if self.ror.is_some() {
+                        // RoR acts greedily on its action values (the log-softmax keeps their order).
+                        argmax(row)
+                    } else {
+                        sample_categorical(row, self.rng.random::<f32>())
+                    };
+                    heads.push(choice as u32);
+                    logps.push(row[choice]);
+                }
+                actions.push(ControllerAction { heads, logps });
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn argmax(values: &[f32]) -> usize {
+    values.iter().enumerate().fold(0, |best, (i, v)| if *v > values[best] { i } else { best })
+}
+
+/// Index drawn from log-probabilities `log_probs` with a uniform `u` in [0, 1).
+fn sample_categorical(log_probs: &[f32], u: f32) -> usize {
+    let mut acc = 0.0f32;
+    for (i, lp) in log_probs.iter().enumerate() {
+        acc += lp.exp();
+        if u < acc {
+            return i;
+        }
+    }
+    log_probs.len() - 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use autombpo_proto::RunConfig;
+
+    /// One ε draw per controller: with a policy that always picks action 0, a head that
+    /// moved off 0 means the draw fired, so its sibling head is random too (off 0 half the
+    /// time). Independent draws per head would leave the sibling at 0 three times in four.
+    #[test]
+    fn epsilon_makes_all_heads_of_a_controller_random_together() {
+        let config = RunConfig::preset("paper-hopper").unwrap();
+        let mut controller = HyperController::new(&config.hyper, &config.learner, 5).unwrap();
+        let greedy: Vec<(String, Tensor)> = controller
+            .snapshot()
+            .into_iter()
+            .map(|(name, t)| {
+                let value = if name.ends_with("out.bias") {
+                    let mut bias = vec![0.0f32; t.size()[0] as usize];
+                    bias[0] = 50.0;
+                    Tensor::from_slice(&bias)
+                } else if name.ends_with("out.weight") {
+                    t.zeros_like()
+                } else {
+                    t
+                };
+                (name, value)
+            })
+            .collect();
+        controller.restore(&greedy);
+        let state = vec![0.1f32; config.hyper.state_dim(0)];
+        let requests = vec![vec![state]; 4000];
+        let actions = controller.act_batch(&requests, &vec![0.5; requests.len()]).unwrap();
+        let moved: Vec<&ControllerAction> = actions.iter().map(|a| &a[0]).filter(|a| a.heads[1] != 0).collect();
+        let sibling_moved = moved.iter().filter(|a| a.heads[0] != 0).count() as f64 / moved.len() as f64;
+        assert!(moved.len() > 1000, "{}", moved.len());
+        assert!((sibling_moved - 0.5).abs() < 0.08, "P(model head random | ratio head random) = {sibling_moved}");
+        // A random action's log-probs are the controller's own: far below log(1/n) here.
+        assert!(moved.iter().all(|a| a.logps[1] < -40.0));
+    }
+
+    #[test]
+    fn batched_actions_have_their_own_log_probs() {
+        let config = RunConfig::preset("paper-hopper").unwrap();
+        let mut controller = HyperController::new(&config.hyper, &config.learner, 1).unwrap();
+        let state = vec![0.1f32; config.hyper.state_dim(0)];
+        let replies = controller.act_batch(&[vec![state.clone()], vec![state]], &[0.0, 1.0]).unwrap();
+        assert_eq!(replies.len(), 2);
+        for actions in &replies {
+            assert_eq!(actions.len(), 1);
+            assert_eq!((actions[0].heads.len(), actions[0].logps.len()), (2, 2));
+            assert!(actions[0].logps.iter().all(|l| *l < 0.0 && l.is_finite()));
+        }
+        assert!(controller.act_batch(&[vec![vec![0.0; 3]]], &[0.0]).is_err());
+    }
+}

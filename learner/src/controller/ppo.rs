@@ -1,0 +1,258 @@
+//! The PPO update: per-head clipped surrogate, optional value baseline, minibatch steps.
+
+use rand::seq::index::sample as sample_indices;
+use tch::nn::Module;
+use tch::{Device, Kind, Tensor};
+
+use super::{HyperController, PpoStats, Sample};
+use crate::error::{Error, Result};
+
+impl HyperController {
+    /// Each head's log-prob of `actions` (rows of head indices) under controller `c`: [n, heads].
+    fn head_log_probs(&self, c: usize, states: &Tensor, actions: &Tensor) -> Tensor {
+        let per_head: Vec<Tensor> = self.nets[c]
+            .heads
+            .iter()
+            .enumerate()
+            .map(|(h, head)| {
+                let chosen = actions.select(1, h as i64).unsqueeze(1);
+                head.forward(states).log_softmax(-1, Kind::Float).gather(1, &chosen, false)
+            })
+            .collect();
+        Tensor::cat(&per_head, 1)
+    }
+
+    /// `steps` PPO minibatch steps, each on `minibatch` distinct samples drawn afresh (the
+    /// authors' buffer draws without replacement within a minibatch); bumps the version.
+    /// Samples of frozen controllers are left out.
+    pub fn ppo_update(&mut self, samples: &[Sample], steps: usize, minibatch: usize) -> Result<PpoStats> {
+        let mut stats = PpoStats { steps, ..PpoStats::default() };
+        for s in samples {
+            let net =
+                self.nets.get(s.controller).ok_or_else(|| Error::BadState("sample of unknown controller".into()))?;
+            if s.state.len() != self.state_dims[s.controller]
+                || s.heads.len() != net.heads.len()
+                || s.old_logps.len() != net.heads.len()
+            {
+                return Err(Error::BadState("sample shape does not match its controller".into()));
+            }
+            if s.heads.iter().zip(&net.n_actions).any(|(a, n)| i64::from(*a) >= *n) {
+                return Err(Error::BadState("sample action outside its head".into()));
+            }
+        }
+        let trainable: Vec<&Sample> = samples.iter().filter(|s| s.controller >= self.frozen).collect();
+        if trainable.is_empty() || steps == 0 {
+            self.version += 1;
+            return Ok(stats);
+        }
+        let minibatch = minibatch.clamp(1, trainable.len());
+        for _ in 0..steps {
+            let batch: Vec<&Sample> =
+                sample_indices(&mut self.rng, trainable.len(), minibatch).into_iter().map(|i| trainable[i]).collect();
+            let (loss, clip_fraction, value_loss) = self.minibatch_loss(&batch)?;
+            self.opt.zero_grad();
+            loss.backward();
+            self.opt.step();
+            stats.loss += loss.double_value(&[]) / steps as f64;
+            stats.clip_fraction += clip_fraction / steps as f64;
+            stats.value_loss += value_loss / steps as f64;
+        }
+        self.version += 1;
+        Ok(stats)
+    }
+
+    fn minibatch_loss(&self, batch: &[&Sample]) -> Result<(Tensor, f64, f64)> {
+        let n_total = batch.len() as f64;
+        let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
+        let mut clipped = 0.0;
+        let mut ratios = 0.0;
+        let mut value_loss = 0.0;
+        for c in 0..self.nets.len() {
+            let rows: Vec<&&Sample> = batch.iter().filter(|s| s.controller == c).collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let n = rows.len() as i64;
+            let n_heads = self.nets[c].heads.len() as i64;
+            let states = Tensor::from_slice(&rows.iter().flat_map(|s| s.state.iter().copied()).collect::<Vec<_>>())
+                .reshape([n, self.state_dims[c] as i64]);
+            let actions =
+                Tensor::from_slice(&rows.iter().flat_map(|s| s.heads.iter().map(|&a| a as i64)).collect::<Vec<_>>())
+                    .reshape([n, n_heads]);
+            let old_logps =
+                Tensor::from_slice(&rows.iter().flat_map(|s| s.old_logps.iter().copied()).collect::<Vec<_>>())
+                    .reshape([n, n_heads]);
+            let returns = Tensor::from_slice(&rows.iter().map(|s| s.return_to_go).collect::<Vec<_>>());
+            let mut advantage = returns.shallow_clone();
+            if let Some(value) = &self.nets[c].value {
+                let predicted = value.forward(&states).squeeze_dim(1);
+                let v_loss = (&predicted - &returns).square().mean(Kind::Float);
+                value_loss += v_loss.double_value(&[]) * n as f64 / n_total;
+                loss += v_loss * (n as f64 / n_total);
+                advantage = &returns - predicted.detach();
+            }
+            if self.normalize_advantage && n > 1 {
+                advantage = (&advantage - advantage.mean(Kind::Float)) / (advantage.std(true) + 1e-8);
+            }
+            let new_logps = self.head_log_probs(c, &states, &actions);
+            let surrogate = clipped_surrogate(&new_logps, &old_logps, &advantage.unsqueeze(1), self.clip);
+            loss -= surrogate.sum(Kind::Float) / n_total;
+            let ratio = (&new_logps - &old_logps).exp();
+            clipped += (ratio - 1.0).abs().gt(self.clip).to_kind(Kind::Float).sum(Kind::Float).double_value(&[]);
+            ratios += (n * n_heads) as f64;
+        }
+        Ok((loss, clipped / ratios.max(1.0), value_loss))
+    }
+}
+
+/// PPO's clipped surrogate per element: min(r·A, clip(r, 1 ± ε)·A), r = exp(new − old); with
+/// `[n, heads]` log-probs and an `[n, 1]` advantage, one term per head (`controller.py`).
+pub fn clipped_surrogate(new_logp: &Tensor, old_logp: &Tensor, advantage: &Tensor, clip: f64) -> Tensor {
+    let ratio = (new_logp - old_logp).exp();
+    let unclipped = &ratio * advantage;
+    let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * advantage;
+    unclipped.minimum(&clipped)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use autombpo_proto::{Knob, RunConfig};
+
+    #[test]
+    fn clipped_objective_and_gradient_match_hand_values() {
+        // ratios e^0.1 ≈ 1.105 (inside the clip), e^0.5 ≈ 1.649 and e^-0.5 ≈ 0.607 (outside).
+        let new = Tensor::from_slice(&[0.1f32, 0.5, -0.5, 0.5]).set_requires_grad(true);
+        let old = Tensor::from_slice(&[0.0f32, 0.0, 0.0, 0.0]);
+        let adv = Tensor::from_slice(&[2.0f32, 1.0, 1.0, -1.0]);
+        let surrogate = clipped_surrogate(&new, &old, &adv, 0.2);
+        let values: Vec<f32> = Vec::try_from(&surrogate).unwrap();
+        let r0 = 0.1f32.exp();
+        let expected = [2.0 * r0, 1.2, (-0.5f32).exp(), -(0.5f32).exp()];
+        for (v, e) in values.iter().zip(expected) {
+            assert!((v - e).abs() < 1e-5, "{values:?} vs {expected:?}");
+        }
+        surrogate.sum(Kind::Float).backward();
+        let grad: Vec<f32> = Vec::try_from(new.grad()).unwrap();
+        // d/dnew of r·A is r·A where the unclipped term is the min; zero where the clipped one is.
+        let expected_grad = [2.0 * r0, 0.0, (-0.5f32).exp(), -(0.5f32).exp()];
+        for (g, e) in grad.iter().zip(expected_grad) {
+            assert!((g - e).abs() < 1e-5, "{grad:?} vs {expected_grad:?}");
+        }
+    }
+
+    fn floats(v: &serde_json::Value) -> Vec<f32> {
+        v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+    }
+
+    /// The fixture's controller (heads [model, ratio], 8 hidden units) and minibatch.
+    fn fixture_controller() -> (serde_json::Value, HyperController, Vec<Sample>) {
+        let f: serde_json::Value =
+            serde_json::from_str(include_str!("../../tests/fixtures/ppo_per_head.json")).unwrap();
+        let mut config = RunConfig::preset("paper-hopper").unwrap();
+        config.learner.hidden = f["hidden"].as_u64().unwrap() as u32;
+        let mut controller = HyperController::new(&config.hyper, &config.learner, 0).unwrap();
+        let params: Vec<(String, Tensor)> = f["params"]
+            .as_object()
+            .unwrap()
+            .iter()
+            .map(|(name, v)| {
+                let shape: Vec<i64> =
+                    f["shapes"][name].as_array().unwrap().iter().map(|d| d.as_i64().unwrap()).collect();
+                (name.clone(), Tensor::from_slice(&floats(v)).reshape(shape.as_slice()))
+            })
+            .collect();
+        assert_eq!(params.len(), controller.snapshot().len(), "the fixture sets every parameter");
+        controller.restore(&params);
+        let samples = (0..f["states"].as_array().unwrap().len())
+            .map(|i| Sample {
+                controller: 0,
+                state: floats(&f["states"][i]),
+                heads: f["actions"][i].as_array().unwrap().iter().map(|a| a.as_u64().unwrap() as u32).collect(),
+                old_logps: floats(&f["old_logps"][i]),
+                return_to_go: f["advantages"][i].as_f64().unwrap() as f32,
+            })
+            .collect();
+        (f, controller, samples)
+    }
+
+    /// The per-head clipped objective against the authors' formula computed in PyTorch
+    /// (`tests/fixtures/make_ppo_fixture.py`): one joint ratio of the summed log-probs gives
+    /// −0.418 instead of −0.750 on this batch.
+    #[test]
+    fn per_head_clipped_objective_matches_the_authors_fixture() {
+        let (f, controller, samples) = fixture_controller();
+        let batch: Vec<&Sample> = samples.iter().collect();
+        let (loss, clip_fraction, _) = controller.minibatch_loss(&batch).unwrap();
+        let expected = f["loss"].as_f64().unwrap();
+        assert!((loss.double_value(&[]) - expected).abs() < 1e-5, "loss {} vs {expected}", loss.double_value(&[]));
+        assert!(clip_fraction > 0.0 && clip_fraction < 1.0, "{clip_fraction}");
+        loss.backward();
+        let vars = controller.vs.variables();
+        for (name, grad) in f["grads"].as_object().unwrap() {
+            let got: Vec<f32> = Vec::try_from(vars[name].grad().flatten(0, -1)).unwrap();
+            for (g, e) in got.iter().zip(floats(grad)) {
+                assert!((g - e).abs() < 1e-5 + 1e-4 * e.abs(), "{name}: {got:?} vs {grad}");
+            }
+        }
+    }
+
+    /// A minibatch as large as the data is the whole data set once, so the first step's loss is
+    /// the full-batch loss (a draw with replacement repeats some samples and misses others).
+    #[test]
+    fn minibatches_are_drawn_without_replacement() {
+        let (f, mut controller, samples) = fixture_controller();
+        let stats = controller.ppo_update(&samples, 1, samples.len()).unwrap();
+        let expected = f["loss"].as_f64().unwrap();
+        assert!((stats.loss - expected).abs() < 1e-5, "first step's loss {} vs {expected}", stats.loss);
+    }
+
+    /// Toy hyper-MDP: 6 steps, state = one-hot step; reward +1 when the 3-way
+    /// head picks `step % 3`, −1 otherwise (signed, like eval − baseline). The
+    /// best sequence earns 6; uniform play earns −2.
+    /// PPO (paper settings: clip 0.2, no baseline) must reach ≥ 5.5 on average
+    /// within 40 stages of 8 episodes × 30 minibatch steps.
+    #[test]
+    fn ppo_learns_the_best_action_sequence_of_a_toy_hyper_mdp() {
+        let mut config = RunConfig::preset("paper-hopperbullet").unwrap();
+        config.hyper.controllers = vec![vec![Knob::Policy]];
+        let dim = config.hyper.state_dim(0);
+        let mut controller = HyperController::new(&config.hyper, &config.learner, 7).unwrap();
+        let state_at = |t: usize| {
+            let mut s = vec![0.0f32; dim];
+            s[t % dim] = 1.0;
+            s
+        };
+        let mut mean_return = 0.0;
+        for _stage in 0..40 {
+            let mut samples = Vec::new();
+            let mut total = 0.0;
+            for _episode in 0..8 {
+                let mut steps = Vec::new();
+                for t in 0..6 {
+                    let action = controller.act_batch(&[vec![state_at(t)]], &[0.0]).unwrap().remove(0).remove(0);
+                    let reward = if action.heads[0] as usize == t % 3 { 1.0 } else { -1.0 };
+                    steps.push((state_at(t), action, reward));
+                }
+                let mut to_go = 0.0;
+                for (state, action, reward) in steps.into_iter().rev() {
+                    to_go += reward;
+                    samples.push(Sample {
+                        controller: 0,
+                        state,
+                        heads: action.heads,
+                        old_logps: action.logps,
+                        return_to_go: to_go,
+                    });
+                }
+                total += to_go;
+            }
+            mean_return = total / 8.0;
+            if mean_return >= 5.5 {
+                break;
+            }
+            controller.ppo_update(&samples, 30 * 8, 64).unwrap();
+        }
+        assert!(mean_return >= 5.5, "PPO reached only {mean_return} of 6");
+    }
+}

@@ -1,0 +1,232 @@
+//! The query handlers (assign, act, submit, pbt, snapshot) and worker liveliness.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use autombpo_proto::codec;
+use autombpo_proto::keys::{self, Role};
+use autombpo_proto::*;
+use tracing::{info, warn};
+use zenoh::query::Query;
+use zenoh::sample::SampleKind;
+
+use super::policy::PolicyMsg;
+use super::stage::maybe_finish_stage;
+use super::wire::{decode_payload, decode_query, payload_of, reply_error, reply_frame};
+use super::{lock, Ctx};
+use crate::coordinator::Verdict;
+use crate::pbt::ChunkError;
+use crate::store::{write_atomic, RunDir};
+
+pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
+    let Some(request) = decode_query::<AssignRequest>(ctx, &query) else { return };
+    if let Err(e) = keys::validate_chunk("worker id", &request.worker) {
+        return reply_error(&query, ErrorCode::InvalidArgument, e.to_string());
+    }
+    let reply = {
+        let mut shared = lock(ctx);
+        shared.coordinator.assign(&format!("{}/{}", request.worker, request.slot))
+    };
+    if let AssignReply::Assigned(a) = &reply {
+        if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt) {
+            warn!(error = %e, "could not record the assignment; a resumed learner would not know it");
+        }
+        info!(episode = a.episode, worker = %request.worker, mode = ?a.mode, seed = a.seed, "assigned");
+    }
+    reply_frame(&query, codec::encode(&reply));
+}
+
+pub(super) async fn handle_act(ctx: &Arc<Ctx>, query: Query) {
+    let Some(request) = decode_query::<ActRequest>(ctx, &query) else { return };
+    let epsilon = {
+        let shared = lock(ctx);
+        if !shared.coordinator.is_live(request.episode, request.attempt) {
+            drop(shared);
+            return reply_error(
+                &query,
+                ErrorCode::NotAssigned,
+                format!("episode {} attempt {:x} is not running here", request.episode, request.attempt),
+            );
+        }
+        shared.coordinator.epsilon_of(request.episode)
+    };
+    if ctx.policy.send(PolicyMsg::Act { query, request, epsilon }).is_err() {
+        warn!("policy thread is gone");
+    }
+}
+
+pub(super) async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
+    let Some(frame) = payload_of(ctx, &query) else { return };
+    let Some(SubmitRequest { trajectory }) = decode_payload(ctx, &query, &frame) else { return };
+    let verdict = lock(ctx).coordinator.verdict(&trajectory);
+    let status = match verdict {
+        Verdict::Unknown => {
+            return reply_error(
+                &query,
+                ErrorCode::NotAssigned,
+                format!(
+                    "episode {} attempt {:x} was never assigned by this run",
+                    trajectory.episode, trajectory.attempt
+                ),
+            )
+        }
+        Verdict::Duplicate => SubmitStatus::Duplicate,
+        Verdict::Stale => SubmitStatus::Stale,
+        Verdict::Count | Verdict::Incomplete => {
+            if let Err(why) = crate::validate::check_trajectory(&ctx.settings.config, &trajectory) {
+                {
+                    let mut shared = lock(ctx);
+                    shared.refused_submissions += 1;
+                    shared.coordinator.refused(trajectory.episode, trajectory.attempt);
+                }
+                return reply_error(
+                    &query,
+                    ErrorCode::InvalidArgument,
+                    format!("episode {} refused, not stored (it runs again): {why}", trajectory.episode),
+                );
+            }
+            if let Err(e) = ctx.dir.write_trajectory(&trajectory, &frame) {
+                // Not persisted, so not acknowledged: the worker keeps it and retries.
+                return reply_error(&query, ErrorCode::Unavailable, format!("could not persist the trajectory: {e}"));
+            }
+            let mut shared = lock(ctx);
+            // Re-check: a concurrent submit of the same episode may have won meanwhile.
+            let verdict = shared.coordinator.verdict(&trajectory);
+            // A PBT member's snapshots stay: another member may still be copying one.
+            if verdict == Verdict::Count && shared.population.is_none() {
+                shared.snapshots.remove_member(trajectory.episode);
+            }
+            shared.coordinator.record(trajectory.clone(), verdict);
+            match verdict {
+                Verdict::Duplicate => SubmitStatus::Duplicate,
+                Verdict::Stale | Verdict::Unknown => SubmitStatus::Stale,
+                Verdict::Count | Verdict::Incomplete => SubmitStatus::Accepted,
+            }
+        }
+    };
+    info!(episode = trajectory.episode, ?status, complete = trajectory.complete, "submission");
+    let ack = SubmitAck { episode: trajectory.episode, attempt: trajectory.attempt, status };
+    reply_frame(&query, codec::encode(&ack));
+    maybe_finish_stage(ctx);
+}
+
+pub(super) fn pbt_state_path(dir: &RunDir) -> PathBuf {
+    dir.root().join("pbt-state.json")
+}
+
+fn not_pbt(query: &Query) {
+    reply_error(query, ErrorCode::NotAssigned, "this run is not a PBT run".into());
+}
+
+pub(super) async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
+    let Some(report) = decode_query::<PbtReport>(ctx, &query) else { return };
+    let outcome = {
+        let mut guard = lock(ctx);
+        let shared = &mut *guard;
+        if !shared.coordinator.is_live(report.episode, report.attempt) {
+            drop(guard);
+            return reply_error(
+                &query,
+                ErrorCode::NotAssigned,
+                format!("episode {} attempt {:x} is not running here", report.episode, report.attempt),
+            );
+        }
+        let Some(population) = shared.population.as_mut() else { return not_pbt(&query) };
+        // Only a decision changes what must survive a restart; a Wait is not worth a write.
+        let outcome = population.report(&report).map(|reply| {
+            let state = matches!(reply, PbtReply::Go { .. }).then(|| population.to_json()).transpose();
+            (reply, state)
+        });
+        let (pending, running, _) = shared.coordinator.counts();
+        let waiting = matches!(outcome, Ok((PbtReply::Wait { .. }, _)));
+        if waiting && pending > 0 && shared.starved_warning.is_none_or(|t| t.elapsed() > Duration::from_secs(30)) {
+            shared.starved_warning = Some(std::time::Instant::now());
+            warn!(
+                pending,
+                running, "PBT members wait for members no worker slot has taken: give the run one slot per member"
+            );
+        }
+        outcome
+    };
+    match outcome {
+        Ok((_, Err(e))) => reply_error(&query, ErrorCode::Internal, e.to_string()),
+        Ok((reply, Ok(state))) => {
+            if let Some(state) = state {
+                // Decisions are persisted before any member acts on them.
+                if let Err(e) = write_atomic(&pbt_state_path(&ctx.dir), state.as_bytes()) {
+                    return reply_error(&query, ErrorCode::Unavailable, format!("could not persist the decision: {e}"));
+                }
+            }
+            reply_frame(&query, codec::encode(&reply));
+        }
+        Err(e) => reply_error(&query, ErrorCode::InvalidArgument, e.to_string()),
+    }
+}
+
+pub(super) async fn handle_snapshot(ctx: &Arc<Ctx>, query: Query) {
+    let Some(request) = decode_query::<SnapshotRequest>(ctx, &query) else { return };
+    let mut guard = lock(ctx);
+    let shared = &mut *guard;
+    if let SnapshotRequest::Put { attempt, chunk } = &request {
+        if !shared.coordinator.is_live(chunk.id.episode, *attempt) {
+            drop(guard);
+            return reply_error(
+                &query,
+                ErrorCode::NotAssigned,
+                format!("member {} is not running here", chunk.id.episode),
+            );
+        }
+    }
+    let store = &mut shared.snapshots;
+    let reply = match request {
+        SnapshotRequest::Put { chunk, .. } => match store.put(chunk) {
+            Ok(complete) => Ok(SnapshotReply::Stored { complete }),
+            Err(e @ ChunkError::Io(_)) => Err((ErrorCode::Unavailable, e.to_string())),
+            Err(e) => Err((ErrorCode::InvalidArgument, e.to_string())),
+        },
+        SnapshotRequest::Get { id, index } => match store.get(id, index) {
+            Ok(Some(chunk)) => Ok(SnapshotReply::Chunk(chunk)),
+            Ok(None) => Ok(SnapshotReply::Missing),
+            Err(e) => Err((ErrorCode::Unavailable, e.to_string())),
+        },
+        SnapshotRequest::Latest { episode } => Ok(match store.latest(episode) {
+            Some((id, chunks)) => SnapshotReply::Found { id, chunks },
+            None => SnapshotReply::Missing,
+        }),
+    };
+    drop(guard);
+    match reply {
+        Ok(reply) => reply_frame(&query, codec::encode(&reply)),
+        Err((code, message)) => reply_error(&query, code, message),
+    }
+}
+
+pub(super) fn handle_liveliness(ctx: &Arc<Ctx>, key: &str, kind: SampleKind) {
+    let Some(id) = ctx.keys.id_from_alive(Role::Worker, key) else { return };
+    let mut shared = lock(ctx);
+    match kind {
+        SampleKind::Put => {
+            shared.workers.insert(id.to_string());
+            info!(worker = id, "worker joined");
+        }
+        SampleKind::Delete => {
+            shared.workers.remove(id);
+            let lost = shared.coordinator.worker_lost(id);
+            warn!(worker = id, ?lost, "worker left; its episodes go back to the queue");
+        }
+    }
+}
+
+/// An episode handed to a worker whose liveliness token never showed up (or
+/// vanished unseen) goes back to the queue after this long.
+const GHOST_GRACE: Duration = Duration::from_secs(30);
+
+pub(super) fn requeue_ghosts(ctx: &Ctx) {
+    let mut shared = lock(ctx);
+    let alive = shared.workers.clone();
+    let lost = shared.coordinator.requeue_unseen(&alive, GHOST_GRACE);
+    if !lost.is_empty() {
+        warn!(?lost, "episodes of workers without a liveliness token go back to the queue");
+    }
+}

@@ -1,0 +1,351 @@
+//! The learner process: Zenoh queryables for assign / act / submit, worker
+//! liveliness tracking, stage-end PPO updates and checkpoints (docs/ARCHITECTURE.md §2, §6).
+//!
+//! The controller lives on one policy thread: act queries that arrive together
+//! are answered from one forward pass, and PPO updates run between stages on
+//! the same thread, so no lock guards the tensors.
+//!
+//! This module holds start-up, resume and the select loop; `handlers.rs` the queries,
+//! `stage.rs` the stage ends, `policy.rs` the policy thread, `wire.rs` the reply helpers.
+
+mod handlers;
+mod policy;
+mod stage;
+mod wire;
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::Duration;
+
+use autombpo_proto::connect::ZenohArgs;
+use autombpo_proto::keys::{Role, RunKeys};
+use autombpo_proto::*;
+use tokio_util::sync::CancellationToken;
+use tracing::{info, warn};
+
+use crate::controller::HyperController;
+use crate::coordinator::{Coordinator, Plan};
+use crate::error::{Error, Result};
+use crate::pbt::{Population, SnapshotStore};
+use crate::ror::transitions_of;
+use crate::store::{read_baseline, write_atomic, Baseline, RunDir, RunState};
+use autombpo_proto::config::Algorithm;
+
+use handlers::{
+    handle_act, handle_assign, handle_liveliness, handle_pbt, handle_snapshot, handle_submit, pbt_state_path,
+    requeue_ghosts,
+};
+use policy::{policy_loop, PolicyMsg};
+use stage::{maybe_finish_stage, publish_status};
+
+pub use stage::samples_of;
+
+/// Everything the learner process needs, resolved from the CLI.
+#[derive(Debug, Clone)]
+pub struct LearnerSettings {
+    pub run: String,
+    pub id: String,
+    pub run_dir: PathBuf,
+    pub config: RunConfig,
+    pub plan: Plan,
+    pub zenoh: ZenohArgs,
+    /// Reward baseline file: read by train and eval, written by the baseline plan
+    /// (default: `<run-dir>/baseline.json`).
+    pub baseline: Option<PathBuf>,
+    /// Controller to load before serving (eval, or a transfer).
+    pub controller: Option<PathBuf>,
+    /// Controllers of an earlier run that lead this run's and are not trained (staged scheme).
+    pub pretrained: Option<Pretrained>,
+    pub resume: bool,
+    /// Start over in a run dir that already holds a run (refused without it).
+    pub force: bool,
+    pub seed: u64,
+    pub max_payload: usize,
+    /// How long to keep answering `Finished` after the run ends.
+    pub linger: Duration,
+    /// libtorch threads of the policy thread. The hyper-controller is small: more
+    /// threads than one only spin in OpenMP between batches and take the CPU
+    /// from the Zenoh threads that carry the answers.
+    pub threads: usize,
+    /// Record the run's metrics into `<run_dir>/tensorboard` and `<run_dir>/csv` ([`crate::record`]).
+    pub record: bool,
+}
+
+/// An earlier run whose controllers, from one of its checkpoints, lead a new run's.
+#[derive(Debug, Clone)]
+pub struct Pretrained {
+    /// The earlier run's resolved config.
+    pub config: RunConfig,
+    pub checkpoint: PathBuf,
+}
+
+struct Shared {
+    coordinator: Coordinator,
+    /// A PBT run's population.
+    population: Option<Population>,
+    /// Workers' snapshots: PBT exchanges and checkpoints of long runs.
+    snapshots: SnapshotStore,
+    /// When PBT last warned that members wait for members no slot has taken.
+    starved_warning: Option<std::time::Instant>,
+    run_state: RunState,
+    workers: BTreeSet<String>,
+    stage_running: bool,
+    /// Submitted trajectories refused for a value no sane worker sends.
+    refused_submissions: u64,
+}
+
+struct Ctx {
+    settings: LearnerSettings,
+    keys: RunKeys,
+    dir: RunDir,
+    shared: Mutex<Shared>,
+    policy: mpsc::Sender<PolicyMsg>,
+    session: zenoh::Session,
+    done: CancellationToken,
+}
+
+/// Runs the learner until the plan is done (plus the linger time) or `shutdown`.
+pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Result<()> {
+    let keys = RunKeys::new(&settings.run)?;
+    let dir = RunDir::open(&settings.run_dir)?;
+    let config = settings.config.clone();
+    config.validate()?;
+    // Before any start-up work: a used run dir is refused, a finished one resumed is done.
+    let stored = dir.read_state()?;
+    if stored.is_some() && !settings.resume && !settings.force {
+        return Err(Error::RunExists { dir: settings.run_dir.clone() });
+    }
+    if settings.resume && stored.as_ref().is_some_and(|s| s.finished) {
+        info!(dir = %settings.run_dir.display(), "the run is finished: nothing to resume");
+        return Ok(());
+    }
+
+    let baseline = match (&settings.plan, &settings.baseline) {
+        (Plan::Baseline { .. } | Plan::Pbt { .. }, _) => Vec::new(),
+        (_, path) => {
+            let path = path.clone().unwrap_or_else(|| dir.baseline_path());
+            let baseline = read_baseline(&path)?.ok_or_else(|| Error::MissingBaseline {
+                path: path.clone(),
+                preset: config.preset.clone(),
+                dir: settings.run_dir.clone(),
+            })?;
+            check_baseline(&baseline, &config)?;
+            if path != dir.baseline_path() {
+                dir.write_baseline(&baseline)?;
+            }
+            baseline.curve
+        }
+    };
+
+    let mut controller = HyperController::new(&config.hyper, &config.learner, settings.seed)?;
+    info!(state_dims = ?controller.state_dims(), heads = ?controller.heads(), "hyper-controller built");
+    let mut run_state = if settings.resume { stored.unwrap_or_default() } else { RunState::default() };
+    run_state.run = settings.run.clone();
+    run_state.seed = settings.seed;
+    if settings.resume && dir.checkpoint("current").exists() {
+        controller.load(&dir.checkpoint("current"))?;
+        if config.learner.algorithm == Algorithm::Ror {
+            // RoR replays every earlier stage: refill its memory from the persisted episodes.
+            let done_before = run_state.stage as u64 * config.learner.episodes_per_stage as u64;
+            let mut earlier: Vec<Trajectory> = dir
+                .load_trajectories()?
+                .into_iter()
+                .filter(|t| t.complete && t.mode == RunMode::Train && t.episode < done_before)
+                .collect();
+            // A stale duplicate of an episode on disk is not replayed twice.
+            earlier.sort_by_key(|t| t.episode);
+            earlier.dedup_by_key(|t| t.episode);
+            let refs: Vec<&Trajectory> = earlier.iter().collect();
+            controller.remember(transitions_of(&refs, config.hyper.controllers.len()))?;
+            info!(episodes = earlier.len(), "RoR replay memory refilled");
+        }
+    } else if let Some(pretrained) = &settings.pretrained {
+        let loaded = controller.load_leading(&pretrained.config, &pretrained.checkpoint, &config.hyper)?;
+        info!(checkpoint = %pretrained.checkpoint.display(), frozen = loaded, "leading controllers loaded from an earlier run");
+    } else if let Some(path) = &settings.controller {
+        controller.load(path)?;
+    }
+    run_state.policy_version = controller.version();
+    dir.write_config(&config.to_toml())?;
+    dir.write_state(&run_state)?;
+    info!(run = %settings.run, dir = %settings.run_dir.display(), "resolved config:\n{}", config.to_toml());
+
+    let mut plan = settings.plan.clone();
+    let population = match plan {
+        Plan::Pbt { .. } => {
+            let state_path = pbt_state_path(&dir);
+            let population = match std::fs::read_to_string(&state_path) {
+                Ok(text) if settings.resume => Population::from_json(&text, &config).map_err(|e| match e {
+                    Error::Corrupt(why) => Error::Corrupt(format!("{}: {why}", state_path.display())),
+                    other => other,
+                })?,
+                _ => Population::new(&config, settings.seed),
+            };
+            write_atomic(&state_path, population.to_json()?.as_bytes())?;
+            plan = Plan::Pbt { initial: population.initial_knobs().to_vec() };
+            info!(members = population.members(), initial = ?population.initial_knobs(), "pbt population");
+            Some(population)
+        }
+        _ => None,
+    };
+    let snapshots = SnapshotStore::open(&dir.root().join("snapshots"), config.pbt.chunk_bytes as usize)?;
+    let mut coordinator =
+        Coordinator::new(&settings.run, config.clone(), plan, baseline, settings.seed, run_state.stage);
+    if settings.resume {
+        coordinator.restore_issued(&dir.read_assignments()?);
+        let restored = coordinator.restore(dir.load_trajectories()?);
+        info!(stage = run_state.stage, restored, "resumed run");
+    }
+
+    let session = open_session(&settings.zenoh).await?;
+    let (policy_tx, policy_rx) = mpsc::channel();
+    let threads = settings.threads;
+    let policy_thread = std::thread::Builder::new()
+        .name("policy".into())
+        .spawn(move || policy_loop(controller, policy_rx, threads))
+        .map_err(|e| Error::Usage(format!("cannot start the policy thread: {e}")))?;
+
+    let ctx = Arc::new(Ctx {
+        settings: settings.clone(),
+        keys: keys.clone(),
+        dir,
+        shared: Mutex::new(Shared {
+            coordinator,
+            population,
+            snapshots,
+            starved_warning: None,
+            run_state,
+            workers: BTreeSet::new(),
+            stage_running: false,
+            refused_submissions: 0,
+        }),
+        policy: policy_tx,
+        session: session.clone(),
+        done: CancellationToken::new(),
+    });
+
+    let _token =
+        session.liveliness().declare_token(keys.alive(Role::Learner, &settings.id)).await.map_err(Error::zenoh)?;
+    let assign = session.declare_queryable(keys.assign()).await.map_err(Error::zenoh)?;
+    let act = session.declare_queryable(keys.act()).await.map_err(Error::zenoh)?;
+    let submit = session.declare_queryable(keys.submit()).await.map_err(Error::zenoh)?;
+    let pbt = session.declare_queryable(keys.pbt()).await.map_err(Error::zenoh)?;
+    let snapshot = session.declare_queryable(keys.snapshot()).await.map_err(Error::zenoh)?;
+    let workers = session
+        .liveliness()
+        .declare_subscriber(keys.alive_all(Role::Worker))
+        .history(true)
+        .await
+        .map_err(Error::zenoh)?;
+    info!(assign = %keys.assign(), "learner serving");
+    let recording = CancellationToken::new();
+    let recorder = settings.record.then(|| {
+        let dir = settings.run_dir.clone();
+        tokio::spawn(crate::record::record_run(session.clone(), keys.clone(), dir, recording.clone()))
+    });
+
+    // A resumed run whose stage was complete on disk trains on it right away.
+    maybe_finish_stage(&ctx);
+
+    let mut status = tokio::time::interval(Duration::from_secs(2));
+    let outcome = loop {
+        tokio::select! {
+            _ = shutdown.cancelled() => break Ok(()),
+            _ = ctx.done.cancelled() => break Ok(()),
+            query = assign.recv_async() => match query {
+                Ok(query) => handle_assign(&ctx, query).await,
+                Err(e) => break Err(Error::zenoh(e)),
+            },
+            query = act.recv_async() => match query {
+                Ok(query) => handle_act(&ctx, query).await,
+                Err(e) => break Err(Error::zenoh(e)),
+            },
+            query = submit.recv_async() => match query {
+                Ok(query) => handle_submit(&ctx, query).await,
+                Err(e) => break Err(Error::zenoh(e)),
+            },
+            query = pbt.recv_async() => match query {
+                Ok(query) => handle_pbt(&ctx, query).await,
+                Err(e) => break Err(Error::zenoh(e)),
+            },
+            query = snapshot.recv_async() => match query {
+                Ok(query) => handle_snapshot(&ctx, query).await,
+                Err(e) => break Err(Error::zenoh(e)),
+            },
+            sample = workers.recv_async() => match sample {
+                Ok(sample) => handle_liveliness(&ctx, sample.key_expr().as_str(), sample.kind()),
+                Err(e) => break Err(Error::zenoh(e)),
+            },
+            _ = status.tick() => {
+                requeue_ghosts(&ctx);
+                publish_status(&ctx).await;
+            }
+        }
+    };
+    publish_status(&ctx).await;
+    recording.cancel();
+    if let Some(recorder) = recorder {
+        match recorder.await {
+            Ok(Err(e)) => warn!(error = %e, "the metrics recorder stopped"),
+            Err(e) => warn!(error = %e, "the metrics recorder failed"),
+            Ok(Ok(())) => {}
+        }
+    }
+    // The policy thread ends when the last sender (inside `ctx`) is dropped.
+    drop(policy_thread);
+    drop(ctx);
+    session.close().await.map_err(Error::zenoh)?;
+    outcome
+}
+
+fn check_baseline(baseline: &Baseline, config: &RunConfig) -> Result<()> {
+    if baseline.env != config.env.name {
+        return Err(Error::Usage(format!(
+            "baseline is for env {} but the run is on {}: make one for this env",
+            baseline.env, config.env.name
+        )));
+    }
+    if baseline.curve.is_empty() || baseline.curve.iter().any(|x| !x.is_finite()) {
+        return Err(Error::Usage("baseline curve is empty or not finite".into()));
+    }
+    Ok(())
+}
+
+pub async fn open_session(args: &ZenohArgs) -> Result<zenoh::Session> {
+    let mut config = match &args.config_file {
+        Some(path) => zenoh::Config::from_file(path).map_err(Error::zenoh)?,
+        None => zenoh::Config::default(),
+    };
+    for (key, value) in args.config_entries() {
+        config.insert_json5(key, &value).map_err(|e| Error::Zenoh(format!("zenoh config {key}: {e}")))?;
+    }
+    zenoh::open(config).await.map_err(Error::zenoh)
+}
+
+fn lock(ctx: &Ctx) -> std::sync::MutexGuard<'_, Shared> {
+    ctx.shared.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// `D/best` or `D` → `D/checkpoints/best.ot`; a file path is taken as is.
+pub fn resolve_controller(path: &Path) -> PathBuf {
+    if path.is_file() {
+        return path.to_path_buf();
+    }
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    match name.as_str() {
+        "best" | "current" => path.parent().unwrap_or(Path::new(".")).join("checkpoints").join(format!("{name}.ot")),
+        _ => path.join("checkpoints").join("best.ot"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn controller_paths_resolve_like_the_cli_documents() {
+        assert_eq!(resolve_controller(Path::new("runs/a/best")), PathBuf::from("runs/a/checkpoints/best.ot"));
+        assert_eq!(resolve_controller(Path::new("runs/a")), PathBuf::from("runs/a/checkpoints/best.ot"));
+    }
+}

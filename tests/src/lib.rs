@@ -150,6 +150,27 @@ pub fn router(port: u16) -> zenoh::Session {
     session(ZenohMode::Router, &[], &[endpoint(port)])
 }
 
+/// One test's hub: a scratch dir, a router on a free loopback port and an env server connected
+/// to it as a client. Fields drop in this order: the env server, the router, the scratch dir.
+pub struct Rig {
+    pub env: Proc,
+    pub router: zenoh::Session,
+    pub port: u16,
+    pub hub: String,
+    pub logs: TempDir,
+}
+
+impl Rig {
+    pub fn new(tag: &str, env_id: &str) -> Self {
+        let logs = TempDir::new(tag);
+        let port = free_port();
+        let router = router(port);
+        let hub = endpoint(port);
+        let env = spawn_env_server(env_id, &hub, logs.path());
+        Self { env, router, port, hub, logs }
+    }
+}
+
 /// Waits until `check` holds, panicking with `what` after `timeout`.
 pub fn wait_until(timeout: Duration, what: &str, mut check: impl FnMut() -> bool) {
     let deadline = Instant::now() + timeout;

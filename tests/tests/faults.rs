@@ -49,17 +49,14 @@ fn assert_one_stage_counted_once(run_dir: &Path) {
 
 #[test]
 fn a_killed_worker_s_episode_is_reassigned_and_the_stage_completes() {
-    let logs = TempDir::new("kill-worker");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envK", &hub, logs.path());
+    let rig = Rig::new("kill-worker", "envK");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = logs.path().join("run");
-    let mut l = smoke_learner(logs.path(), &run_dir, &hub, "kw");
-    let mut victim = worker(logs.path(), "victim", &hub, "kw", 1);
+    let mut l = smoke_learner(logs.path(), &run_dir, hub, "kw");
+    let mut victim = worker(logs.path(), "victim", hub, "kw", 1);
     wait_until(Duration::from_secs(120), "the victim's first epoch", || victim.log_text().contains("epoch done"));
     victim.kill();
-    let mut rescuer = worker(logs.path(), "rescuer", &hub, "kw", 2);
+    let mut rescuer = worker(logs.path(), "rescuer", hub, "kw", 2);
     finish(&mut rescuer, Duration::from_secs(300));
     finish(&mut l, Duration::from_secs(60));
     assert!(l.log_text().contains("worker left; its episodes go back to the queue"));
@@ -165,14 +162,11 @@ impl Relay {
 
 #[test]
 fn a_worker_cut_off_past_the_lease_reconnects_and_nothing_is_counted_twice() {
-    let logs = TempDir::new("net-cut");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envN", &hub, logs.path());
+    let rig = Rig::new("net-cut", "envN");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = logs.path().join("run");
-    let mut l = smoke_learner(logs.path(), &run_dir, &hub, "nc");
-    let relay = Relay::start(port);
+    let mut l = smoke_learner(logs.path(), &run_dir, hub, "nc");
+    let relay = Relay::start(rig.port);
     let mut w = worker(logs.path(), "wcut", &endpoint(relay.port), "nc", 1);
     wait_until(Duration::from_secs(120), "the worker's first epoch", || w.log_text().contains("epoch done"));
     relay.cut();

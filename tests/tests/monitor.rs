@@ -11,16 +11,13 @@ use autombpo_tests::*;
 
 #[test]
 fn monitor_json_sees_learner_and_worker_records() {
-    let logs = TempDir::new("monitor");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envM", &hub, logs.path());
+    let rig = Rig::new("monitor", "envM");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = smoke_run_dir(&logs.path().join("run"));
     let monitor_records = logs.path().join("monitor-records");
 
     let mut monitor = Command::new(bin("autombpo-monitor"))
-        .args(["--json", "--run", "mon", "--connect", &hub, "--zenoh-mode", "client", "--record"])
+        .args(["--json", "--run", "mon", "--connect", hub, "--zenoh-mode", "client", "--record"])
         .arg(&monitor_records)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -38,9 +35,9 @@ fn monitor_json_sees_learner_and_worker_records() {
     let dir = run_dir.to_string_lossy().into_owned();
     let learner_args = ["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir];
     let mut args: Vec<String> = learner_args.iter().map(|s| s.to_string()).collect();
-    args.extend(["--run", "mon", "--connect", &hub, "--zenoh-mode", "client", "--linger-secs", "1"].map(String::from));
+    args.extend(["--run", "mon", "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "1"].map(String::from));
     let mut learner = Proc::spawn("learner", &bin("autombpo-learner"), &args, logs.path());
-    let worker_args = ["--run", "mon", "--id", "wmon", "--connect", &hub, "--zenoh-mode", "client", "--threads", "1"];
+    let worker_args = ["--run", "mon", "--id", "wmon", "--connect", hub, "--zenoh-mode", "client", "--threads", "1"];
     let _worker = Proc::spawn("worker", &bin("autombpo-worker"), &worker_args.map(String::from), logs.path());
 
     let parsed = || -> Vec<serde_json::Value> {

@@ -34,30 +34,27 @@ fn assert_counted_once(dir: &Path) {
 
 #[test]
 fn baseline_then_two_training_stages_leave_checkpoints_logs_and_trajectories() {
-    let logs = TempDir::new("pipeline");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envP", &hub, logs.path());
+    let rig = Rig::new("pipeline", "envP");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = logs.path().join("run");
     let dir = run_dir.to_string_lossy().into_owned();
 
     let mut train_without =
-        learner(logs.path(), "refused", &["train", "--preset", "smoke", "--run-dir", &dir], &hub, "p1");
+        learner(logs.path(), "refused", &["train", "--preset", "smoke", "--run-dir", &dir], hub, "p1");
     let status = train_without.wait(Duration::from_secs(60)).expect("train without a baseline exits");
     assert!(!status.success());
     assert!(train_without.log_text().contains("autombpo-learner baseline"), "{}", train_without.log_text());
 
-    let mut base = learner(logs.path(), "baseline", &["baseline", "--preset", "smoke", "--run-dir", &dir], &hub, "p1");
-    let mut w = worker(logs.path(), "w-base", &hub, "p1", 1);
+    let mut base = learner(logs.path(), "baseline", &["baseline", "--preset", "smoke", "--run-dir", &dir], hub, "p1");
+    let mut w = worker(logs.path(), "w-base", hub, "p1", 1);
     finish(&mut w, Duration::from_secs(300));
     finish(&mut base, Duration::from_secs(60));
     let baseline: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("baseline.json")).unwrap()).unwrap();
     assert_eq!(baseline["curve"].as_array().unwrap().len(), 2, "one value per epoch");
 
-    let mut train = learner(logs.path(), "train", &["train", "--preset", "smoke", "--run-dir", &dir], &hub, "p1");
-    let mut w = worker(logs.path(), "w-train", &hub, "p1", 1);
+    let mut train = learner(logs.path(), "train", &["train", "--preset", "smoke", "--run-dir", &dir], hub, "p1");
+    let mut w = worker(logs.path(), "w-train", hub, "p1", 1);
     finish(&mut w, Duration::from_secs(600));
     finish(&mut train, Duration::from_secs(60));
 
@@ -74,19 +71,16 @@ fn baseline_then_two_training_stages_leave_checkpoints_logs_and_trajectories() {
 
 #[test]
 fn a_killed_learner_resumes_and_counts_every_episode_once() {
-    let logs = TempDir::new("resume");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env = spawn_env_server("envR", &hub, logs.path());
+    let rig = Rig::new("resume", "envR");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = smoke_run_dir(&logs.path().join("run"));
     let dir = run_dir.to_string_lossy().into_owned();
 
-    let mut first = learner(logs.path(), "learner1", &["train", "--preset", "smoke", "--run-dir", &dir], &hub, "p2");
-    let mut w = worker(logs.path(), "w-resume", &hub, "p2", 1);
+    let mut first = learner(logs.path(), "learner1", &["train", "--preset", "smoke", "--run-dir", &dir], hub, "p2");
+    let mut w = worker(logs.path(), "w-resume", hub, "p2", 1);
     wait_until(Duration::from_secs(300), "the first stage", || stage_episodes(&run_dir).len() == 1);
     first.kill();
-    let mut second = learner(logs.path(), "learner2", &["train", "--resume", &dir], &hub, "p2");
+    let mut second = learner(logs.path(), "learner2", &["train", "--resume", &dir], hub, "p2");
     finish(&mut w, Duration::from_secs(600));
     finish(&mut second, Duration::from_secs(60));
     assert!(second.log_text().contains("resumed run"), "{}", second.log_text());

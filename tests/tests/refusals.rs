@@ -83,21 +83,18 @@ fn query<T: Message>(session: &zenoh::Session, key: &str, frame: Vec<u8>) -> Res
 
 #[test]
 fn a_trajectory_with_a_nan_reward_is_refused_and_the_run_trains_without_it() {
-    let logs = TempDir::new("refuse-nan");
-    let port = free_port();
-    let _hub = router(port);
-    let hub = endpoint(port);
-    let _env_server = spawn_env_server("env-nan", &hub, logs.path());
+    let rig = Rig::new("refuse-nan", "env-nan");
+    let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = smoke_run_dir(&logs.path().join("run"));
     let dir = run_dir.to_string_lossy().into_owned();
     let mut learner = learner(
         logs.path(),
         "learner",
         &["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir],
-        &hub,
+        hub,
         "nan",
     );
-    let forger = session(ZenohMode::Client, std::slice::from_ref(&hub), &[]);
+    let forger = session(ZenohMode::Client, std::slice::from_ref(hub), &[]);
     let keys = RunKeys::new("nan").unwrap();
     let mut assignment = None;
     wait_until(Duration::from_secs(60), "an assignment", || {
@@ -149,7 +146,7 @@ fn a_trajectory_with_a_nan_reward_is_refused_and_the_run_trains_without_it() {
     assert!(e.message.contains("reward"), "{e}");
 
     // The refused episode runs again on a real worker, and the stage trains on real episodes only.
-    let mut worker = worker(logs.path(), "w", &hub, "nan", 1);
+    let mut worker = worker(logs.path(), "w", hub, "nan", 1);
     finish(&mut learner, Duration::from_secs(600));
     finish(&mut worker, Duration::from_secs(60));
     let stored = trajectories(&run_dir);

@@ -18,21 +18,8 @@ fn read_json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap()
 }
 
-/// One study's router, env server and scratch dir (fields drop in this order: processes first).
-struct Rig {
-    _env: Proc,
-    _router: zenoh::Session,
-    hub: String,
-    logs: TempDir,
-}
-
 fn rig(tag: &str) -> Rig {
-    let logs = TempDir::new(tag);
-    let port = free_port();
-    let router = router(port);
-    let hub = endpoint(port);
-    let env = spawn_env_server(&format!("env-{tag}"), &hub, logs.path());
-    Rig { _env: env, _router: router, hub, logs }
+    Rig::new(tag, &format!("env-{tag}"))
 }
 
 fn persisted(dir: &Path) -> Vec<Trajectory> {

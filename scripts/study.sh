@@ -151,11 +151,12 @@ for p in $PHASES; do
             python3 "$ROOT/scripts/study_summary.py" "$OUT" >"$OUT/report/summary-study.json"
             mkdir -p "$ROOT/docs/study"
             cp "$OUT"/report/*.png "$OUT"/report/*.svg "$OUT/report/grid.md" "$ROOT/docs/study/"
-            cp "$OUT/report/summary.md" "$ROOT/docs/study/report.md"
+            # Paths in the committed copies are relative to the repository.
+            sed "s#$ROOT/##g" "$OUT/report/summary.md" >"$ROOT/docs/study/report.md"
             cp "$OUT/report/summary-study.json" "$ROOT/docs/study/summary.json"
             mkdir -p "$ROOT/docs/study/training"
-            cp "$OUT"/report-training/*.png "$OUT"/report-training/*.svg "$OUT/report-training/summary.md" \
-                "$ROOT/docs/study/training/"
+            cp "$OUT"/report-training/*.png "$OUT"/report-training/*.svg "$ROOT/docs/study/training/"
+            sed "s#$ROOT/##g" "$OUT/report-training/summary.md" >"$ROOT/docs/study/training/summary.md"
             say "report: docs/study/ (summary.json, report.md, grid.md, plots)"
             ;;
         *) echo "study: unknown phase $p (grid baseline train eval report)" >&2; exit 1 ;;

@@ -232,6 +232,19 @@ pub fn learner(logs: &Path, name: &str, command: &[&str], hub: &str, run: &str) 
     Proc::spawn(name, &bin("autombpo-learner"), &a, logs)
 }
 
+/// `train` on the smoke preset for two hyper-episodes in `run_dir` (given a made-up baseline).
+pub fn smoke_learner(logs: &Path, run_dir: &Path, hub: &str, run: &str) -> Proc {
+    smoke_run_dir(run_dir);
+    let dir = run_dir.to_string_lossy().into_owned();
+    learner(
+        logs,
+        "learner",
+        &["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir],
+        hub,
+        run,
+    )
+}
+
 /// A worker with `slots` MBPO instances, one libtorch thread each.
 pub fn worker(logs: &Path, name: &str, hub: &str, run: &str, slots: u32) -> Proc {
     let slots = slots.to_string();

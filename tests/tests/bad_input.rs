@@ -134,27 +134,8 @@ fn every_queryable_refuses_bad_input_and_a_run_beside_it_finishes() {
     wait_for_env_server(&fuzzer, "envF", Duration::from_secs(60));
     let run_dir = smoke_run_dir(&logs.path().join("run"));
     let dir = run_dir.to_string_lossy().into_owned();
-    let learner_args = [
-        "train",
-        "--preset",
-        "smoke",
-        "--set",
-        "learner.total_episodes=2",
-        "--run-dir",
-        &dir,
-        "--run",
-        "fz",
-        "--connect",
-        &hub,
-        "--zenoh-mode",
-        "client",
-        "--linger-secs",
-        "2",
-        "--max-payload",
-        "65536",
-    ]
-    .map(String::from);
-    let mut learner = Proc::spawn("learner", &bin("autombpo-learner"), &learner_args, logs.path());
+    let train = ["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir];
+    let mut learner = learner(logs.path(), "learner", &[&train[..], &["--max-payload", "65536"]].concat(), &hub, "fz");
     let worker_args =
         ["--run", "fz", "--id", "wfz", "--connect", &hub, "--zenoh-mode", "client", "--threads", "1"].map(String::from);
     let mut worker = Proc::spawn("worker", &bin("autombpo-worker"), &worker_args, logs.path());

@@ -14,19 +14,6 @@ use autombpo_proto::codec::decode_with_limit;
 use autombpo_proto::SubmitRequest;
 use autombpo_tests::*;
 
-/// A smoke training run of one stage (2 episodes) in `run_dir`, on the harness's learner.
-fn smoke_learner(logs: &Path, run_dir: &Path, hub: &str, run: &str) -> Proc {
-    smoke_run_dir(run_dir);
-    let dir = run_dir.to_string_lossy().into_owned();
-    learner(
-        logs,
-        "learner",
-        &["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir],
-        hub,
-        run,
-    )
-}
-
 /// Complete persisted trajectories per episode.
 fn complete_per_episode(run_dir: &Path) -> BTreeMap<u64, usize> {
     let mut out = BTreeMap::new();

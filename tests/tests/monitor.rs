@@ -32,11 +32,7 @@ fn monitor_json_sees_learner_and_worker_records() {
         }
     });
 
-    let dir = run_dir.to_string_lossy().into_owned();
-    let learner_args = ["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir];
-    let mut args: Vec<String> = learner_args.iter().map(|s| s.to_string()).collect();
-    args.extend(["--run", "mon", "--connect", hub, "--zenoh-mode", "client", "--linger-secs", "1"].map(String::from));
-    let mut learner = Proc::spawn("learner", &bin("autombpo-learner"), &args, logs.path());
+    let mut learner = smoke_learner(logs.path(), &run_dir, hub, "mon");
     let worker_args = ["--run", "mon", "--id", "wmon", "--connect", hub, "--zenoh-mode", "client", "--threads", "1"];
     let _worker = Proc::spawn("worker", &bin("autombpo-worker"), &worker_args.map(String::from), logs.path());
 

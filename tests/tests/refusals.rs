@@ -86,14 +86,7 @@ fn a_trajectory_with_a_nan_reward_is_refused_and_the_run_trains_without_it() {
     let rig = Rig::new("refuse-nan", "env-nan");
     let (logs, hub) = (&rig.logs, &rig.hub);
     let run_dir = smoke_run_dir(&logs.path().join("run"));
-    let dir = run_dir.to_string_lossy().into_owned();
-    let mut learner = learner(
-        logs.path(),
-        "learner",
-        &["train", "--preset", "smoke", "--set", "learner.total_episodes=2", "--run-dir", &dir],
-        hub,
-        "nan",
-    );
+    let mut learner = smoke_learner(logs.path(), &run_dir, hub, "nan");
     let forger = session(ZenohMode::Client, std::slice::from_ref(hub), &[]);
     let keys = RunKeys::new("nan").unwrap();
     let mut assignment = None;

@@ -73,7 +73,7 @@ print(f"  checkpoints: {sorted(p.name for p in (run / 'checkpoints').iterdir())}
 PY
 "$BIN/autombpo-learner" report "$RUN_DIR"
 echo "demo: open $RUN_DIR/report/summary.md for the plots;" \
-    "\`.venv/bin/tensorboard --logdir $RUN_DIR/tensorboard\` for every run's curves (CSVs in $RUN_DIR/csv)"
+    "\`.venv/bin/tensorboard --logdir $RUN_DIR\` for every run's curves, the baseline's included (CSVs in its csv/ folders)"
 echo "demo: this was a slice; \`make study\` (hours, resumable) runs the whole study: a headroom grid of fixed" \
     "schedules, PPO over 100 hyper-episodes, then the best controller against MBPO on 16 held-out seeds" \
     "(Welch's t-test); its last result is docs/study/summary.json, its write-up docs/study/README.md"

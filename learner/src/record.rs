@@ -24,6 +24,9 @@ use crate::store::write_atomic;
 /// Event files and tables kept open at once; the least recently used is closed beyond it (a
 /// closed one is reopened, as a new event file, if its run goes on).
 const MAX_OPEN: usize = 64;
+/// Rows a table keeps (an MBPO run has hundreds of epochs at most): a record past it is refused,
+/// so a flood of made-up epoch numbers cannot grow a table without bound.
+const MAX_ROWS: usize = 10_000;
 
 /// `tensorflow/core/util/event.proto`'s `Event`, the fields a scalar summary needs. `what` is a
 /// oneof there; optional fields with the same numbers encode the same bytes.
@@ -167,6 +170,9 @@ impl Table {
     /// after its worker was lost) ends the earlier attempt's rows from that index on, so the
     /// table always holds one consistent run.
     fn set(&mut self, index: u64, cells: BTreeMap<String, String>) -> Result<()> {
+        if !self.rows.contains_key(&index) && self.rows.len() >= MAX_ROWS {
+            return Err(Error::Usage(format!("{}: already {MAX_ROWS} rows, row {index} refused", self.path.display())));
+        }
         let attempt = cells.get("attempt").cloned();
         self.rows.retain(|&i, row| i < index || row.get("attempt") == attempt.as_ref());
         self.rows.insert(index, cells);
@@ -474,6 +480,17 @@ mod tests {
         let rows: Vec<&str> = csv.lines().skip(1).collect();
         assert_eq!(rows.len(), 1, "{csv}");
         assert!(rows[0].contains(",w1,222,"), "{csv}");
+    }
+
+    #[test]
+    fn a_table_refuses_rows_past_its_cap() {
+        let dir = Dir::new("cap");
+        let mut table = Table::open(dir.0.join("t.csv"), EPOCH_COLUMNS).unwrap();
+        for index in 0..MAX_ROWS as u64 {
+            table.rows.insert(index, BTreeMap::new());
+        }
+        assert!(table.set(MAX_ROWS as u64, BTreeMap::new()).is_err());
+        assert!(table.set(0, BTreeMap::new()).is_ok(), "an existing row can still change");
     }
 
     #[test]

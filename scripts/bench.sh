@@ -51,6 +51,8 @@ done
 
 echo "bench: learner action latency, 256 simulated workers"
 RUST_LOG=error target/release/autombpo-learner bench-act --workers 256 --requests 100 | tee -a "$out"
+echo "bench: the same while one more worker uploads 64 MiB snapshots back to back"
+RUST_LOG=error target/release/autombpo-learner bench-act --workers 256 --requests 100 --upload-mib 64 | tee -a "$out"
 
 echo "bench: peak memory of a paper-hopper MBPO instance with a full model pool (k = 15)"
 cargo test --release --quiet -p autombpo-worker --test memory -- --ignored --nocapture 2>/dev/null \

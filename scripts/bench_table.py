@@ -76,9 +76,12 @@ def main():
         if r.get("figure") == "learner_act_latency":
             ok = r["p99_ms"] < 5.0
             p99 = f"{r['p99_ms']:.2f} ms" if ok else f"**{r['p99_ms']:.2f} ms** (misses)"
-            rows.append((f"learner act latency, {r['workers']} simulated workers every {r['interval_ms']:.0f} ms",
+            upload = (f", one more uploading {r['upload_mib']} MiB snapshots back to back ({r['snapshots_stored']} stored)"
+                      if r.get("upload_mib") else "")
+            rows.append((f"learner act latency, {r['workers']} simulated workers every {r['interval_ms']:.0f} ms{upload}",
                          f"p50 {r['p50_ms']:.2f} ms, p99 {p99}", "-", "-", "p99 < 5 ms",
-                         f"`autombpo-learner bench-act --workers {r['workers']}` ({r['requests']} answers)"))
+                         f"`autombpo-learner bench-act --workers {r['workers']}"
+                         f"{' --upload-mib ' + str(r['upload_mib']) if r.get('upload_mib') else ''}` ({r['requests']} answers)"))
     for r in lines:
         if r.get("figure") == "peak_rss_full_pool":
             ok = r["peak_mib"] < 2048

@@ -2,7 +2,8 @@
 //!
 //! Starts a real learner on a loopback endpoint, then `workers` simulated
 //! workers (spread over a few client sessions) each take an assignment and
-//! send hyper-states back to back, timing every query/reply.
+//! send hyper-states back to back, timing every query/reply; optionally one more uploads worker
+//! snapshots the whole time, as a PBT member or a long plain-MBPO run does.
 
 use std::time::{Duration, Instant};
 
@@ -30,23 +31,30 @@ pub struct ActBenchReport {
     pub mean_ms: f64,
     pub answers_per_sec: f64,
     pub errors: usize,
+    /// MiB of each snapshot uploaded during the measurement (0: none), and how many were stored.
+    pub upload_mib: usize,
+    pub snapshots_stored: usize,
 }
 
 /// Runs the benchmark on `preset`'s controller shapes; `port` must be free.
 ///
 /// Each simulated worker sends one hyper-state every `interval` (a real worker
 /// sends one every τ real steps, seconds apart); `Duration::ZERO` sends back to
-/// back, which measures saturation throughput rather than latency.
+/// back, which measures saturation throughput rather than latency. With `upload_mib` > 0 one
+/// more simulated worker uploads snapshots of that size, chunk by chunk, back to back until the
+/// measurement ends.
 pub async fn bench_act(
     preset: &str,
     workers: usize,
     requests_per_worker: usize,
     interval: Duration,
     port: u16,
+    upload_mib: usize,
 ) -> Result<ActBenchReport> {
     let mut config = RunConfig::preset(preset)?;
-    config.learner.episodes_per_stage = workers as u32;
-    config.learner.total_episodes = workers as u32;
+    let uploaders = usize::from(upload_mib > 0);
+    config.learner.episodes_per_stage = (workers + uploaders) as u32;
+    config.learner.total_episodes = (workers + uploaders) as u32;
     let run_dir = std::env::temp_dir().join(format!("autombpo-bench-act-{}", std::process::id()));
     let dir = RunDir::open(&run_dir)?;
     dir.write_baseline(&Baseline {
@@ -83,8 +91,21 @@ pub async fn bench_act(
     for _ in 0..4 {
         sessions.push(open_with_retry(&client_args).await?);
     }
-    let assignments = wait_for_assignments(&sessions[0], &keys, workers).await?;
+    let mut assignments = wait_for_assignments(&sessions[0], &keys, workers + uploaders).await?;
     let state_dims: Vec<usize> = (0..config.hyper.controllers.len()).map(|c| config.hyper.state_dim(c)).collect();
+    let measuring = CancellationToken::new();
+    // The uploader is a worker process of its own: its own session, so its chunks do not queue
+    // on the simulated workers' links.
+    let upload_session = match uploaders {
+        0 => None,
+        _ => Some(open_with_retry(&client_args).await?),
+    };
+    let uploader = upload_session.clone().map(|session| {
+        let assignment = assignments.remove(workers);
+        let key = keys.snapshot();
+        let chunk_bytes = config.pbt.chunk_bytes as usize;
+        tokio::spawn(upload_snapshots(session, key, assignment, upload_mib << 20, chunk_bytes, measuring.clone()))
+    });
     let started = Instant::now();
     let mut tasks = Vec::new();
     for (i, assignment) in assignments.into_iter().enumerate() {
@@ -127,9 +148,14 @@ pub async fn bench_act(
         errors += e;
     }
     let elapsed = started.elapsed().as_secs_f64();
+    measuring.cancel();
+    let snapshots_stored = match uploader {
+        Some(task) => task.await.map_err(|e| Error::Usage(e.to_string()))??,
+        None => 0,
+    };
     shutdown.cancel();
     let _ = learner.await;
-    for session in sessions {
+    for session in sessions.into_iter().chain(upload_session) {
         let _ = session.close().await;
     }
     let _ = std::fs::remove_dir_all(&run_dir);
@@ -145,7 +171,47 @@ pub async fn bench_act(
         mean_ms: latencies.iter().sum::<f64>() / latencies.len().max(1) as f64,
         answers_per_sec: latencies.len() as f64 / elapsed,
         errors,
+        upload_mib,
+        snapshots_stored,
     })
+}
+
+/// Uploads `size`-byte snapshots of `assignment`'s member in `chunk_bytes` pieces until `stop`;
+/// returns how many were stored whole.
+async fn upload_snapshots(
+    session: zenoh::Session,
+    key: String,
+    assignment: Assignment,
+    size: usize,
+    chunk_bytes: usize,
+    stop: CancellationToken,
+) -> Result<usize> {
+    let data: Vec<u8> = (0..size).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+    let crc32 = crate::pbt::checksum(&data);
+    let chunks = data.len().div_ceil(chunk_bytes.max(1)) as u32;
+    let mut stored = 0;
+    for epoch in 0.. {
+        for (index, piece) in data.chunks(chunk_bytes.max(1)).enumerate() {
+            if stop.is_cancelled() {
+                return Ok(stored);
+            }
+            let chunk = SnapshotChunk {
+                id: SnapshotId { episode: assignment.episode, epoch },
+                index: index as u32,
+                chunks,
+                size: data.len() as u64,
+                crc32,
+                data: Bytes(piece.to_vec()),
+            };
+            let request = SnapshotRequest::Put { attempt: assignment.attempt, chunk };
+            if let SnapshotReply::Stored { complete: true } =
+                query_once::<SnapshotReply>(&session, &key, codec::encode(&request)).await?
+            {
+                stored += 1;
+            }
+        }
+    }
+    Ok(stored)
 }
 
 /// Client sessions fail to open until the learner listens: retry for a while.

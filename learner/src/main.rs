@@ -121,6 +121,10 @@ enum Command {
         preset: String,
         #[arg(long, default_value_t = 17447)]
         port: u16,
+        /// MiB of each snapshot one more simulated worker uploads, back to back, during the
+        /// measurement (0: no upload).
+        #[arg(long, default_value_t = 0)]
+        upload_mib: usize,
     },
 }
 
@@ -329,9 +333,10 @@ async fn main() -> anyhow::Result<()> {
             print!("{markdown}");
             return Ok(());
         }
-        Command::BenchAct { workers, requests, interval_ms, preset, port } => {
+        Command::BenchAct { workers, requests, interval_ms, preset, port, upload_mib } => {
             let interval = Duration::from_millis(interval_ms);
-            let report = autombpo_learner::bench::bench_act(&preset, workers, requests, interval, port).await?;
+            let report =
+                autombpo_learner::bench::bench_act(&preset, workers, requests, interval, port, upload_mib).await?;
             println!("{}", serde_json::to_string(&report)?);
             return Ok(());
         }

@@ -95,7 +95,7 @@ pub(super) async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
             let verdict = shared.coordinator.verdict(&trajectory);
             // A PBT member's snapshots stay: another member may still be copying one.
             if verdict == Verdict::Count && shared.population.is_none() {
-                shared.snapshots.remove_member(trajectory.episode);
+                ctx.snapshots.lock().unwrap_or_else(|p| p.into_inner()).remove_member(trajectory.episode);
             }
             shared.coordinator.record(trajectory.clone(), verdict);
             match verdict {
@@ -164,21 +164,25 @@ pub(super) async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
     }
 }
 
+/// Snapshot chunks go to and from disk on a blocking thread, under the store's own lock: the
+/// select loop goes on serving assign, act and submit meanwhile.
 pub(super) async fn handle_snapshot(ctx: &Arc<Ctx>, query: Query) {
-    let Some(request) = decode_query::<SnapshotRequest>(ctx, &query) else { return };
-    let mut guard = lock(ctx);
-    let shared = &mut *guard;
+    let ctx = ctx.clone();
+    tokio::task::spawn_blocking(move || serve_snapshot(&ctx, &query));
+}
+
+fn serve_snapshot(ctx: &Ctx, query: &Query) {
+    let Some(request) = decode_query::<SnapshotRequest>(ctx, query) else { return };
     if let SnapshotRequest::Put { attempt, chunk } = &request {
-        if !shared.coordinator.is_live(chunk.id.episode, *attempt) {
-            drop(guard);
+        if !lock(ctx).coordinator.is_live(chunk.id.episode, *attempt) {
             return reply_error(
-                &query,
+                query,
                 ErrorCode::NotAssigned,
                 format!("member {} is not running here", chunk.id.episode),
             );
         }
     }
-    let store = &mut shared.snapshots;
+    let mut store = ctx.snapshots.lock().unwrap_or_else(|p| p.into_inner());
     let reply = match request {
         SnapshotRequest::Put { chunk, .. } => match store.put(chunk) {
             Ok(complete) => Ok(SnapshotReply::Stored { complete }),
@@ -195,10 +199,10 @@ pub(super) async fn handle_snapshot(ctx: &Arc<Ctx>, query: Query) {
             None => SnapshotReply::Missing,
         }),
     };
-    drop(guard);
+    drop(store);
     match reply {
-        Ok(reply) => reply_frame(&query, codec::encode(&reply)),
-        Err((code, message)) => reply_error(&query, code, message),
+        Ok(reply) => reply_frame(query, codec::encode(&reply)),
+        Err((code, message)) => reply_error(query, code, message),
     }
 }
 

@@ -84,8 +84,6 @@ struct Shared {
     coordinator: Coordinator,
     /// A PBT run's population.
     population: Option<Population>,
-    /// Workers' snapshots: PBT exchanges and checkpoints of long runs.
-    snapshots: SnapshotStore,
     /// When PBT last warned that members wait for members no slot has taken.
     starved_warning: Option<std::time::Instant>,
     run_state: RunState,
@@ -100,6 +98,10 @@ struct Ctx {
     keys: RunKeys,
     dir: RunDir,
     shared: Mutex<Shared>,
+    /// Workers' snapshots: PBT exchanges and checkpoints of long runs. Apart from `shared`, so
+    /// that their disk work (chunks of MiBs, fsync) never holds up assign, act or submit; taken
+    /// after `shared` where both are needed, never the other way round.
+    snapshots: Mutex<SnapshotStore>,
     policy: mpsc::Sender<PolicyMsg>,
     session: zenoh::Session,
     done: CancellationToken,
@@ -213,13 +215,13 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
         shared: Mutex::new(Shared {
             coordinator,
             population,
-            snapshots,
             starved_warning: None,
             run_state,
             workers: BTreeSet::new(),
             stage_running: false,
             refused_submissions: 0,
         }),
+        snapshots: Mutex::new(snapshots),
         policy: policy_tx,
         session: session.clone(),
         done: CancellationToken::new(),

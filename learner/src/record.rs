@@ -337,28 +337,30 @@ pub async fn record_run(
     let metrics = session.declare_subscriber(keys.metrics_all()).await.map_err(Error::zenoh)?;
     let mut recorder = Recorder::new(&dir);
     let mut failing = false;
+    // One warning per run of failures, not one per record.
+    let mut write = |payload: &[u8]| {
+        let Ok(record) = MetricsRecord::from_json(payload) else { return };
+        match recorder.record(&record) {
+            Ok(()) => failing = false,
+            Err(e) if !failing => {
+                warn!(error = %e, dir = %dir.display(), "recording metrics failed");
+                failing = true;
+            }
+            Err(_) => {}
+        }
+    };
     loop {
         tokio::select! {
             _ = shutdown.cancelled() => break,
             sample = metrics.recv_async() => {
                 let Ok(sample) = sample else { break };
-                let Ok(record) = MetricsRecord::from_json(&sample.payload().to_bytes()) else { continue };
-                match recorder.record(&record) {
-                    Ok(()) => failing = false,
-                    Err(e) if !failing => {
-                        warn!(error = %e, dir = %dir.display(), "recording metrics failed");
-                        failing = true;
-                    }
-                    Err(_) => {}
-                }
+                write(&sample.payload().to_bytes());
             }
         }
     }
     // Records already delivered are written before returning.
     while let Ok(Some(sample)) = metrics.try_recv() {
-        if let Ok(record) = MetricsRecord::from_json(&sample.payload().to_bytes()) {
-            let _ = recorder.record(&record);
-        }
+        write(&sample.payload().to_bytes());
     }
     Ok(())
 }

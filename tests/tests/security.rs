@@ -68,6 +68,22 @@ fn answered(session: &zenoh::Session, key: &str) -> bool {
     matches!(replies.recv(), Ok(reply) if reply.result().is_ok_and(|s| s.payload().to_bytes().as_ref() == b"pong"))
 }
 
+/// A subscriber on `key` whose payloads arrive on the returned channel.
+fn payloads(
+    session: &zenoh::Session,
+    key: &str,
+) -> (zenoh::pubsub::Subscriber<()>, std::sync::mpsc::Receiver<Vec<u8>>) {
+    let (tx, rx) = std::sync::mpsc::channel();
+    let subscriber = session
+        .declare_subscriber(key.to_string())
+        .callback(move |sample| {
+            let _ = tx.send(sample.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .expect("declare subscriber");
+    (subscriber, rx)
+}
+
 fn serve(session: &zenoh::Session, key: &str) -> zenoh::query::Queryable<()> {
     session
         .declare_queryable(key)
@@ -126,14 +142,7 @@ fn the_monitor_role_reads_metrics_and_can_neither_query_put_nor_declare() {
     let monitor = c.client(Some("monitor")).expect("the monitor's credentials are accepted");
     let worker = c.client(Some("worker")).expect("a worker's credentials are accepted");
     let _act = serve(&learner, &keys.act());
-    let (tx, rx) = std::sync::mpsc::channel();
-    let _metrics = monitor
-        .declare_subscriber(keys.metrics_all())
-        .callback(move |sample| {
-            let _ = tx.send(sample.payload().to_bytes().into_owned());
-        })
-        .wait()
-        .unwrap();
+    let (_metrics, rx) = payloads(&monitor, &keys.metrics_all());
     std::thread::sleep(Duration::from_millis(500));
     let record = b"{\"event\": \"status\"}".to_vec();
     learner.put(keys.metrics(Role::Learner, "l1"), record.clone()).wait().unwrap();
@@ -143,14 +152,7 @@ fn the_monitor_role_reads_metrics_and_can_neither_query_put_nor_declare() {
 
     // Read-only: a record put with the monitor's credentials reaches no other session (the
     // learner's subscriber here), a worker's does.
-    let (seen_tx, seen_rx) = std::sync::mpsc::channel();
-    let _seen = learner
-        .declare_subscriber(keys.metrics_all())
-        .callback(move |sample| {
-            let _ = seen_tx.send(sample.payload().to_bytes().into_owned());
-        })
-        .wait()
-        .unwrap();
+    let (_seen, seen_rx) = payloads(&learner, &keys.metrics_all());
     std::thread::sleep(Duration::from_millis(500));
     let forged = b"{\"event\": \"epoch\", \"forged\": true}".to_vec();
     monitor.put(keys.metrics(Role::Worker, "w1"), forged.clone()).wait().unwrap();

@@ -14,7 +14,7 @@ use zenoh::sample::SampleKind;
 use super::policy::PolicyMsg;
 use super::stage::maybe_finish_stage;
 use super::wire::{decode_payload, decode_query, payload_of, reply_error, reply_frame};
-use super::{lock, Ctx};
+use super::{lock, lock_snapshots, Ctx};
 use crate::coordinator::Verdict;
 use crate::pbt::ChunkError;
 use crate::store::{write_atomic, RunDir};
@@ -95,7 +95,7 @@ pub(super) async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
             let verdict = shared.coordinator.verdict(&trajectory);
             // A PBT member's snapshots stay: another member may still be copying one.
             if verdict == Verdict::Count && shared.population.is_none() {
-                ctx.snapshots.lock().unwrap_or_else(|p| p.into_inner()).remove_member(trajectory.episode);
+                lock_snapshots(ctx).remove_member(trajectory.episode);
             }
             shared.coordinator.record(trajectory.clone(), verdict);
             match verdict {
@@ -182,7 +182,7 @@ fn serve_snapshot(ctx: &Ctx, query: &Query) {
             );
         }
     }
-    let mut store = ctx.snapshots.lock().unwrap_or_else(|p| p.into_inner());
+    let mut store = lock_snapshots(ctx);
     let reply = match request {
         SnapshotRequest::Put { chunk, .. } => match store.put(chunk) {
             Ok(complete) => Ok(SnapshotReply::Stored { complete }),

@@ -329,6 +329,10 @@ fn lock(ctx: &Ctx) -> std::sync::MutexGuard<'_, Shared> {
     ctx.shared.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
+fn lock_snapshots(ctx: &Ctx) -> std::sync::MutexGuard<'_, SnapshotStore> {
+    ctx.snapshots.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// `D/best` or `D` → `D/checkpoints/best.ot`; a file path is taken as is.
 pub fn resolve_controller(path: &Path) -> PathBuf {
     if path.is_file() {

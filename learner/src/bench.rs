@@ -82,6 +82,7 @@ pub async fn bench_act(
         linger: Duration::from_secs(1),
         threads: 1,
         record: false,
+        next_phase: false,
     };
     let shutdown = CancellationToken::new();
     let learner = tokio::spawn(run(settings, shutdown.clone()));

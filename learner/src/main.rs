@@ -41,6 +41,17 @@ enum Command {
         #[arg(long, conflicts_with_all = ["resume", "controller"])]
         pretrained: Option<PathBuf>,
     },
+    /// Start or continue a run end to end, as the deploy recipes do: the plain-MBPO baseline
+    /// into <run-dir>/baseline (unless <run-dir>/baseline.json exists), then training in
+    /// <run-dir>, each resumed where its state.json is, on one Zenoh session (workers stay
+    /// between the two). A finished run exits at once with success.
+    Launch {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Plain-MBPO runs the baseline averages (default: the preset's).
+        #[arg(long)]
+        baseline_runs: Option<u32>,
+    },
     /// Print the resolved config (preset, then --config, then --set) as TOML, as `train`
     /// writes it into the run directory.
     Config {
@@ -208,6 +219,7 @@ impl RunArgs {
             linger: Duration::from_secs(self.linger_secs),
             threads: self.threads,
             record: !self.no_record,
+            next_phase: false,
         })
     }
 }
@@ -270,6 +282,28 @@ async fn main() -> anyhow::Result<()> {
                 settings.pretrained = Some(Pretrained { config: earlier, checkpoint });
             }
             settings
+        }
+        Command::Launch { run, baseline_runs } => {
+            if run.force {
+                bail!("launch never starts over: remove the run dir, or use train/baseline with --force");
+            }
+            let train = run.settings(Plan::Train)?;
+            let dir = train.run_dir.clone();
+            let mut phases = Vec::new();
+            if !dir.join("baseline.json").exists() {
+                let runs = baseline_runs.unwrap_or(train.config.learner.baseline_runs);
+                if runs == 0 {
+                    bail!("--baseline-runs must be at least 1");
+                }
+                let mut baseline = run.settings(Plan::Baseline { runs })?;
+                baseline.baseline = Some(dir.join("baseline.json"));
+                baseline.run_dir = dir.join("baseline");
+                baseline.resume = baseline.run_dir.join("state.json").exists();
+                phases.push(baseline);
+            }
+            phases.push(if dir.join("state.json").exists() { resume_settings(&run, dir)? } else { train });
+            autombpo_learner::server::run_phases(phases, shutdown_on_signal()).await?;
+            return Ok(());
         }
         Command::Config { config } => {
             print!("{}", config.resolve()?.to_toml());
@@ -341,6 +375,12 @@ async fn main() -> anyhow::Result<()> {
             return Ok(());
         }
     };
+    autombpo_learner::run(settings, shutdown_on_signal()).await?;
+    Ok(())
+}
+
+/// A token cancelled by SIGINT or SIGTERM.
+fn shutdown_on_signal() -> CancellationToken {
     let shutdown = CancellationToken::new();
     let signal = shutdown.clone();
     tokio::spawn(async move {
@@ -351,6 +391,5 @@ async fn main() -> anyhow::Result<()> {
         }
         signal.cancel();
     });
-    autombpo_learner::run(settings, shutdown).await?;
-    Ok(())
+    shutdown
 }

@@ -30,6 +30,7 @@ fn settings(dir: &Path, plan: Plan) -> LearnerSettings {
         linger: Duration::from_secs(0),
         threads: 1,
         record: false,
+        next_phase: false,
     }
 }
 

@@ -86,3 +86,55 @@ fn a_killed_learner_resumes_and_counts_every_episode_once() {
     assert!(second.log_text().contains("resumed run"), "{}", second.log_text());
     assert_counted_once(&run_dir);
 }
+
+/// Every file under `dir` with a hash of its bytes.
+fn hashes(dir: &Path) -> BTreeMap<String, u32> {
+    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<String, u32>) {
+        for entry in std::fs::read_dir(dir).expect("readable dir") {
+            let path = entry.expect("dir entry").path();
+            if path.is_dir() {
+                walk(root, &path, out);
+            } else {
+                let name = path.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+                out.insert(name, crc32fast::hash(&std::fs::read(&path).expect("readable file")));
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+/// `launch`, as the deploy recipes run it, from an empty run dir: the baseline, then training,
+/// with one worker that stays between the two; killed during training it resumes when launched
+/// again; launched once more on the finished run it exits at once and changes nothing.
+#[test]
+fn launch_runs_baseline_then_training_resumes_and_leaves_a_finished_run_alone() {
+    let rig = Rig::new("launch", "envL");
+    let (logs, hub) = (&rig.logs, &rig.hub);
+    let run_dir = logs.path().join("run");
+    let dir = run_dir.to_string_lossy().into_owned();
+    let launch = ["launch", "--preset", "smoke", "--run-dir", &dir];
+
+    let mut first = learner(logs.path(), "launch1", &launch, hub, "p3");
+    let mut w = worker(logs.path(), "w-launch", hub, "p3", 1);
+    wait_until(Duration::from_secs(300), "the baseline and the first trained episode", || {
+        run_dir.join("baseline.json").is_file() && trajectories(&run_dir).iter().any(|(_, t)| t.complete)
+    });
+    first.kill();
+    let mut second = learner(logs.path(), "launch2", &launch, hub, "p3");
+    finish(&mut w, Duration::from_secs(600));
+    finish(&mut second, Duration::from_secs(60));
+    assert!(second.log_text().contains("resumed run"), "{}", second.log_text());
+    let worker_log = plain(&w.log_text());
+    for mode in ["mode=Fixed", "mode=Train"] {
+        assert!(worker_log.contains(mode), "one worker serves both phases: no {mode} assignment\n{worker_log}");
+    }
+    assert_counted_once(&run_dir);
+
+    let before = hashes(&run_dir);
+    let mut third = learner(logs.path(), "launch3", &launch, hub, "p3");
+    finish(&mut third, Duration::from_secs(30));
+    assert!(third.log_text().contains("the run is finished"), "{}", third.log_text());
+    assert_eq!(hashes(&run_dir), before, "a finished run launched again is left byte for byte");
+}

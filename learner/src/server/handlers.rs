@@ -26,7 +26,10 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
     }
     let reply = {
         let mut shared = lock(ctx);
-        shared.coordinator.assign(&format!("{}/{}", request.worker, request.slot))
+        match shared.coordinator.assign(&format!("{}/{}", request.worker, request.slot)) {
+            AssignReply::Finished if ctx.settings.next_phase => AssignReply::Wait { retry_after_ms: 1000 },
+            reply => reply,
+        }
     };
     if let AssignReply::Assigned(a) = &reply {
         if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt) {

@@ -70,6 +70,9 @@ pub struct LearnerSettings {
     pub threads: usize,
     /// Record the run's metrics into `<run_dir>/tensorboard` and `<run_dir>/csv` ([`crate::record`]).
     pub record: bool,
+    /// Another phase follows in this process ([`run_phases`]): once this plan is done, workers
+    /// are told to wait rather than that the run is over, so they stay for the next phase.
+    pub next_phase: bool,
 }
 
 /// An earlier run whose controllers, from one of its checkpoints, lead a new run's.
@@ -109,19 +112,62 @@ struct Ctx {
 
 /// Runs the learner until the plan is done (plus the linger time) or `shutdown`.
 pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Result<()> {
+    run_phases(vec![settings], shutdown).await
+}
+
+/// Runs plans one after another on one Zenoh session, as `launch` does (the baseline, then
+/// training): workers keep their connection, and every phase but the last tells them to wait
+/// when it is done. Each phase starts, resumes or finds itself finished as [`run`] does.
+pub async fn run_phases(phases: Vec<LearnerSettings>, shutdown: CancellationToken) -> Result<()> {
+    // Before any start-up work: a used run dir is refused, a finished one resumed is done.
+    let mut pending = Vec::new();
+    for settings in phases {
+        settings.config.validate()?;
+        let stored = RunDir::open(&settings.run_dir)?.read_state()?;
+        if stored.is_some() && !settings.resume && !settings.force {
+            return Err(Error::RunExists { dir: settings.run_dir.clone() });
+        }
+        if settings.resume && stored.as_ref().is_some_and(|s| s.finished) {
+            info!(dir = %settings.run_dir.display(), "the run is finished: nothing to resume");
+        } else {
+            pending.push(settings);
+        }
+    }
+    let phases = pending;
+    let Some(last) = phases.last() else { return Ok(()) };
+    let session = open_session(&last.zenoh).await?;
+    // One liveliness token for the whole process: a monitor or probe sees the learner alive
+    // between its phases too.
+    let mut alive = BTreeSet::new();
+    for phase in &phases {
+        alive.insert(RunKeys::new(&phase.run)?.alive(Role::Learner, &phase.id));
+    }
+    let mut tokens = Vec::new();
+    for key in alive {
+        tokens.push(session.liveliness().declare_token(key).await.map_err(Error::zenoh)?);
+    }
+    let count = phases.len();
+    let mut outcome = Ok(());
+    for (i, mut settings) in phases.into_iter().enumerate() {
+        settings.next_phase = i + 1 < count;
+        if settings.next_phase {
+            settings.linger = Duration::ZERO;
+        }
+        outcome = serve(settings, &session, &shutdown).await;
+        if outcome.is_err() || shutdown.is_cancelled() {
+            break;
+        }
+    }
+    drop(tokens);
+    session.close().await.map_err(Error::zenoh)?;
+    outcome
+}
+
+async fn serve(settings: LearnerSettings, session: &zenoh::Session, shutdown: &CancellationToken) -> Result<()> {
     let keys = RunKeys::new(&settings.run)?;
     let dir = RunDir::open(&settings.run_dir)?;
     let config = settings.config.clone();
-    config.validate()?;
-    // Before any start-up work: a used run dir is refused, a finished one resumed is done.
     let stored = dir.read_state()?;
-    if stored.is_some() && !settings.resume && !settings.force {
-        return Err(Error::RunExists { dir: settings.run_dir.clone() });
-    }
-    if settings.resume && stored.as_ref().is_some_and(|s| s.finished) {
-        info!(dir = %settings.run_dir.display(), "the run is finished: nothing to resume");
-        return Ok(());
-    }
 
     let baseline = match (&settings.plan, &settings.baseline) {
         (Plan::Baseline { .. } | Plan::Pbt { .. }, _) => Vec::new(),
@@ -200,7 +246,6 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
         info!(stage = run_state.stage, restored, "resumed run");
     }
 
-    let session = open_session(&settings.zenoh).await?;
     let (policy_tx, policy_rx) = mpsc::channel();
     let threads = settings.threads;
     let policy_thread = std::thread::Builder::new()
@@ -227,8 +272,6 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
         done: CancellationToken::new(),
     });
 
-    let _token =
-        session.liveliness().declare_token(keys.alive(Role::Learner, &settings.id)).await.map_err(Error::zenoh)?;
     let assign = session.declare_queryable(keys.assign()).await.map_err(Error::zenoh)?;
     let act = session.declare_queryable(keys.act()).await.map_err(Error::zenoh)?;
     let submit = session.declare_queryable(keys.submit()).await.map_err(Error::zenoh)?;
@@ -297,7 +340,6 @@ pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Resu
     // The policy thread ends when the last sender (inside `ctx`) is dropped.
     drop(policy_thread);
     drop(ctx);
-    session.close().await.map_err(Error::zenoh)?;
     outcome
 }
 

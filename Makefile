@@ -5,7 +5,7 @@ VENV := $(ROOT)/.venv
 export LIBTORCH_USE_PYTORCH := 1
 export PATH := $(VENV)/bin:$(PATH)
 
-.PHONY: setup demo test test-rust test-python lint bench bench-learning study
+.PHONY: setup demo test test-rust test-python lint test-cluster bench bench-learning study
 
 setup:
 	@scripts/setup.sh
@@ -24,6 +24,10 @@ test-rust:
 
 test-python:
 	cd py-env-server && $(VENV)/bin/python -m pytest -q tests
+
+# The Slurm recipe on a one-node Slurm of this machine (installs slurm-wlm and munge; root).
+test-cluster: setup
+	@scripts/test_cluster.sh
 
 bench: setup
 	@scripts/bench.sh

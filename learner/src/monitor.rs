@@ -196,3 +196,82 @@ fn new_line(multi: &MultiProgress, style: &ProgressStyle) -> WorkerLine {
         mode: String::new(),
     }
 }
+
+/// The process a probe asks about: its liveliness token says it is up (`autombpo-monitor --probe`,
+/// the readiness and liveness checks of deploy/).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ProbeTarget {
+    Learner(String),
+    Worker(String),
+    EnvServer(String),
+}
+
+impl std::str::FromStr for ProbeTarget {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        let usage = || Error::Usage(format!("`{s}` is not learner/ID, worker/ID or env/ID"));
+        let (role, id) = s.split_once('/').ok_or_else(usage)?;
+        autombpo_proto::keys::validate_chunk("probe id", id).map_err(|e| Error::Usage(e.to_string()))?;
+        match role {
+            "learner" => Ok(ProbeTarget::Learner(id.into())),
+            "worker" => Ok(ProbeTarget::Worker(id.into())),
+            "env" => Ok(ProbeTarget::EnvServer(id.into())),
+            _ => Err(usage()),
+        }
+    }
+}
+
+impl ProbeTarget {
+    /// The liveliness key of the target in run `run` (env servers are shared by runs).
+    pub fn key(&self, run: &str) -> Result<String> {
+        Ok(match self {
+            ProbeTarget::Learner(id) => RunKeys::new(run)?.alive(Role::Learner, id),
+            ProbeTarget::Worker(id) => RunKeys::new(run)?.alive(Role::Worker, id),
+            ProbeTarget::EnvServer(id) => autombpo_proto::keys::env::alive(id),
+        })
+    }
+}
+
+/// Whether `target`'s liveliness token is seen through the router within `timeout`, session
+/// opening included.
+pub async fn probe(
+    zenoh: &autombpo_proto::connect::ZenohArgs,
+    run: &str,
+    target: &ProbeTarget,
+    timeout: Duration,
+) -> Result<bool> {
+    let key = target.key(run)?;
+    let check = async {
+        let session = open_session(zenoh).await?;
+        let replies = session.liveliness().get(&key).timeout(timeout).await.map_err(Error::zenoh)?;
+        let mut seen = false;
+        while let Ok(reply) = replies.recv_async().await {
+            seen |= reply.result().is_ok_and(|sample| sample.key_expr().as_str() == key);
+        }
+        session.close().await.map_err(Error::zenoh)?;
+        Ok::<bool, Error>(seen)
+    };
+    match tokio::time::timeout(timeout, check).await {
+        Ok(outcome) => outcome,
+        Err(_) => Ok(false),
+    }
+}
+
+#[cfg(test)]
+mod probe_tests {
+    use super::*;
+
+    #[test]
+    fn probe_targets_parse_to_their_liveliness_keys() {
+        let learner: ProbeTarget = "learner/main".parse().unwrap();
+        assert_eq!(learner.key("r1").unwrap(), "autombpo/r1/alive/learner/main");
+        let worker: ProbeTarget = "worker/node-3".parse().unwrap();
+        assert_eq!(worker.key("r1").unwrap(), "autombpo/r1/alive/worker/node-3");
+        let env: ProbeTarget = "env/node-3-1".parse().unwrap();
+        assert_eq!(env.key("r1").unwrap(), "autombpo/alive/env/node-3-1");
+        for bad in ["learner", "cook/x", "worker/", "worker/a/b", "env/*"] {
+            assert!(bad.parse::<ProbeTarget>().is_err(), "{bad} parsed");
+        }
+    }
+}

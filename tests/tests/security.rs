@@ -33,7 +33,7 @@ fn cluster() -> Cluster {
     let text = std::fs::read_to_string(root().join("deploy/zenohd/router.json5"))
         .unwrap()
         .replace("/etc/autombpo/", &format!("{}/", dir.path().display()))
-        .replace("tls/0.0.0.0:7447", &format!("tls/127.0.0.1:{port}"));
+        .replace("quic/0.0.0.0:7447", &format!("quic/127.0.0.1:{port}"));
     let config = zenoh::Config::from_json5(&text).expect("router.json5 parses");
     let router = zenoh::open(config).wait().expect("the deploy router starts");
     Cluster { dir, port, creds, _router: router }
@@ -48,7 +48,7 @@ impl Cluster {
     fn client_with(&self, login: Option<(&str, &str)>) -> zenoh::Result<zenoh::Session> {
         let mut config = zenoh::Config::default();
         config.insert_json5("mode", "\"client\"").unwrap();
-        config.insert_json5("connect/endpoints", &format!("[\"tls/127.0.0.1:{}\"]", self.port)).unwrap();
+        config.insert_json5("connect/endpoints", &format!("[\"quic/127.0.0.1:{}\"]", self.port)).unwrap();
         config.insert_json5("scouting/multicast/enabled", "false").unwrap();
         let ca = self.dir.path().join("tls/ca.crt");
         config.insert_json5("transport/link/tls/root_ca_certificate", &format!("\"{}\"", ca.display())).unwrap();

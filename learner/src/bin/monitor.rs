@@ -1,6 +1,6 @@
 //! `autombpo-monitor`: watch a run live, from any machine that reaches its Zenoh router.
 
-use autombpo_learner::monitor::{run, MonitorSettings};
+use autombpo_learner::monitor::{probe, run, MonitorSettings, ProbeTarget};
 use autombpo_proto::connect::ZenohArgs;
 use clap::Parser;
 use tokio_util::sync::CancellationToken;
@@ -22,6 +22,14 @@ struct Cli {
     /// Exit when the learner's liveliness token goes away.
     #[arg(long)]
     until_learner_exits: bool,
+    /// Check once that a process is up (its liveliness token is seen through the router) and
+    /// exit 0 if it is, 1 if not: learner/ID, worker/ID or env/ID. For readiness and liveness
+    /// probes; connect with the process's own role.
+    #[arg(long, value_name = "ROLE/ID", conflicts_with_all = ["json", "record", "until_learner_exits"])]
+    probe: Option<String>,
+    /// Seconds a probe may take, the session's opening included.
+    #[arg(long, default_value_t = 5)]
+    probe_timeout_secs: u64,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -33,6 +41,16 @@ async fn main() -> anyhow::Result<()> {
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .init();
     let cli = Cli::parse();
+    if let Some(target) = &cli.probe {
+        let target: ProbeTarget = target.parse()?;
+        let timeout = std::time::Duration::from_secs(cli.probe_timeout_secs);
+        if probe(&cli.zenoh, &cli.run, &target, timeout).await? {
+            println!("up: {}", target.key(&cli.run)?);
+            return Ok(());
+        }
+        eprintln!("down: no liveliness token {} within {timeout:?}", target.key(&cli.run)?);
+        std::process::exit(1);
+    }
     let shutdown = CancellationToken::new();
     let signal = shutdown.clone();
     tokio::spawn(async move {

@@ -1,85 +1,91 @@
-# AutoMBPO on Kubernetes: zenohd (Deployment + Service), the learner (StatefulSet
-# with a volume for its run dir) and workers with env servers beside them
-# (Deployment, N replicas). Build an image with the project at /opt/autombpo
-# (make setup; then `cargo build --release`) and set it below.
+# AutoMBPO on Kubernetes: the learner (a Job: it runs the run to its end, and a pod that fails or
+# is evicted is replaced and resumes from the run-dir volume) is also the Zenoh router (QUIC with
+# TLS, user/password, the ACL of deploy/zenohd/router.json5), behind the Service `learner`;
+# workers with an env server beside each (a Deployment, N replicas) connect to it.
+#
+# Before applying (deploy/README.md, "Kubernetes"): build the image (deploy/container/Containerfile)
+# and push it where the cluster pulls from, then make the Secret `autombpo-zenoh` from your
+# certificates and credentials (deploy/zenohd/make-configs.sh with MOUNT_DIR /etc/autombpo and
+# the endpoint quic/learner.autombpo.svc:7447).
 apiVersion: v1
 kind: Namespace
 metadata:
   name: autombpo
 ---
 apiVersion: v1
-kind: ConfigMap
+kind: PersistentVolumeClaim
 metadata:
-  name: zenohd-config
-  namespace: autombpo
-data:
-  router.json5: |
-    { mode: "router", listen: { endpoints: ["tcp/0.0.0.0:7447"] }, scouting: { multicast: { enabled: false } } }
----
-apiVersion: apps/v1
-kind: Deployment
-metadata:
-  name: zenohd
+  name: learner-runs
   namespace: autombpo
 spec:
-  replicas: 1
-  selector: { matchLabels: { app: zenohd } }
-  template:
-    metadata: { labels: { app: zenohd } }
-    spec:
-      containers:
-        - name: zenohd
-          image: eclipse/zenoh:1.10.2
-          args: ["--config", "/etc/zenohd/router.json5"]
-          ports: [{ containerPort: 7447 }]
-          resources:
-            requests: { cpu: "500m", memory: 256Mi }
-            limits: { cpu: "2", memory: 1Gi }
-          volumeMounts: [{ name: config, mountPath: /etc/zenohd }]
-      volumes: [{ name: config, configMap: { name: zenohd-config } }]
+  accessModes: ["ReadWriteOnce"]
+  resources: { requests: { storage: 20Gi } }
 ---
 apiVersion: v1
 kind: Service
 metadata:
-  name: zenohd
+  name: learner
   namespace: autombpo
 spec:
-  selector: { app: zenohd }
-  ports: [{ port: 7447, targetPort: 7447, protocol: TCP }]
+  selector: { app: learner }
+  ports: [{ name: zenoh, port: 7447, targetPort: 7447, protocol: UDP }]
 ---
-apiVersion: apps/v1
-kind: StatefulSet
+apiVersion: batch/v1
+kind: Job
 metadata:
   name: learner
   namespace: autombpo
 spec:
-  serviceName: learner
-  replicas: 1
-  selector: { matchLabels: { app: learner } }
+  # Restarts of a failed pod; each resumes the run. A finished run exits 0 and the Job completes.
+  backoffLimit: 20
   template:
     metadata: { labels: { app: learner } }
     spec:
+      restartPolicy: OnFailure
+      securityContext: { runAsUser: 10001, fsGroup: 10001 }
       containers:
         - name: learner
-          image: registry.example/autombpo:latest
-          command: ["/bin/sh", "-c"]
-          # Resume when the volume already holds the run (a restarted pod).
-          args:
-            - >-
-              if [ -f /runs/main/state.json ]; then
-              exec /opt/autombpo/target/release/autombpo-learner train --resume /runs/main --zenoh-mode client -e tcp/zenohd:7447;
-              else
-              exec /opt/autombpo/target/release/autombpo-learner train --preset paper-hopper --run main --run-dir /runs/main --zenoh-mode client -e tcp/zenohd:7447;
-              fi
+          image: autombpo:latest
+          # The baseline unless /runs/main/baseline.json exists, then training; each resumes
+          # from its state.json.
+          command: ["/opt/autombpo/target/release/autombpo-learner", "launch", "--preset", "paper-hopper",
+                    "--run", "main", "--run-dir", "/runs/main", "--zenoh-config", "/etc/autombpo/router.json5"]
+          ports: [{ name: zenoh, containerPort: 7447, protocol: UDP }]
+          # The learner's liveliness token, through the router in this pod (the certificate
+          # names localhost), with the read-only monitor role.
+          readinessProbe:
+            exec:
+              command: ["/bin/sh", "-c", "exec /opt/autombpo/target/release/autombpo-monitor --run main --probe learner/learner --zenoh-config /etc/autombpo/monitor.json5 --connect quic/localhost:7447"]
+            initialDelaySeconds: 10
+            periodSeconds: 20
+            timeoutSeconds: 10
+          livenessProbe:
+            exec:
+              command: ["/bin/sh", "-c", "exec /opt/autombpo/target/release/autombpo-monitor --run main --probe learner/learner --zenoh-config /etc/autombpo/monitor.json5 --connect quic/localhost:7447"]
+            initialDelaySeconds: 60
+            periodSeconds: 60
+            timeoutSeconds: 10
+            failureThreshold: 5
           resources:
             requests: { cpu: "1", memory: 2Gi }
             limits: { cpu: "2", memory: 4Gi }
-          volumeMounts: [{ name: runs, mountPath: /runs }]
-  volumeClaimTemplates:
-    - metadata: { name: runs }
-      spec:
-        accessModes: ["ReadWriteOnce"]
-        resources: { requests: { storage: 20Gi } }
+          volumeMounts:
+            - { name: runs, mountPath: /runs }
+            - { name: zenoh, mountPath: /etc/autombpo, readOnly: true }
+      volumes:
+        - name: runs
+          persistentVolumeClaim: { claimName: learner-runs }
+        - name: zenoh
+          secret:
+            secretName: autombpo-zenoh
+            defaultMode: 0440
+            items:
+              - { key: router.json5, path: router.json5 }
+              - { key: monitor.json5, path: monitor.json5 }
+              - { key: ca.crt, path: tls/ca.crt }
+              - { key: router.crt, path: tls/router.crt }
+              - { key: router.key, path: tls/router.key }
+              - { key: credentials.txt, path: credentials.txt }
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -92,18 +98,68 @@ spec:
   template:
     metadata: { labels: { app: worker } }
     spec:
+      securityContext: { runAsUser: 10001, fsGroup: 10001 }
       containers:
         - name: env-server
-          image: registry.example/autombpo:latest
-          command: ["/opt/autombpo/.venv/bin/autombpo-env-server", "--mode", "client", "--connect", "tcp/zenohd:7447"]
+          image: autombpo:latest
+          command: ["/opt/autombpo/.venv/bin/autombpo-env-server", "--config", "/etc/autombpo/envserver.json5",
+                    "--id", "$(POD_NAME)-env"]
+          env:
+            - name: POD_NAME
+              valueFrom: { fieldRef: { fieldPath: metadata.name } }
+          # Its liveliness token, with its own role (through sh: Kubernetes expands $(VAR) in a
+          # container's command, not in a probe's). A learner restart makes the probes fail for a
+          # while; the thresholds outlast one.
+          readinessProbe:
+            exec:
+              command: ["/bin/sh", "-c", "exec /opt/autombpo/target/release/autombpo-monitor --probe env/$POD_NAME-env --zenoh-config /etc/autombpo/envserver.json5"]
+            initialDelaySeconds: 10
+            periodSeconds: 30
+            timeoutSeconds: 10
+          livenessProbe:
+            exec:
+              command: ["/bin/sh", "-c", "exec /opt/autombpo/target/release/autombpo-monitor --probe env/$POD_NAME-env --zenoh-config /etc/autombpo/envserver.json5"]
+            initialDelaySeconds: 60
+            periodSeconds: 60
+            timeoutSeconds: 10
+            failureThreshold: 10
           resources:
             requests: { cpu: "1", memory: 1Gi }
             limits: { cpu: "1", memory: 2Gi }
+          volumeMounts:
+            - { name: zenoh, mountPath: /etc/autombpo, readOnly: true }
         - name: worker
-          image: registry.example/autombpo:latest
+          image: autombpo:latest
           # One MBPO slot: a paper-hopper instance peaks under 2 GiB and keeps 2 cores busy.
-          command: ["/opt/autombpo/target/release/autombpo-worker", "--run", "main", "--zenoh-mode", "client",
-                    "--connect", "tcp/zenohd:7447", "--slots", "1", "--threads", "2"]
+          command: ["/opt/autombpo/target/release/autombpo-worker", "--run", "main", "--id", "$(POD_NAME)",
+                    "--zenoh-config", "/etc/autombpo/worker.json5", "--slots", "1", "--threads", "2"]
+          env:
+            - name: POD_NAME
+              valueFrom: { fieldRef: { fieldPath: metadata.name } }
+          readinessProbe:
+            exec:
+              command: ["/bin/sh", "-c", "exec /opt/autombpo/target/release/autombpo-monitor --run main --probe worker/$POD_NAME --zenoh-config /etc/autombpo/worker.json5"]
+            initialDelaySeconds: 10
+            periodSeconds: 30
+            timeoutSeconds: 10
+          livenessProbe:
+            exec:
+              command: ["/bin/sh", "-c", "exec /opt/autombpo/target/release/autombpo-monitor --run main --probe worker/$POD_NAME --zenoh-config /etc/autombpo/worker.json5"]
+            initialDelaySeconds: 60
+            periodSeconds: 60
+            timeoutSeconds: 10
+            failureThreshold: 10
           resources:
             requests: { cpu: "2", memory: 2560Mi }
             limits: { cpu: "2", memory: 4Gi }
+          volumeMounts:
+            - { name: zenoh, mountPath: /etc/autombpo, readOnly: true }
+      volumes:
+        - name: zenoh
+          secret:
+            secretName: autombpo-zenoh
+            defaultMode: 0440
+            items:
+              - { key: worker.json5, path: worker.json5 }
+              - { key: envserver.json5, path: envserver.json5 }
+              - { key: ca.crt, path: tls/ca.crt }

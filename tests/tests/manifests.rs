@@ -1,0 +1,257 @@
+//! The Kubernetes and systemd recipes read as the cluster would. Kubernetes: every container runs the image the
+//! Containerfile builds, calls a binary the image holds with flags that binary has, has a
+//! readiness and a liveness probe, and finds every file it names (its Zenoh config and the
+//! certificates and credentials that config names) in a mounted Secret; the learner's Service
+//! selects the learner's pod on the port it listens on. The probe the manifests use tells a live
+//! process from a missing one.
+//!
+//! Checked by hand once: renaming a flag in the manifest (`--zenoh-config` to `--zenoh-conf`),
+//! dropping the `tls/ca.crt` item of the worker's Secret volume, or setting the Service's
+//! targetPort to 7448 each fails `kubernetes_manifests_hold_together`.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use autombpo_tests::*;
+use serde::Deserialize;
+use serde_yaml::Value;
+use zenoh::Wait;
+
+const IMAGE: &str = "autombpo:latest";
+const SECRET_DIR: &str = "/etc/autombpo";
+
+fn manifests() -> Vec<Value> {
+    let text = std::fs::read_to_string(root().join("deploy/kubernetes/autombpo.yaml")).unwrap();
+    serde_yaml::Deserializer::from_str(&text).map(|doc| Value::deserialize(doc).expect("a YAML document")).collect()
+}
+
+fn str_of(v: &Value) -> &str {
+    v.as_str().unwrap_or_else(|| panic!("{v:?} is not a string"))
+}
+
+fn seq(v: &Value) -> &Vec<Value> {
+    v.as_sequence().unwrap_or_else(|| panic!("{v:?} is not a list"))
+}
+
+/// A container's command, or a probe's, as words; `sh -c "exec ..."` is split into the words
+/// of what it runs, with the container's env vars left as $NAME.
+fn words(command: &Value) -> Vec<String> {
+    let items: Vec<String> = seq(command).iter().map(|w| str_of(w).to_string()).collect();
+    if items.first().map(String::as_str) == Some("/bin/sh") {
+        assert_eq!(items.get(1).map(String::as_str), Some("-c"), "{items:?}");
+        let script = items[2].strip_prefix("exec ").unwrap_or_else(|| panic!("`{}` does not exec", items[2]));
+        return script.split_whitespace().map(str::to_string).collect();
+    }
+    items
+}
+
+/// The binaries the Containerfile puts into the image, by their path there, with the local
+/// build of each.
+fn image_binaries() -> BTreeMap<String, PathBuf> {
+    let containerfile = std::fs::read_to_string(root().join("deploy/container/Containerfile")).unwrap();
+    assert!(containerfile.contains(&format!("-t {IMAGE}")), "the Containerfile's build command tags {IMAGE}");
+    let mut out = BTreeMap::new();
+    for name in ["autombpo-learner", "autombpo-worker", "autombpo-monitor"] {
+        if containerfile.contains(&format!("target/release/{name}")) {
+            out.insert(format!("/opt/autombpo/target/release/{name}"), bin(name));
+        }
+    }
+    if containerfile.contains("COPY --from=build /opt/autombpo/.venv /opt/autombpo/.venv") {
+        out.insert("/opt/autombpo/.venv/bin/autombpo-env-server".into(), env_server_bin());
+    }
+    out
+}
+
+/// What `local --help` (of the subcommand, when the first argument is one) prints.
+fn help_of(local: &Path, argv: &[String]) -> String {
+    let mut command = Command::new(local);
+    if let Some(sub) = argv.first().filter(|a| !a.starts_with('-')) {
+        command.arg(sub);
+    }
+    let out = command.arg("--help").output().unwrap();
+    assert!(out.status.success(), "{} --help failed", local.display());
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Whether `help` lists `flag` itself, not only a longer flag that starts with it.
+fn names_flag(help: &str, flag: &str) -> bool {
+    help.match_indices(flag).any(|(at, _)| {
+        !help[at + flag.len()..].starts_with(|c: char| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    })
+}
+
+/// The files under SECRET_DIR that the Zenoh config `name` (as make-configs.sh writes it for
+/// that mount) refers to.
+fn files_named_by(configs: &Path, name: &str) -> Vec<String> {
+    let text = std::fs::read_to_string(configs.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+    text.split('"')
+        .filter_map(|s| s.strip_prefix(&format!("{SECRET_DIR}/")))
+        .map(str::to_string)
+        .collect()
+}
+
+#[test]
+fn kubernetes_manifests_hold_together() {
+    let binaries = image_binaries();
+    let scratch = TempDir::new("manifests");
+    let status = Command::new(root().join("deploy/zenohd/make-test-certs.sh")).arg(scratch.path()).status().unwrap();
+    assert!(status.success());
+    let configs = scratch.path().join("zenoh");
+    let status = Command::new(root().join("deploy/zenohd/make-configs.sh"))
+        .args([scratch.path(), Path::new("quic/learner.autombpo.svc:7447"), &configs, Path::new(SECRET_DIR)])
+        .status()
+        .unwrap();
+    assert!(status.success());
+
+    let docs = manifests();
+    let mut services = Vec::new();
+    let mut pods = Vec::new();
+    for doc in &docs {
+        match str_of(&doc["kind"]) {
+            "Service" => services.push(doc),
+            "Job" | "Deployment" | "StatefulSet" => pods.push(doc),
+            _ => {}
+        }
+    }
+    assert!(pods.len() >= 2, "a learner and workers");
+    let mut listening = BTreeMap::new();
+    let mut checked = 0;
+    for pod in &pods {
+        let template = &pod["spec"]["template"];
+        let spec = &template["spec"];
+        // What each Secret volume provides: its items' paths.
+        let mut secret_files: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+        for volume in seq(&spec["volumes"]) {
+            if let Some(secret) = volume.get("secret") {
+                assert_eq!(str_of(&secret["secretName"]), "autombpo-zenoh");
+                let items = seq(&secret["items"]).iter().map(|i| str_of(&i["path"]).to_string()).collect();
+                secret_files.insert(str_of(&volume["name"]).to_string(), items);
+            }
+        }
+        for container in seq(&spec["containers"]) {
+            let name = format!("{}/{}", str_of(&pod["metadata"]["name"]), str_of(&container["name"]));
+            assert_eq!(str_of(&container["image"]), IMAGE, "{name}: the image the Containerfile builds");
+            let mounted: BTreeSet<String> = container
+                .get("volumeMounts")
+                .map(seq)
+                .into_iter()
+                .flatten()
+                .filter(|m| str_of(&m["mountPath"]) == SECRET_DIR)
+                .flat_map(|m| secret_files.get(str_of(&m["name"])).cloned().unwrap_or_default())
+                .collect();
+            let mut commands = vec![words(&container["command"])];
+            for probe in ["readinessProbe", "livenessProbe"] {
+                let exec = container.get(probe).unwrap_or_else(|| panic!("{name}: no {probe}"));
+                commands.push(words(&exec["exec"]["command"]));
+            }
+            for argv in commands {
+                let local = binaries
+                    .get(&argv[0])
+                    .unwrap_or_else(|| panic!("{name}: {} is not in the image", argv[0]));
+                let help = help_of(local, &argv[1..]);
+                for flag in argv.iter().filter(|a| a.starts_with("--")) {
+                    assert!(names_flag(&help, flag), "{name}: {} has no {flag}", argv[0]);
+                }
+                for file in argv.iter().filter_map(|a| a.strip_prefix(&format!("{SECRET_DIR}/"))) {
+                    assert!(mounted.contains(file), "{name}: {SECRET_DIR}/{file} is not mounted");
+                    for needed in files_named_by(&configs, file) {
+                        assert!(mounted.contains(&needed), "{name}: {file} names {SECRET_DIR}/{needed}, not mounted");
+                    }
+                }
+                checked += 1;
+            }
+            for port in container.get("ports").map(seq).into_iter().flatten() {
+                let labels = &template["metadata"]["labels"];
+                let protocol = port.get("protocol").map(str_of).unwrap_or("TCP").to_string();
+                listening.insert((port["containerPort"].as_u64().unwrap(), protocol), labels.clone());
+            }
+        }
+    }
+    assert!(checked >= 9, "three containers, a command and two probes each");
+    let router = std::fs::read_to_string(configs.join("router.json5")).unwrap();
+    for service in services {
+        for port in seq(&service["spec"]["ports"]) {
+            let key = (port["targetPort"].as_u64().unwrap(), str_of(&port["protocol"]).to_string());
+            let labels = listening.get(&key).unwrap_or_else(|| panic!("no container listens on {key:?}"));
+            for (k, v) in service["spec"]["selector"].as_mapping().unwrap() {
+                assert_eq!(labels.get(k), Some(v), "the Service selects the pod that listens on {key:?}");
+            }
+            assert_eq!(key.1, "UDP", "the router listens on QUIC");
+            assert!(router.contains(&format!("quic/0.0.0.0:{}", key.0)), "router.json5 listens on {}", key.0);
+        }
+    }
+}
+
+/// `autombpo-monitor --probe`, as the manifests call it: 0 for a process whose liveliness token
+/// is up, 1 for one that is not.
+#[test]
+fn the_probe_tells_a_live_process_from_a_missing_one() {
+    let port = free_port();
+    let _router = router(port);
+    let hub = endpoint(port);
+    let worker = session(autombpo_proto::connect::ZenohMode::Client, std::slice::from_ref(&hub), &[]);
+    let _token = worker.liveliness().declare_token("autombpo/probe-run/alive/worker/w1").wait().unwrap();
+    let probe = |target: &str| {
+        Command::new(bin("autombpo-monitor"))
+            .args(["--run", "probe-run", "--probe", target, "--probe-timeout-secs", "3"])
+            .args(["--zenoh-mode", "client", "--connect", &hub])
+            .status()
+            .unwrap()
+    };
+    assert!(probe("worker/w1").success(), "the live worker");
+    let started = std::time::Instant::now();
+    assert_eq!(probe("worker/w2").code(), Some(1), "a worker with no token");
+    assert!(started.elapsed() < Duration::from_secs(10), "the probe keeps to its timeout");
+    assert_eq!(probe("learner/w1").code(), Some(1), "the same id in another role");
+}
+
+/// The systemd units, with fleet.env.example's values: each ExecStart calls an installed binary
+/// with flags it has, and the Zenoh config it names is one make-configs.sh writes.
+#[test]
+fn systemd_units_call_existing_binaries_flags_and_configs() {
+    let units = root().join("deploy/systemd");
+    let fleet: BTreeMap<String, String> = std::fs::read_to_string(units.join("fleet.env.example"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter_map(|l| l.split_once('=').map(|(k, v)| (k.to_string(), v.to_string())))
+        .collect();
+    let binaries: BTreeMap<String, PathBuf> = [
+        ("/opt/autombpo/target/release/autombpo-learner", bin("autombpo-learner")),
+        ("/opt/autombpo/target/release/autombpo-worker", bin("autombpo-worker")),
+        ("/opt/autombpo/.venv/bin/autombpo-env-server", env_server_bin()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let written = ["router.json5", "learner.json5", "worker.json5", "envserver.json5", "monitor.json5"];
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&units).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "service") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).unwrap();
+        let exec = text.lines().find_map(|l| l.strip_prefix("ExecStart=")).expect("an ExecStart");
+        let mut argv: Vec<String> = exec.split_whitespace().map(str::to_string).collect();
+        for word in &mut argv {
+            for (key, value) in &fleet {
+                *word = word.replace(&format!("${{{key}}}"), value);
+            }
+            assert!(!word.contains("${"), "{}: {word} is not set in fleet.env.example", path.display());
+        }
+        let local = binaries.get(&argv[0]).unwrap_or_else(|| panic!("{}: {} is not installed", path.display(), argv[0]));
+        let help = help_of(local, &argv[1..]);
+        for flag in argv.iter().filter(|a| a.starts_with("--")) {
+            assert!(names_flag(&help, flag), "{}: {} has no {flag}", path.display(), argv[0]);
+        }
+        let configs: Vec<&String> = argv.iter().filter(|a| a.starts_with("/etc/autombpo/zenoh/")).collect();
+        assert_eq!(configs.len(), 1, "{}: one Zenoh config", path.display());
+        let file = configs[0].trim_start_matches("/etc/autombpo/zenoh/");
+        assert!(written.contains(&file), "{}: make-configs.sh writes no {file}", path.display());
+        seen += 1;
+    }
+    assert_eq!(seen, 3, "learner, worker and env-server units");
+}

@@ -86,10 +86,7 @@ fn names_flag(help: &str, flag: &str) -> bool {
 /// that mount) refers to.
 fn files_named_by(configs: &Path, name: &str) -> Vec<String> {
     let text = std::fs::read_to_string(configs.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
-    text.split('"')
-        .filter_map(|s| s.strip_prefix(&format!("{SECRET_DIR}/")))
-        .map(str::to_string)
-        .collect()
+    text.split('"').filter_map(|s| s.strip_prefix(&format!("{SECRET_DIR}/"))).map(str::to_string).collect()
 }
 
 #[test]
@@ -147,9 +144,7 @@ fn kubernetes_manifests_hold_together() {
                 commands.push(words(&exec["exec"]["command"]));
             }
             for argv in commands {
-                let local = binaries
-                    .get(&argv[0])
-                    .unwrap_or_else(|| panic!("{name}: {} is not in the image", argv[0]));
+                let local = binaries.get(&argv[0]).unwrap_or_else(|| panic!("{name}: {} is not in the image", argv[0]));
                 let help = help_of(local, &argv[1..]);
                 for flag in argv.iter().filter(|a| a.starts_with("--")) {
                     assert!(names_flag(&help, flag), "{name}: {} has no {flag}", argv[0]);
@@ -242,7 +237,8 @@ fn systemd_units_call_existing_binaries_flags_and_configs() {
             }
             assert!(!word.contains("${"), "{}: {word} is not set in fleet.env.example", path.display());
         }
-        let local = binaries.get(&argv[0]).unwrap_or_else(|| panic!("{}: {} is not installed", path.display(), argv[0]));
+        let local =
+            binaries.get(&argv[0]).unwrap_or_else(|| panic!("{}: {} is not installed", path.display(), argv[0]));
         let help = help_of(local, &argv[1..]);
         for flag in argv.iter().filter(|a| a.starts_with("--")) {
             assert!(names_flag(&help, flag), "{}: {} has no {flag}", path.display(), argv[0]);

@@ -54,6 +54,10 @@ RUST_LOG=error target/release/autombpo-learner bench-act --workers 256 --request
 echo "bench: the same while one more worker uploads 64 MiB snapshots back to back"
 RUST_LOG=error target/release/autombpo-learner bench-act --workers 256 --requests 100 --upload-mib 64 | tee -a "$out"
 
+echo "bench: env steps between a worker and an env server on one host: direct link against the router (network namespaces, root)"
+cargo test --quiet -p autombpo-tests --test hosts bench_env_step_locality -- --ignored --nocapture 2>/dev/null \
+    | grep '^{"figure"' | tee -a "$out"
+
 echo "bench: peak memory of a paper-hopper MBPO instance with a full model pool (k = 15)"
 cargo test --release --quiet -p autombpo-worker --test memory -- --ignored --nocapture 2>/dev/null \
     | grep '^{"figure"' | tee -a "$out"

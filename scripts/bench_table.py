@@ -90,6 +90,19 @@ def main():
                          f"transitions at k = 15; {r['after_data_mib']:.0f} MiB after the real data, "
                          f"{r['after_training_mib']:.0f} after model training)", peak, "-", "-", "< 2048 MiB",
                          "`cargo test --release -p autombpo-worker --test memory -- --ignored`"))
+    locality = {r["layout"]: r for r in lines if r.get("figure") == "env_step_locality"}
+    direct, routed = locality.get("same-host direct link"), locality.get("via the router")
+    if direct and routed:
+        share = direct["router_share_of_bytes"]
+        crossed = f"{100 * share:.2f} %" if share < 0.01 else f"**{100 * share:.1f} %** (above)"
+        rows.append(("Hopper env steps/s, worker and env server on one host, router on another (network "
+                     f"namespaces): direct link (`--local-env`) against through the router; share of the "
+                     f"bytes that crossed the router's link: {crossed} direct, "
+                     f"{100 * routed['router_share_of_bytes']:.0f} % routed "
+                     f"({direct['router_link_bytes']:,} B against {routed['router_link_bytes']:,} B)",
+                     f"{direct['server_step_per_sec']:.0f}/s", f"{routed['server_step_per_sec']:.0f}/s (through the router)",
+                     f"{direct['server_step_per_sec'] / routed['server_step_per_sec']:.2f}×", "< 1 % of the bytes cross",
+                     "`cargo test -p autombpo-tests --test hosts bench_env_step_locality -- --ignored`"))
     if "rust" in epoch:
         ours = epoch["rust"]
         parts = {k: v for k, v in ours.get("parts", {}).items() if k != "eta_seconds"}

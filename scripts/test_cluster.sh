@@ -146,6 +146,12 @@ print(f"test-cluster: run dir ok: baseline {[round(x, 1) for x in base['curve']]
 PY
 grep -q "baseline" "$run_dir/logs/learner.log" && grep -q "assignment" "$run_dir/logs/worker-$host.log" \
     || fail "the logs do not show the baseline and the worker's assignments"
+# The worker's envs are on the env server beside it, reached without the router.
+worker_log="$(sed 's/\x1b\[[0-9;]*m//g' "$run_dir/logs/worker-$host.log")"
+grep -q 'env made.*direct=true' <<<"$worker_log" || fail "the worker's envs were not made over its direct link"
+if grep -q 'env made.*direct=false' <<<"$worker_log"; then
+    fail "an env of the worker went through the router though its env server is beside it"
+fi
 # Nothing was killed, so no link may have dropped (zenoh's TLS-over-TCP link did, every few seconds).
 if grep -q "env lost" "$run_dir"/logs/worker-*.log; then
     fail "a worker lost its env server in a run without faults: $(grep -m 3 'env lost' "$run_dir"/logs/worker-*.log)"

@@ -102,8 +102,10 @@ spec:
       containers:
         - name: env-server
           image: autombpo:latest
+          # Also served on the pod's loopback, which only the worker beside it reaches: its env
+          # steps never cross the router.
           command: ["/opt/autombpo/.venv/bin/autombpo-env-server", "--config", "/etc/autombpo/envserver.json5",
-                    "--id", "$(POD_NAME)-env"]
+                    "--id", "$(POD_NAME)-env", "--local-listen", "tcp/127.0.0.1:7450"]
           env:
             - name: POD_NAME
               valueFrom: { fieldRef: { fieldPath: metadata.name } }
@@ -132,7 +134,8 @@ spec:
           image: autombpo:latest
           # One MBPO slot: a paper-hopper instance peaks under 2 GiB and keeps 2 cores busy.
           command: ["/opt/autombpo/target/release/autombpo-worker", "--run", "main", "--id", "$(POD_NAME)",
-                    "--zenoh-config", "/etc/autombpo/worker.json5", "--slots", "1", "--threads", "2"]
+                    "--zenoh-config", "/etc/autombpo/worker.json5", "--local-env", "tcp/127.0.0.1:7450",
+                    "--slots", "1", "--threads", "2"]
           env:
             - name: POD_NAME
               valueFrom: { fieldRef: { fieldPath: metadata.name } }

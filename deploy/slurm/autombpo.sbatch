@@ -36,6 +36,7 @@ mapfile -t nodes < <(scontrol show hostnames "$SLURM_JOB_NODELIST")
 head="${nodes[0]}"
 workers=("${nodes[@]:1}")
 [ "${#workers[@]}" -gt 0 ] || workers=("$head")
+umask 077
 mkdir -p "$RUN_DIR/logs"
 
 # Each role's config, passwords included, from the shared secrets: written where only this user
@@ -61,14 +62,20 @@ until "$BIN/autombpo-monitor" --run "$RUN" --probe learner/learner --zenoh-confi
     sleep 1
 done
 
+# Each env server also serves on a unix socket of its node (owner-only: the umask above), and the
+# worker beside it links to those directly (--local-env): its env steps never cross the router.
 for node in "${workers[@]}"; do
+    local_envs=()
     for i in $(seq 1 "$ENV_SERVERS_PER_NODE"); do
+        socket="unixsock-stream//tmp/autombpo-$SLURM_JOB_ID-$node-$i.sock"
+        local_envs+=(--local-env "$socket")
         srun --nodes=1 --ntasks=1 --overlap -w "$node" "$VENV/bin/autombpo-env-server" \
-            --config "$zenoh/envserver.json5" --id "env-$node-$i" >>"$RUN_DIR/logs/env-$node-$i.log" 2>&1 &
+            --config "$zenoh/envserver.json5" --local-listen "$socket" --id "env-$node-$i" \
+            >>"$RUN_DIR/logs/env-$node-$i.log" 2>&1 &
     done
     srun --nodes=1 --ntasks=1 --overlap -w "$node" "$BIN/autombpo-worker" --run "$RUN" --id "worker-$node" \
-        --zenoh-config "$zenoh/worker.json5" --slots "$SLOTS_PER_NODE" --threads "$THREADS_PER_NODE" \
-        >>"$RUN_DIR/logs/worker-$node.log" 2>&1 &
+        --zenoh-config "$zenoh/worker.json5" "${local_envs[@]}" --slots "$SLOTS_PER_NODE" \
+        --threads "$THREADS_PER_NODE" >>"$RUN_DIR/logs/worker-$node.log" 2>&1 &
 done
 
 # The job ends with the learner (Slurm then stops the env servers and workers) and with its

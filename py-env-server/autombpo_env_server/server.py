@@ -350,6 +350,20 @@ class EnvService:
 # -- Zenoh ---------------------------------------------------------------------------------
 
 
+def local_config(listen: list[str]):
+    """The local listener's session: a peer that only listens (no router, no scouting, no gossip),
+    so only the processes of this host that can reach its endpoints see it."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf
+
+
 def zenoh_config(mode: str | None, listen: list[str], connect: list[str], scouting: bool, config_file: str | None = None):
     """A Zenoh config for the server and for test/bench clients: the config file's (if any),
     with what the flags gave over it.  Without a file the mode is peer and multicast scouting
@@ -385,9 +399,13 @@ def _item_error(item: EnvStepRequest, e: Exception) -> ErrorReply:
 class ZenohEnvServer:
     """An :class:`EnvService` declared on a Zenoh session: six queryables and a liveliness token."""
 
-    def __init__(self, session, service: EnvService):
+    def __init__(self, session, service: EnvService, owns_service: bool = True, where: str = ""):
         self.session = session
+        self.where = where
         self.service = service
+        # A second declaration of the same service (the local listener) leaves its shutdown
+        # to the first.
+        self.owns_service = owns_service
         self._queryables = []
         self._token = None
 
@@ -416,7 +434,15 @@ class ZenohEnvServer:
             self._queryables.append(self.session.declare_queryable(keys.env_op_key(sid, op), self._callback(op)))
         # The token comes last: whoever sees it can already query every operation.
         self._token = self.session.liveliness().declare_token(keys.env_alive_key(sid))
-        log.info("env server %r serving %s/%s/{%s} (max %d envs)", sid, keys.ENV_PREFIX, sid, ",".join(keys.ENV_OPS), self.service.max_envs)
+        log.info(
+            "env server %r serving %s/%s/{%s} (max %d envs)%s",
+            sid,
+            keys.ENV_PREFIX,
+            sid,
+            ",".join(keys.ENV_OPS),
+            self.service.max_envs,
+            self.where,
+        )
 
     def stop(self) -> None:
         # Token first, so that clients stop choosing this server before it stops answering.
@@ -426,7 +452,8 @@ class ZenohEnvServer:
         for q in self._queryables:
             q.undeclare()
         self._queryables.clear()
-        self.service.shutdown()
+        if self.owns_service:
+            self.service.shutdown()
 
 
 def default_server_id() -> str:
@@ -446,6 +473,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--listen", nargs="+", action="extend", default=[], metavar="ENDPOINT", help="Zenoh endpoints to listen on, e.g. tcp/0.0.0.0:7447")
     p.add_argument("--connect", nargs="+", action="extend", default=[], metavar="ENDPOINT", help="Zenoh endpoints (routers or peers) to connect to")
     p.add_argument("--mode", choices=["peer", "client", "router"], default=None, help="Zenoh session mode (default: the config file's, else peer)")
+    p.add_argument(
+        "--local-listen",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="ENDPOINT",
+        help="also serve on these endpoints of this host (loopback or unix socket) through a second, "
+        "router-free session, for workers beside this server (their --local-env): their steps never "
+        "cross the router",
+    )
     p.add_argument("--id", dest="server_id", default=None, help="server id in the key expressions (default <host>-<pid>)")
     p.add_argument("--max-envs", type=int, default=64, help="most envs hosted at once (default 64)")
     p.add_argument(
@@ -510,13 +547,22 @@ def main(argv: list[str] | None = None) -> int:
     except BaseException:
         service.stop_shards()
         raise
-    server = ZenohEnvServer(session, service)
+    servers = [ZenohEnvServer(session, service)]
+    local_session = None
     try:
-        server.start()
+        if args.local_listen:
+            local_session = zenoh.open(local_config(args.local_listen))
+            where = f" on this host's {', '.join(args.local_listen)}"
+            servers.append(ZenohEnvServer(local_session, service, owns_service=False, where=where))
+        for server in servers:
+            server.start()
         while not stop.wait(1.0):
             pass
     finally:
-        server.stop()
+        for server in reversed(servers):
+            server.stop()
+        if local_session is not None:
+            local_session.close()
         session.close()
     log.info("env server %r stopped", args.server_id)
     return 0

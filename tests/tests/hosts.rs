@@ -126,3 +126,133 @@ fn a_smoke_run_completes_across_network_namespaces() {
     let stages = std::fs::read_to_string(run_dir.join("stages.jsonl")).unwrap();
     assert!(stages.contains("\"episodes\":[0,1]"), "{stages}");
 }
+
+/// Bytes in and out of `dev` in namespace `ns`.
+fn link_bytes(ns: &str, dev: &str) -> u64 {
+    let read = |what: &str| {
+        let out = Command::new("ip")
+            .args(["netns", "exec", ns, "cat", &format!("/sys/class/net/{dev}/statistics/{what}_bytes")])
+            .output()
+            .expect("ip netns exec cat");
+        String::from_utf8_lossy(&out.stdout).trim().parse::<u64>().unwrap_or_else(|_| panic!("{dev} in {ns}: {out:?}"))
+    };
+    read("rx") + read("tx")
+}
+
+/// A bare Zenoh router (Python's zenoh) in namespace `ns`, on `endpoint`.
+fn zenoh_router(ns: &str, endpoint: &str, logs: &Path) -> Proc {
+    let script = format!(
+        "import time, zenoh\n\
+         c = zenoh.Config()\n\
+         c.insert_json5('mode', '\"router\"')\n\
+         c.insert_json5('listen/endpoints', '[\"{endpoint}\"]')\n\
+         c.insert_json5('scouting/multicast/enabled', 'false')\n\
+         s = zenoh.open(c)\n\
+         time.sleep(3600)\n"
+    );
+    in_ns("router", ns, &root().join(".venv/bin/python"), &["-c".to_string(), script], logs)
+}
+
+/// One measurement of env stepping from a host namespace (worker side) through an env server in
+/// the same namespace, with the router in its own: `bench-env`'s JSON lines, and the bytes that
+/// went through the router's link and through the host's loopback while it ran.
+struct Locality {
+    lines: Vec<serde_json::Value>,
+    router_bytes: u64,
+    loopback_bytes: u64,
+}
+
+/// `direct`: the env server, a client of the router, also serves on the host's loopback
+/// (`--local-listen`), and the worker links to it there (`--local-env`): the recipes' same-host
+/// layout. Otherwise only through the router. `stop_router`: SIGSTOP the router once the envs are made.
+fn step_locally(direct: bool, stop_router: bool, steps: usize, rounds: usize) -> Option<Locality> {
+    let tag = format!("lo{}{}", std::process::id() % 100_000, direct as u8);
+    let subnet = 220 + direct as u8;
+    let hosts = Hosts::make(&tag, &["router", "host"], subnet)?;
+    let (router_ns, host_ns) = (format!("{tag}-router"), format!("{tag}-host"));
+    let router_endpoint = format!("tcp/10.77.{subnet}.1:7447");
+    let local = "tcp/127.0.0.1:7450".to_string();
+    let logs = TempDir::new(&format!("locality-{direct}"));
+    let router = zenoh_router(&router_ns, &router_endpoint, logs.path());
+    std::thread::sleep(Duration::from_secs(1));
+    let s = |items: &[&str]| items.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+    let env_args = if direct {
+        s(&["--mode", "client", "--connect", &router_endpoint, "--local-listen", &local, "--id", "node1-env1"])
+    } else {
+        s(&["--mode", "client", "--connect", &router_endpoint, "--id", "node1-env1"])
+    };
+    let env = in_ns("env", &host_ns, &env_server_bin(), &env_args, logs.path());
+    std::thread::sleep(Duration::from_secs(3));
+    let mut bench = s(&["bench-env", "--envs", "Hopper", "--steps", &steps.to_string(), "--rounds", &rounds.to_string()]);
+    bench.extend(s(&["--python", &root().join(".venv/bin/python").display().to_string()]));
+    if direct {
+        bench.extend(s(&["--zenoh-mode", "client", "--connect", &router_endpoint, "--local-env", &local]));
+    } else {
+        bench.extend(s(&["--zenoh-mode", "client", "--connect", &router_endpoint]));
+    }
+    let (router_before, loopback_before) = (link_bytes(&router_ns, "v0"), link_bytes(&host_ns, "lo"));
+    let mut stepper = in_ns("bench-env", &host_ns, &bin("autombpo-worker"), &bench, logs.path());
+    if stop_router {
+        // Once bench-env has made its envs (one, and a set of ten), everything it does is stepping.
+        wait_until(Duration::from_secs(120), "bench-env's envs", || env.log_text().matches("make Hopper").count() >= 11);
+        let _ = Command::new("kill").args(["-STOP", &router.child.id().to_string()]).status();
+    }
+    let status = stepper.wait(Duration::from_secs(600)).expect("bench-env ends");
+    let measured = Locality {
+        router_bytes: link_bytes(&router_ns, "v0") - router_before,
+        loopback_bytes: link_bytes(&host_ns, "lo") - loopback_before,
+        lines: plain(&stepper.log_text())
+            .lines()
+            .filter(|l| l.starts_with('{'))
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect(),
+    };
+    let _ = Command::new("kill").args(["-CONT", &router.child.id().to_string()]).status();
+    assert!(status.success(), "bench-env failed:\n{}", stepper.log_text());
+    drop(router);
+    drop(hosts);
+    Some(measured)
+}
+
+fn server_step_rate(m: &Locality) -> f64 {
+    m.lines.iter().find(|l| l["figure"] == "server_step").and_then(|l| l["steps_per_sec"].as_f64()).expect("server_step")
+}
+
+/// The recipes' same-host layout (env server listening on the host's loopback, the worker a
+/// peer with a link to it): env steps go on while the router is stopped with SIGSTOP, and
+/// almost nothing crosses the router's link while they run. Checked by hand once: in the
+/// router-routed layout (`step_locally(false, true, ..)`) no step gets through.
+#[test]
+fn same_host_env_steps_do_not_cross_the_router() {
+    let Some(m) = step_locally(true, true, 500, 1) else {
+        missing_capability("network namespaces cannot be made here (needs root and iproute2)");
+        return;
+    };
+    assert!(server_step_rate(&m) > 0.0, "steps went on with the router stopped");
+    // A stopped router reads nothing; what its link counts is the host's retries, not steps.
+    assert!(m.router_bytes < m.loopback_bytes / 100, "router {} B, loopback {} B", m.router_bytes, m.loopback_bytes);
+}
+
+/// `make bench`: env-step throughput and the bytes through the router's link, both layouts
+/// (router-routed, then same-host direct), one JSON line each.
+#[test]
+#[ignore = "a benchmark: make bench runs it"]
+fn bench_env_step_locality() {
+    for direct in [false, true] {
+        let Some(m) = step_locally(direct, false, 2000, 3) else {
+            panic!("network namespaces cannot be made here (needs root and iproute2)");
+        };
+        let share = m.router_bytes as f64 / (m.router_bytes + m.loopback_bytes).max(1) as f64;
+        println!(
+            "{}",
+            serde_json::json!({
+                "figure": "env_step_locality",
+                "layout": if direct { "same-host direct link" } else { "via the router" },
+                "server_step_per_sec": server_step_rate(&m),
+                "router_link_bytes": m.router_bytes,
+                "host_loopback_bytes": m.loopback_bytes,
+                "router_share_of_bytes": share,
+            })
+        );
+    }
+}

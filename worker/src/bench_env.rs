@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use crate::env_client::{EnvClient, RemoteEnv, RemoteEnvSet};
 use crate::mbpo::{Env, EnvSet};
-use crate::net::{open_session, query};
+use crate::net::{open_local_session, open_session, query};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchEnvArgs {
@@ -35,6 +35,9 @@ pub struct BenchEnvArgs {
     /// "--procs 2 --cpus 0,1"), so that runs against differently started servers stay apart.
     #[arg(long, default_value = "", allow_hyphen_values = true)]
     pub server_flags: String,
+    /// An env server on this host to link to directly, as the worker's --local-env.
+    #[arg(long = "local-env", value_name = "ENDPOINT")]
+    pub local_env: Vec<String>,
     #[command(flatten)]
     pub zenoh: autombpo_proto::connect::ZenohArgs,
 }
@@ -159,7 +162,11 @@ fn spread(mut xs: Vec<f64>) -> (f64, f64, f64) {
 
 pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
     let session = open_session(&args.zenoh)?;
-    let client = EnvClient::new(session.clone(), "bench-env", Duration::from_secs(10), Duration::from_secs(30));
+    let local = open_local_session(&args.local_env)?;
+    let client =
+        EnvClient::new(session.clone(), "bench-env", Duration::from_secs(10), Duration::from_secs(30), local.clone());
+    // The status round trip goes the way the steps go: straight to a server on this host.
+    let trip_session = local.clone().unwrap_or_else(|| session.clone());
     std::thread::sleep(Duration::from_millis(500));
     for name in &args.envs {
         let mut env = RemoteEnv::make(Arc::clone(&client), name)?;
@@ -172,7 +179,7 @@ pub fn run(args: &BenchEnvArgs) -> anyhow::Result<()> {
         let mut local = vec![in_process(&args.python, name, args.steps)?];
         let (mut one, mut batch, mut trip) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..args.rounds {
-            trip.push(round_trip(&session, &server, args.steps)?);
+            trip.push(round_trip(&trip_session, &server, args.steps)?);
             one.push(single(&mut env, args.steps)?);
             batch.push(many(&mut set, args.steps)?);
             local.push(in_process(&args.python, name, args.steps)?);

@@ -6,8 +6,9 @@
 //! on another live server (the old one only if it is the last), so a dead
 //! server costs one truncated episode and nothing already collected.
 
+use std::collections::BTreeSet;
 use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use autombpo_proto::keys;
@@ -18,19 +19,95 @@ use zenoh::Wait;
 use crate::mbpo::{Env, EnvSet, EnvSpec, Error, Result, Transition};
 use crate::net::{query, send, QueryError};
 
+/// How good a server with room is for a new env, lower first: not one to avoid, then one on
+/// this host, then the least loaded.
+type Rank = (bool, bool, f64);
+
+fn rank(server: &str, status: &EnvStatusReply, avoid: &[String], local: bool) -> Rank {
+    let load = status.envs_open as f64 / status.max_envs.max(1) as f64;
+    (avoid.iter().any(|a| a == server), !local, load)
+}
+
+/// Waits up to `timeout` until `local` sees `expected` env servers (the worker's `--local-env`
+/// endpoints, whose servers may start after it), so that its first envs are made over the
+/// direct links; returns how many it sees.
+pub fn wait_for_local_servers(local: &zenoh::Session, expected: usize, timeout: Duration) -> usize {
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        let seen = alive_servers(local, Duration::from_secs(1)).map(|s| s.len()).unwrap_or(0);
+        if seen >= expected || std::time::Instant::now() >= deadline {
+            return seen;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// Ids of the env servers whose liveliness token `session` sees.
+fn alive_servers(session: &zenoh::Session, timeout: Duration) -> Result<BTreeSet<String>> {
+    let replies = session
+        .liveliness()
+        .get(keys::env::alive_all())
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| Error::Env(format!("liveliness query: {e}")))?;
+    let mut servers = BTreeSet::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            if let Some(id) = keys::env::server_from_alive(sample.key_expr().as_str()) {
+                servers.insert(id.to_string());
+            }
+        }
+    }
+    Ok(servers)
+}
+
 /// Shared by all remote envs of a worker slot.
 pub struct EnvClient {
     session: zenoh::Session,
     client_id: String,
     timeout: Duration,
     reconnect_window: Duration,
+    /// A router-free session linked straight to the env servers on this host (`--local-env`):
+    /// a server seen through it is chosen first while it has room, and stepped through it, so
+    /// its steps never cross the router (deploy/README.md, "Env steps on their host").
+    local: Option<zenoh::Session>,
+    /// The servers last seen through `local`.
+    local_servers: Mutex<BTreeSet<String>>,
     failovers: AtomicU32,
 }
 
 impl EnvClient {
-    /// `timeout` bounds one query; `reconnect_window` how long a lost env waits for a server.
-    pub fn new(session: zenoh::Session, client_id: &str, timeout: Duration, reconnect_window: Duration) -> Arc<Self> {
-        Arc::new(Self { session, client_id: client_id.into(), timeout, reconnect_window, failovers: AtomicU32::new(0) })
+    /// `timeout` bounds one query; `reconnect_window` how long a lost env waits for a server;
+    /// servers seen through `local` are chosen before the others and stepped through it.
+    pub fn new(
+        session: zenoh::Session,
+        client_id: &str,
+        timeout: Duration,
+        reconnect_window: Duration,
+        local: Option<zenoh::Session>,
+    ) -> Arc<Self> {
+        Arc::new(Self {
+            session,
+            client_id: client_id.into(),
+            timeout,
+            reconnect_window,
+            local,
+            local_servers: Mutex::new(BTreeSet::new()),
+            failovers: AtomicU32::new(0),
+        })
+    }
+
+    /// The session that reaches `server`: the local one for a server on this host.
+    fn session_for(&self, server: &str) -> &zenoh::Session {
+        match &self.local {
+            Some(local) if self.is_local(server) => local,
+            _ => &self.session,
+        }
+    }
+
+    /// Whether `server` was last seen through the local session.
+    fn is_local(&self, server: &str) -> bool {
+        self.local_servers.lock().unwrap_or_else(|p| p.into_inner()).contains(server)
     }
 
     /// Env servers re-made on another server so far.
@@ -38,34 +115,26 @@ impl EnvClient {
         self.failovers.load(Ordering::Relaxed)
     }
 
-    /// Ids of the env servers whose liveliness token is up.
+    /// Ids of the env servers whose liveliness token is up, through the router or the local
+    /// session.
     pub fn servers(&self) -> Result<Vec<String>> {
-        let replies = self
-            .session
-            .liveliness()
-            .get(keys::env::alive_all())
-            .timeout(self.timeout)
-            .wait()
-            .map_err(|e| Error::Env(format!("liveliness query: {e}")))?;
-        let mut servers = Vec::new();
-        while let Ok(reply) = replies.recv() {
-            if let Ok(sample) = reply.result() {
-                if let Some(id) = keys::env::server_from_alive(sample.key_expr().as_str()) {
-                    servers.push(id.to_string());
-                }
-            }
+        let mut servers = alive_servers(&self.session, self.timeout)?;
+        if let Some(local) = &self.local {
+            // A local server that has gone is simply not seen; the router's view still stands.
+            let here = alive_servers(local, self.timeout).unwrap_or_default();
+            servers.extend(here.iter().cloned());
+            *self.local_servers.lock().unwrap_or_else(|p| p.into_inner()) = here;
         }
-        servers.sort();
-        servers.dedup();
-        Ok(servers)
+        Ok(servers.into_iter().collect())
     }
 
-    /// The live server with the most free room, preferring any not in `avoid`.
+    /// The live server with the most free room, preferring any not in `avoid`, then any of the
+    /// preferred ones.
     pub fn least_loaded(&self, avoid: &[String]) -> Result<String> {
-        let mut best: Option<(bool, f64, String)> = None;
+        let mut best: Option<(Rank, String)> = None;
         for server in self.servers()? {
             let status: EnvStatusReply =
-                match query(&self.session, &keys::env::status(&server), &EnvStatusRequest {}, self.timeout) {
+                match query(self.session_for(&server), &keys::env::status(&server), &EnvStatusRequest {}, self.timeout) {
                     Ok(status) => status,
                     Err(e) => {
                         warn!(server, error = %e, "env server did not answer its status");
@@ -75,17 +144,12 @@ impl EnvClient {
             if status.envs_open >= status.max_envs {
                 continue;
             }
-            let load = status.envs_open as f64 / status.max_envs.max(1) as f64;
-            let avoided = avoid.contains(&server);
-            let better = match &best {
-                None => true,
-                Some((best_avoided, best_load, _)) => (avoided, load) < (*best_avoided, *best_load),
-            };
-            if better {
-                best = Some((avoided, load, server));
+            let rank = rank(&server, &status, avoid, self.is_local(&server));
+            if best.as_ref().is_none_or(|(best_rank, _)| rank < *best_rank) {
+                best = Some((rank, server));
             }
         }
-        best.map(|(_, _, s)| s).ok_or_else(|| Error::EnvLost("no env server with free room is alive".into()))
+        best.map(|(_, s)| s).ok_or_else(|| Error::EnvLost("no env server with free room is alive".into()))
     }
 
     /// [`least_loaded`](Self::least_loaded), retried with backoff for up to the
@@ -109,7 +173,7 @@ impl EnvClient {
     fn make_on(&self, server: &str, env: &str, seed: Option<u64>) -> Result<(u64, EnvSpec, u32)> {
         let request = EnvMakeRequest { client: self.client_id.clone(), env: env.into(), seed };
         let reply: EnvMakeReply =
-            query(&self.session, &keys::env::make(server), &request, self.timeout.max(MAKE_TIMEOUT)).map_err(|e| {
+            query(self.session_for(server), &keys::env::make(server), &request, self.timeout.max(MAKE_TIMEOUT)).map_err(|e| {
                 match e.refusal() {
                     Some(r) if r.code == ErrorCode::UnknownEnv => Error::Env(r.to_string()),
                     _ => Error::EnvLost(e.to_string()),
@@ -127,7 +191,7 @@ impl EnvClient {
 
     fn close(&self, server: &str, handle: u64) {
         let _ = query::<_, EnvCloseReply>(
-            &self.session,
+            self.session_for(server),
             &keys::env::close(server),
             &EnvCloseRequest { handle },
             self.timeout,
@@ -168,7 +232,7 @@ impl RemoteEnv {
     pub fn make(client: Arc<EnvClient>, name: &str) -> Result<Self> {
         let server = client.least_loaded(&[])?;
         let (handle, spec, _) = client.make_on(&server, name, None)?;
-        info!(env = name, server, handle, "env made");
+        info!(env = name, server, handle, direct = client.is_local(&server), "env made");
         Ok(Self {
             client,
             name: name.into(),
@@ -191,7 +255,7 @@ impl RemoteEnv {
             return Err(Error::Env(format!("{server} serves {} with another spec", self.name)));
         }
         self.client.failovers.fetch_add(1, Ordering::Relaxed);
-        warn!(env = %self.name, server, "env re-made after losing it");
+        warn!(env = %self.name, server, direct = self.client.is_local(&server), "env re-made after losing it");
         self.placement = Some(Placement { server: server.clone(), handle });
         self.last_server = Some(server);
         Ok(())
@@ -210,7 +274,7 @@ impl Env for RemoteEnv {
         let placement = self.placement.as_ref().ok_or_else(|| Error::EnvLost("no placement".into()))?;
         let request = EnvResetRequest { handle: placement.handle, seed };
         match query::<_, EnvResetReply>(
-            &self.client.session,
+            self.client.session_for(&placement.server),
             &keys::env::reset(&placement.server),
             &request,
             self.client.timeout,
@@ -230,7 +294,7 @@ impl Env for RemoteEnv {
         let placement = self.placement.as_ref().ok_or_else(|| Error::EnvLost("env not placed".into()))?;
         let request = EnvStepRequest { handle: placement.handle, action: F32s(action.to_vec()) };
         match query::<_, EnvStepReply>(
-            &self.client.session,
+            self.client.session_for(&placement.server),
             &keys::env::step(&placement.server),
             &request,
             self.client.timeout,
@@ -350,7 +414,7 @@ impl EnvSet for RemoteEnvSet {
         // in does not matter).
         let sent: std::result::Result<Vec<_>, QueryError> = requests
             .iter()
-            .map(|request| send::<_, EnvResetReply>(&self.client.session, &key, request, self.client.timeout))
+            .map(|request| send::<_, EnvResetReply>(self.client.session_for(&server), &key, request, self.client.timeout))
             .collect();
         let pending = match sent {
             Ok(pending) => pending,
@@ -382,7 +446,7 @@ impl EnvSet for RemoteEnvSet {
         }
         let request = EnvStepManyRequest { steps };
         let reply: EnvStepManyReply =
-            match query(&self.client.session, &keys::env::step_many(&server), &request, self.client.timeout) {
+            match query(self.client.session_for(&server), &keys::env::step_many(&server), &request, self.client.timeout) {
                 Ok(reply) => reply,
                 Err(e) => return Err(self.lose(e)),
             };
@@ -405,5 +469,26 @@ impl EnvSet for RemoteEnvSet {
 impl Drop for RemoteEnvSet {
     fn drop(&mut self) {
         self.release();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn status(open: u32, max: u32) -> EnvStatusReply {
+        EnvStatusReply { server: String::new(), envs_open: open, max_envs: max }
+    }
+
+    #[test]
+    fn a_local_server_with_room_beats_a_less_loaded_one_but_not_an_avoided_one() {
+        let local = rank("node3-env1", &status(40, 64), &[], true);
+        let remote = rank("node7-env1", &status(0, 64), &[], false);
+        assert!(local < remote, "the server on this host first, though fuller");
+        let local_avoided = rank("node3-env1", &status(0, 64), &["node3-env1".into()], true);
+        assert!(remote < local_avoided, "a server to avoid (the one just lost) comes last");
+        let emptier_local = rank("node3-env2", &status(10, 64), &[], true);
+        assert!(emptier_local < local, "among local servers the least loaded");
+        assert!(rank("a", &status(1, 64), &[], false) < rank("b", &status(2, 64), &[], false), "else by load");
     }
 }

@@ -38,6 +38,11 @@ struct Cli {
     /// Seconds a lost env waits for a reachable env server before the episode fails.
     #[arg(long, default_value_t = 300)]
     reconnect_secs: u64,
+    /// An env server on this host to link to directly, e.g. tcp/127.0.0.1:7450 (repeatable):
+    /// the servers reached this way are chosen first and their steps never cross the router
+    /// (deploy/README.md, "Env steps on their host").
+    #[arg(long = "local-env", value_name = "ENDPOINT")]
+    local_env: Vec<String>,
     /// Timeout of one learner query, in milliseconds.
     #[arg(long, default_value_t = 3000)]
     act_timeout_ms: u64,
@@ -85,6 +90,7 @@ fn main() -> anyhow::Result<()> {
         exact_subnormals: cli.exact_subnormals,
         env_timeout: Duration::from_millis(cli.env_timeout_ms),
         reconnect_window: Duration::from_secs(cli.reconnect_secs),
+        local_env: cli.local_env,
         act_timeout: Duration::from_millis(cli.act_timeout_ms),
         act_tries: cli.act_tries,
         max_episodes: cli.max_episodes,

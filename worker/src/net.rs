@@ -128,3 +128,25 @@ pub fn open_session(args: &ZenohArgs) -> Result<zenoh::Session, QueryError> {
     }
     zenoh::open(config).wait().map_err(|e| fail(e.to_string()))
 }
+
+/// A router-free peer session linked only to `endpoints`: env servers on this host, on their
+/// `--local-listen` endpoints (loopback or a unix socket). No listener of its own, no scouting,
+/// no gossip, so it sees exactly those servers. `None` when there are no endpoints.
+pub fn open_local_session(endpoints: &[String]) -> Result<Option<zenoh::Session>, QueryError> {
+    if endpoints.is_empty() {
+        return Ok(None);
+    }
+    let fail = |message: String| QueryError::Zenoh { key: "local session".into(), message };
+    let mut config = zenoh::Config::default();
+    let list = serde_json::to_string(endpoints).map_err(|e| fail(e.to_string()))?;
+    for (key, value) in [
+        ("mode", "\"peer\"".to_string()),
+        ("connect/endpoints", list),
+        ("listen/endpoints", "[]".to_string()),
+        ("scouting/multicast/enabled", "false".to_string()),
+        ("scouting/gossip/enabled", "false".to_string()),
+    ] {
+        config.insert_json5(key, &value).map_err(|e| fail(format!("{key}: {e}")))?;
+    }
+    zenoh::open(config).wait().map(Some).map_err(|e| fail(e.to_string()))
+}

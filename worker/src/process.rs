@@ -17,10 +17,10 @@ use autombpo_proto::*;
 use tracing::{error, info, warn};
 use zenoh::Wait;
 
-use crate::env_client::{EnvClient, RemoteEnv, RemoteEnvSet};
+use crate::env_client::{wait_for_local_servers, EnvClient, RemoteEnv, RemoteEnvSet};
 use crate::hyper::{epoch_record, worker_record, ActClient, ActOutcome, HyperScheduler, MetricsSink, Superseded};
 use crate::mbpo::{self, Agent, Compute, Env, EpochStats, FixedScheduler, Knobs, Scheduler, StepContext, StepDecision};
-use crate::net::{open_session, query, QueryError};
+use crate::net::{open_local_session, open_session, query, QueryError};
 use crate::pbt::{self, PbtScheduler, SnapshotLink};
 
 /// Everything the worker process needs.
@@ -38,6 +38,8 @@ pub struct WorkerSettings {
     pub env_timeout: Duration,
     /// How long a lost env waits for an env server to be reachable again.
     pub reconnect_window: Duration,
+    /// Endpoints of env servers on this host, linked to directly ([`open_local_session`]).
+    pub local_env: Vec<String>,
     pub act_timeout: Duration,
     /// Act attempts per hyper-step before going on without an answer.
     pub act_tries: u32,
@@ -49,21 +51,35 @@ struct Ctx {
     settings: WorkerSettings,
     keys: RunKeys,
     session: zenoh::Session,
+    /// The router-free session to this host's env servers (`--local-env`).
+    local: Option<zenoh::Session>,
     stop: Arc<AtomicBool>,
 }
+
+/// How long a starting worker waits for the env servers beside it (started at the same time by a
+/// recipe) before it goes on without them.
+const LOCAL_ENV_WAIT: Duration = Duration::from_secs(30);
 
 /// Runs the worker until the learner reports the run finished or `stop` is set.
 pub fn run(settings: WorkerSettings, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
     keys::validate_chunk("worker id", &settings.id)?;
     let keys = RunKeys::new(&settings.run)?;
     let session = open_session(&settings.zenoh)?;
+    let local = open_local_session(&settings.local_env)?;
+    if let Some(local) = &local {
+        let expected = settings.local_env.len();
+        let seen = wait_for_local_servers(local, expected, LOCAL_ENV_WAIT);
+        if seen < expected {
+            warn!(seen, expected, "not every --local-env server is up yet; the others are used until they are");
+        }
+    }
     let token = session
         .liveliness()
         .declare_token(keys.alive(Role::Worker, &settings.id))
         .wait()
         .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
     let slots = settings.slots.max(1);
-    let ctx = Arc::new(Ctx { settings, keys, session: session.clone(), stop });
+    let ctx = Arc::new(Ctx { settings, keys, session: session.clone(), local: local.clone(), stop });
     info!(worker = %ctx.settings.id, run = %ctx.settings.run, slots, "worker joined");
     let handles: Vec<_> = (0..slots)
         .map(|slot| {
@@ -77,6 +93,9 @@ pub fn run(settings: WorkerSettings, stop: Arc<AtomicBool>) -> anyhow::Result<()
         }
     }
     drop(token);
+    if let Some(local) = local {
+        local.close().wait().map_err(|e| anyhow::anyhow!("closing the local session: {e}"))?;
+    }
     session.close().wait().map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
     info!(worker = %ctx.settings.id, "worker done");
     Ok(())
@@ -257,8 +276,13 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
     let config = &a.config;
     config.validate()?;
     let client_id = format!("{}/{slot}", ctx.settings.id);
-    let client =
-        EnvClient::new(ctx.session.clone(), &client_id, ctx.settings.env_timeout, ctx.settings.reconnect_window);
+    let client = EnvClient::new(
+        ctx.session.clone(),
+        &client_id,
+        ctx.settings.env_timeout,
+        ctx.settings.reconnect_window,
+        ctx.local.clone(),
+    );
     let mut env = make_env(ctx, &client, &config.env.name)?;
     let mut eval = RemoteEnvSet::make(client.clone(), &config.env.name, config.env.eval_episodes as usize, env.spec())?;
     let spec = env.spec().clone();

@@ -95,18 +95,32 @@ pub async fn bench_act(
     let mut assignments = wait_for_assignments(&sessions[0], &keys, workers + uploaders).await?;
     let state_dims: Vec<usize> = (0..config.hyper.controllers.len()).map(|c| config.hyper.state_dim(c)).collect();
     let measuring = CancellationToken::new();
-    // The uploader is a worker process of its own: its own session, so its chunks do not queue
-    // on the simulated workers' links.
+    // The uploader stands for a worker process of its own: its own session, so its chunks do not
+    // queue on the simulated workers' links, and its own thread and runtime, so its copies and
+    // encoding of multi-MiB chunks do not hold up the runtime the learner and the simulated
+    // workers share (the two cores stay shared, as they would be with a worker beside the learner).
     let upload_session = match uploaders {
         0 => None,
         _ => Some(open_with_retry(&client_args).await?),
     };
-    let uploader = upload_session.clone().map(|session| {
-        let assignment = assignments.remove(workers);
-        let key = keys.snapshot();
-        let chunk_bytes = config.pbt.chunk_bytes as usize;
-        tokio::spawn(upload_snapshots(session, key, assignment, upload_mib << 20, chunk_bytes, measuring.clone()))
-    });
+    let uploader = match upload_session.clone() {
+        None => None,
+        Some(session) => {
+            let assignment = assignments.remove(workers);
+            let key = keys.snapshot();
+            let chunk_bytes = config.pbt.chunk_bytes as usize;
+            let stop = measuring.clone();
+            let upload = upload_snapshots(session, key, assignment, upload_mib << 20, chunk_bytes, stop);
+            let thread = std::thread::Builder::new().name("uploader".into()).spawn(move || {
+                tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                    .map_err(|e| Error::Usage(format!("the uploader's runtime: {e}")))?
+                    .block_on(upload)
+            });
+            Some(thread.map_err(|e| Error::Usage(format!("cannot start the uploader: {e}")))?)
+        }
+    };
     let started = Instant::now();
     let mut tasks = Vec::new();
     for (i, assignment) in assignments.into_iter().enumerate() {
@@ -151,7 +165,10 @@ pub async fn bench_act(
     let elapsed = started.elapsed().as_secs_f64();
     measuring.cancel();
     let snapshots_stored = match uploader {
-        Some(task) => task.await.map_err(|e| Error::Usage(e.to_string()))??,
+        Some(thread) => tokio::task::spawn_blocking(move || thread.join())
+            .await
+            .map_err(|e| Error::Usage(e.to_string()))?
+            .map_err(|_| Error::Usage("the uploader panicked".into()))??,
         None => 0,
     };
     shutdown.cancel();

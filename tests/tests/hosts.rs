@@ -183,7 +183,8 @@ fn step_locally(direct: bool, stop_router: bool, steps: usize, rounds: usize) ->
     };
     let env = in_ns("env", &host_ns, &env_server_bin(), &env_args, logs.path());
     std::thread::sleep(Duration::from_secs(3));
-    let mut bench = s(&["bench-env", "--envs", "Hopper", "--steps", &steps.to_string(), "--rounds", &rounds.to_string()]);
+    let mut bench =
+        s(&["bench-env", "--envs", "Hopper", "--steps", &steps.to_string(), "--rounds", &rounds.to_string()]);
     bench.extend(s(&["--python", &root().join(".venv/bin/python").display().to_string()]));
     if direct {
         bench.extend(s(&["--zenoh-mode", "client", "--connect", &router_endpoint, "--local-env", &local]));
@@ -194,7 +195,9 @@ fn step_locally(direct: bool, stop_router: bool, steps: usize, rounds: usize) ->
     let mut stepper = in_ns("bench-env", &host_ns, &bin("autombpo-worker"), &bench, logs.path());
     if stop_router {
         // Once bench-env has made its envs (one, and a set of ten), everything it does is stepping.
-        wait_until(Duration::from_secs(120), "bench-env's envs", || env.log_text().matches("make Hopper").count() >= 11);
+        wait_until(Duration::from_secs(120), "bench-env's envs", || {
+            env.log_text().matches("make Hopper").count() >= 11
+        });
         let _ = Command::new("kill").args(["-STOP", &router.child.id().to_string()]).status();
     }
     let status = stepper.wait(Duration::from_secs(600)).expect("bench-env ends");
@@ -215,7 +218,11 @@ fn step_locally(direct: bool, stop_router: bool, steps: usize, rounds: usize) ->
 }
 
 fn server_step_rate(m: &Locality) -> f64 {
-    m.lines.iter().find(|l| l["figure"] == "server_step").and_then(|l| l["steps_per_sec"].as_f64()).expect("server_step")
+    m.lines
+        .iter()
+        .find(|l| l["figure"] == "server_step")
+        .and_then(|l| l["steps_per_sec"].as_f64())
+        .expect("server_step")
 }
 
 /// The recipes' same-host layout (env server listening on the host's loopback, the worker a

@@ -134,7 +134,8 @@ impl EnvClient {
         let mut best: Option<(Rank, String)> = None;
         for server in self.servers()? {
             let status: EnvStatusReply =
-                match query(self.session_for(&server), &keys::env::status(&server), &EnvStatusRequest {}, self.timeout) {
+                match query(self.session_for(&server), &keys::env::status(&server), &EnvStatusRequest {}, self.timeout)
+                {
                     Ok(status) => status,
                     Err(e) => {
                         warn!(server, error = %e, "env server did not answer its status");
@@ -173,12 +174,11 @@ impl EnvClient {
     fn make_on(&self, server: &str, env: &str, seed: Option<u64>) -> Result<(u64, EnvSpec, u32)> {
         let request = EnvMakeRequest { client: self.client_id.clone(), env: env.into(), seed };
         let reply: EnvMakeReply =
-            query(self.session_for(server), &keys::env::make(server), &request, self.timeout.max(MAKE_TIMEOUT)).map_err(|e| {
-                match e.refusal() {
+            query(self.session_for(server), &keys::env::make(server), &request, self.timeout.max(MAKE_TIMEOUT))
+                .map_err(|e| match e.refusal() {
                     Some(r) if r.code == ErrorCode::UnknownEnv => Error::Env(r.to_string()),
                     _ => Error::EnvLost(e.to_string()),
-                }
-            })?;
+                })?;
         let spec = EnvSpec::new(reply.obs_dim as usize, reply.act_low.0.clone(), reply.act_high.0.clone())?;
         if spec.act_dim != reply.act_dim as usize {
             return Err(Error::Env(format!(
@@ -414,7 +414,9 @@ impl EnvSet for RemoteEnvSet {
         // in does not matter).
         let sent: std::result::Result<Vec<_>, QueryError> = requests
             .iter()
-            .map(|request| send::<_, EnvResetReply>(self.client.session_for(&server), &key, request, self.client.timeout))
+            .map(|request| {
+                send::<_, EnvResetReply>(self.client.session_for(&server), &key, request, self.client.timeout)
+            })
             .collect();
         let pending = match sent {
             Ok(pending) => pending,
@@ -445,11 +447,15 @@ impl EnvSet for RemoteEnvSet {
             steps.push(EnvStepRequest { handle, action: F32s(action.to_vec()) });
         }
         let request = EnvStepManyRequest { steps };
-        let reply: EnvStepManyReply =
-            match query(self.client.session_for(&server), &keys::env::step_many(&server), &request, self.client.timeout) {
-                Ok(reply) => reply,
-                Err(e) => return Err(self.lose(e)),
-            };
+        let reply: EnvStepManyReply = match query(
+            self.client.session_for(&server),
+            &keys::env::step_many(&server),
+            &request,
+            self.client.timeout,
+        ) {
+            Ok(reply) => reply,
+            Err(e) => return Err(self.lose(e)),
+        };
         if reply.results.len() != ids.len() {
             return Err(Error::Env(format!("step_many answered {} of {} envs", reply.results.len(), ids.len())));
         }

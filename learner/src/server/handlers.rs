@@ -169,33 +169,9 @@ pub(super) async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
 
 /// Snapshot chunks go to and from disk on a blocking thread, under the store's own lock: the
 /// select loop goes on serving assign, act and submit meanwhile.
-/// Serves snapshot queries one after another on a thread of its own, until the sender is
-/// dropped. The thread runs at a lower CPU priority (nice [`SNAPSHOT_NICE`]): a snapshot's CRC,
-/// copies and fsync are bulk work that can wait, while assign, act and submit answer workers
-/// that wait on them, on the same cores.
-pub(super) fn snapshot_thread(ctx: Arc<Ctx>, queries: std::sync::mpsc::Receiver<Query>) -> std::io::Result<()> {
-    std::thread::Builder::new().name("snapshot-io".into()).spawn(move || {
-        lower_priority(SNAPSHOT_NICE);
-        while let Ok(query) = queries.recv() {
-            serve_snapshot(&ctx, &query);
-        }
-    })?;
-    Ok(())
-}
-
-/// The snapshot thread's nice value (0 is the default, 19 the lowest priority).
-const SNAPSHOT_NICE: i32 = 10;
-
-/// Lowers the calling thread's CPU priority (Linux: a thread's nice value is its own).
-fn lower_priority(nice: i32) {
-    // SAFETY: gettid has no preconditions; setpriority only reads its arguments.
-    let result = unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::setpriority(libc::PRIO_PROCESS, tid, nice)
-    };
-    if result != 0 {
-        warn!(error = %std::io::Error::last_os_error(), "the snapshot thread keeps the default priority");
-    }
+pub(super) async fn handle_snapshot(ctx: &Arc<Ctx>, query: Query) {
+    let ctx = ctx.clone();
+    tokio::task::spawn_blocking(move || serve_snapshot(&ctx, &query));
 }
 
 fn serve_snapshot(ctx: &Ctx, query: &Query) {

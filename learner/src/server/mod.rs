@@ -33,7 +33,7 @@ use crate::store::{read_baseline, write_atomic, Baseline, RunDir, RunState};
 use autombpo_proto::config::Algorithm;
 
 use handlers::{
-    handle_act, handle_assign, handle_liveliness, handle_pbt, handle_submit, pbt_state_path, snapshot_thread,
+    handle_act, handle_assign, handle_liveliness, handle_pbt, handle_snapshot, handle_submit, pbt_state_path,
     requeue_ghosts,
 };
 use policy::{policy_loop, PolicyMsg};
@@ -283,9 +283,6 @@ async fn serve(settings: LearnerSettings, session: &zenoh::Session, shutdown: &C
         .history(true)
         .await
         .map_err(Error::zenoh)?;
-    let (snapshot_queries, snapshot_rx) = mpsc::channel();
-    snapshot_thread(ctx.clone(), snapshot_rx)
-        .map_err(|e| Error::Usage(format!("cannot start the snapshot thread: {e}")))?;
     info!(assign = %keys.assign(), "learner serving");
     let recording = CancellationToken::new();
     let recorder = settings.record.then(|| {
@@ -318,11 +315,7 @@ async fn serve(settings: LearnerSettings, session: &zenoh::Session, shutdown: &C
                 Err(e) => break Err(Error::zenoh(e)),
             },
             query = snapshot.recv_async() => match query {
-                Ok(query) => {
-                    if snapshot_queries.send(query).is_err() {
-                        break Err(Error::Usage("the snapshot thread has stopped".into()));
-                    }
-                }
+                Ok(query) => handle_snapshot(&ctx, query).await,
                 Err(e) => break Err(Error::zenoh(e)),
             },
             sample = workers.recv_async() => match sample {
@@ -344,9 +337,7 @@ async fn serve(settings: LearnerSettings, session: &zenoh::Session, shutdown: &C
             Ok(Ok(())) => {}
         }
     }
-    // The snapshot thread ends with its sender; the policy thread when the last sender (inside
-    // `ctx`) is dropped.
-    drop(snapshot_queries);
+    // The policy thread ends when the last sender (inside `ctx`) is dropped.
     drop(policy_thread);
     drop(ctx);
     outcome

@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from autombpo_env_server import keys
-from autombpo_env_server.client import ServerError, server_alive
+from autombpo_env_server.client import EnvClient, ServerError, server_alive, wait_for_server
 from autombpo_env_server.codec import (
     EnvMakeRequest,
     EnvResetRequest,
@@ -30,8 +30,9 @@ from autombpo_env_server.codec import (
     decode,
 )
 from autombpo_env_server.envs import make_env
+from autombpo_env_server.server import zenoh_config
 
-from .conftest import start_server, stop_server
+from .conftest import STARTUP_TIMEOUT_S, free_port, start_server, stop_server
 
 BOGUS_HANDLE = 12345
 
@@ -443,3 +444,28 @@ def test_sharded_server_steps_like_one_process_and_survives_a_dead_shard(tmp_pat
         for e in locals_:
             e.close()
         stop_server(srv)
+
+
+def test_local_listener_serves_the_same_envs_without_the_main_session(tmp_path):
+    """--local-listen: a second, router-free session on this host's endpoint serves the same
+    envs, so a client linked only there (a worker's --local-env) makes, steps and sees the envs
+    the main session counts; the server shuts down cleanly with both."""
+    local = f"tcp/127.0.0.1:{free_port()}"
+    srv = start_server(tmp_path, f"test-local-{os.getpid()}", "--local-listen", local)
+    near = zenoh.open(zenoh_config("peer", [], [local], scouting=False))
+    try:
+        wait_for_server(near, srv.server_id, timeout=STARTUP_TIMEOUT_S)
+        client = EnvClient(near, srv.server_id, timeout=30.0)
+        handle = client.make("Hopper-v5", seed=3).handle
+        client.reset(handle, seed=3)
+        reply = client.step(handle, np.zeros(3, dtype=np.float32))
+        assert len(reply.obs) == 11
+        assert srv.client.status().envs_open == 1, "one service behind both sessions"
+        client.close(handle)
+        assert srv.client.status().envs_open == 0
+        client.undeclare()
+        assert "on this host's " + local in srv.log_text()
+    finally:
+        near.close()
+        stop_server(srv)
+    assert srv.proc.returncode == 0

@@ -46,6 +46,8 @@ runuser -u munge -- munged --key-file="$WORK/munge/munge.key" --socket="$MUNGE_S
     --pid-file="$WORK/munge/munged.pid" --log-file="$WORK/munge/munged.log" --seed-file="$WORK/munge/munged.seed"
 
 host="$(hostname -s)"
+# The recipe reaches the learner by its node's name, as on a real cluster: make it resolve here.
+getent hosts "$host" >/dev/null || echo "127.0.0.1 $host" >>/etc/hosts
 cpus="$(nproc)"
 memory=$(( $(awk '/MemTotal/ {print $2}' /proc/meminfo) / 1024 - 1024 ))
 cat >"$WORK/slurm/slurm.conf" <<CONF

@@ -33,6 +33,8 @@ stop_cluster() {
 }
 stop_cluster
 rm -rf "$WORK"
+# Job ids start at 1 again in a fresh cluster: no env-server socket of an earlier try may stand.
+rm -f /tmp/autombpo-[0-9]*.sock /tmp/autombpo-[0-9]*.sock.lock
 mkdir -p "$WORK"/{slurm/state,slurm/spool,munge,secrets,runs}
 trap stop_cluster EXIT
 

@@ -224,6 +224,21 @@ impl RunArgs {
     }
 }
 
+/// The plain-MBPO baseline of `--run-dir`: its own episodes in `<run-dir>/baseline`, apart from
+/// the training run's, and its curve into `<run-dir>/baseline.json` (`baseline` and `launch`).
+fn baseline_settings(run: &RunArgs, runs: Option<u32>, resume: bool) -> anyhow::Result<LearnerSettings> {
+    let mut settings = run.settings(Plan::Baseline { runs: 1 })?;
+    let runs = runs.unwrap_or(settings.config.learner.baseline_runs);
+    if runs == 0 {
+        bail!("the baseline needs at least 1 run (--runs, or launch's --baseline-runs)");
+    }
+    settings.plan = Plan::Baseline { runs };
+    settings.baseline = Some(settings.run_dir.join("baseline.json"));
+    settings.run_dir = settings.run_dir.join("baseline");
+    settings.resume = resume;
+    Ok(settings)
+}
+
 fn resume_settings(run: &RunArgs, dir: PathBuf) -> anyhow::Result<LearnerSettings> {
     let store = RunDir::open(&dir)?;
     let text = store.read_config()?;
@@ -291,15 +306,8 @@ async fn main() -> anyhow::Result<()> {
             let dir = train.run_dir.clone();
             let mut phases = Vec::new();
             if !dir.join("baseline.json").exists() {
-                let runs = baseline_runs.unwrap_or(train.config.learner.baseline_runs);
-                if runs == 0 {
-                    bail!("--baseline-runs must be at least 1");
-                }
-                let mut baseline = run.settings(Plan::Baseline { runs })?;
-                baseline.baseline = Some(dir.join("baseline.json"));
-                baseline.run_dir = dir.join("baseline");
-                baseline.resume = baseline.run_dir.join("state.json").exists();
-                phases.push(baseline);
+                let started = dir.join("baseline/state.json").exists();
+                phases.push(baseline_settings(&run, baseline_runs, started)?);
             }
             phases.push(if dir.join("state.json").exists() { resume_settings(&run, dir)? } else { train });
             autombpo_learner::server::run_phases(phases, shutdown_on_signal()).await?;
@@ -309,19 +317,7 @@ async fn main() -> anyhow::Result<()> {
             print!("{}", config.resolve()?.to_toml());
             return Ok(());
         }
-        Command::Baseline { run, runs, resume } => {
-            let mut settings = run.settings(Plan::Baseline { runs: 1 })?;
-            let runs = runs.unwrap_or(settings.config.learner.baseline_runs);
-            if runs == 0 {
-                bail!("--runs must be at least 1");
-            }
-            settings.plan = Plan::Baseline { runs };
-            // The baseline's own episodes live apart from the training run's.
-            settings.baseline = Some(settings.run_dir.join("baseline.json"));
-            settings.run_dir = settings.run_dir.join("baseline");
-            settings.resume = resume;
-            settings
-        }
+        Command::Baseline { run, runs, resume } => baseline_settings(&run, runs, resume)?,
         Command::Eval { run, controller, seeds, baseline } => {
             if seeds.is_empty() {
                 bail!("--seeds needs at least one seed");

@@ -353,13 +353,7 @@ class EnvService:
 def local_config(listen: list[str]):
     """The local listener's session: a peer that only listens (no router, no scouting, no gossip),
     so only the processes of this host that can reach its endpoints see it."""
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("connect/endpoints", "[]")
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf = zenoh_config("peer", listen, [], scouting=False)
     conf.insert_json5("scouting/gossip/enabled", "false")
     return conf
 

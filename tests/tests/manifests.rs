@@ -47,21 +47,28 @@ fn words(command: &Value) -> Vec<String> {
     items
 }
 
-/// The binaries the Containerfile puts into the image, by their path there, with the local
-/// build of each.
+/// The project's binaries as the recipes call them, installed under /opt/autombpo (the image and
+/// the systemd layout), with the local build of each.
+fn installed_binaries() -> BTreeMap<String, PathBuf> {
+    let mut out: BTreeMap<String, PathBuf> = ["autombpo-learner", "autombpo-worker", "autombpo-monitor"]
+        .into_iter()
+        .map(|name| (format!("/opt/autombpo/target/release/{name}"), bin(name)))
+        .collect();
+    out.insert("/opt/autombpo/.venv/bin/autombpo-env-server".into(), env_server_bin());
+    out
+}
+
+/// The installed binaries the Containerfile puts into the image.
 fn image_binaries() -> BTreeMap<String, PathBuf> {
     let containerfile = std::fs::read_to_string(root().join("deploy/container/Containerfile")).unwrap();
     assert!(containerfile.contains(&format!("-t {IMAGE}")), "the Containerfile's build command tags {IMAGE}");
-    let mut out = BTreeMap::new();
-    for name in ["autombpo-learner", "autombpo-worker", "autombpo-monitor"] {
-        if containerfile.contains(&format!("target/release/{name}")) {
-            out.insert(format!("/opt/autombpo/target/release/{name}"), bin(name));
-        }
-    }
-    if containerfile.contains("COPY --from=build /opt/autombpo/.venv /opt/autombpo/.venv") {
-        out.insert("/opt/autombpo/.venv/bin/autombpo-env-server".into(), env_server_bin());
-    }
-    out
+    installed_binaries()
+        .into_iter()
+        .filter(|(path, _)| match path.strip_prefix("/opt/autombpo/target/release/") {
+            Some(name) => containerfile.contains(&format!("target/release/{name}")),
+            None => containerfile.contains("COPY --from=build /opt/autombpo/.venv /opt/autombpo/.venv"),
+        })
+        .collect()
 }
 
 /// What `local --help` (of the subcommand, when the first argument is one) prints.
@@ -213,14 +220,7 @@ fn systemd_units_call_existing_binaries_flags_and_configs() {
         .filter(|l| !l.starts_with('#'))
         .filter_map(|l| l.split_once('=').map(|(k, v)| (k.to_string(), v.to_string())))
         .collect();
-    let binaries: BTreeMap<String, PathBuf> = [
-        ("/opt/autombpo/target/release/autombpo-learner", bin("autombpo-learner")),
-        ("/opt/autombpo/target/release/autombpo-worker", bin("autombpo-worker")),
-        ("/opt/autombpo/.venv/bin/autombpo-env-server", env_server_bin()),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect();
+    let binaries = installed_binaries();
     let written = ["router.json5", "learner.json5", "worker.json5", "envserver.json5", "monitor.json5"];
     let mut seen = 0;
     for entry in std::fs::read_dir(&units).unwrap() {

@@ -46,11 +46,7 @@ pub(super) async fn handle_act(ctx: &Arc<Ctx>, query: Query) {
         let shared = lock(ctx);
         if !shared.coordinator.is_live(request.episode, request.attempt) {
             drop(shared);
-            return reply_error(
-                &query,
-                ErrorCode::NotAssigned,
-                format!("episode {} attempt {:x} is not running here", request.episode, request.attempt),
-            );
+            return not_running(&query, request.episode, request.attempt);
         }
         shared.coordinator.epsilon_of(request.episode)
     };
@@ -118,6 +114,11 @@ pub(super) fn pbt_state_path(dir: &RunDir) -> PathBuf {
     dir.root().join("pbt-state.json")
 }
 
+/// The refusal of a query from an attempt this learner is not running (superseded, or unknown).
+fn not_running(query: &Query, episode: u64, attempt: u64) {
+    reply_error(query, ErrorCode::NotAssigned, format!("episode {episode} attempt {attempt:x} is not running here"));
+}
+
 fn not_pbt(query: &Query) {
     reply_error(query, ErrorCode::NotAssigned, "this run is not a PBT run".into());
 }
@@ -129,11 +130,7 @@ pub(super) async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
         let shared = &mut *guard;
         if !shared.coordinator.is_live(report.episode, report.attempt) {
             drop(guard);
-            return reply_error(
-                &query,
-                ErrorCode::NotAssigned,
-                format!("episode {} attempt {:x} is not running here", report.episode, report.attempt),
-            );
+            return not_running(&query, report.episode, report.attempt);
         }
         let Some(population) = shared.population.as_mut() else { return not_pbt(&query) };
         // Only a decision changes what must survive a restart; a Wait is not worth a write.

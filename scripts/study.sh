@@ -12,15 +12,16 @@
 #   baseline  plain MBPO with MBPO's own schedule on the preset's baseline_runs seeds (0-4): the
 #             reward baseline; restored from docs/study/record/
 #   train     PPO seeds 1-3 (learner seed 10000·S), 100 hyper-episodes each, STUDY_SLOTS at once
-#   ror       RoR trained on the same budget (learner seed 40000)
-#   arms      every arm on the evaluation seeds 3000-3031, in chunks of 8 seeds
+#   arms      the fixed schedules and the PPO seeds' controllers on the evaluation seeds
+#             3000-3031, in chunks of 8 seeds (the primary test's arms first)
+#   ror       RoR trained on the same budget (learner seed 40000), its best on 3000-3031
 #   long      the long-horizon arms (12 epochs) on seeds 4000-4015
 #   pbt       PBT populations of 8 on seeds 3000-3031
 #   report    the protocol's table, tests and plots (scripts/study_protocol.py) into docs/study/
 #   reeval    make study-eval: the shipped controllers on the protocol's seeds again, compared
 #             bit for bit with the committed results (STUDY_REEVAL_ARMS, STUDY_REEVAL_CHUNKS)
 #
-#   STUDY_PHASES      phases to run (default: "grid baseline train ror arms long pbt report")
+#   STUDY_PHASES      phases to run (default: "grid baseline train arms ror long pbt report")
 #   STUDY_SLOTS       hyper-episodes at once (default 2), STUDY_THREADS libtorch threads (default 2)
 #
 # Results under study-results/ (run dirs and logs; commit only what lands in docs/study/).
@@ -28,7 +29,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
-PHASES="${STUDY_PHASES:-grid baseline train ror arms long pbt report}"
+PHASES="${STUDY_PHASES:-grid baseline train arms ror long pbt report}"
 PRESET=study-pendulum
 GRID_SEEDS="${STUDY_GRID_SEEDS:-3}"
 SLOTS="${STUDY_SLOTS:-2}"
@@ -127,8 +128,8 @@ p1_check() {
 # seeds FIRST COUNT: "FIRST,FIRST+1,..."
 seeds() { seq -s, "$1" $(( $1 + $2 - 1 )); }
 
-# A training run's kit in the repository: what `train --resume` needs but the trajectories of
-# the stage in progress (those episodes run again, with the same seeds and draws).
+# A training run's kit in the repository: what `train --resume` needs, and the returns of every
+# finished hyper-episode (episodes.jsonl, for the report).
 kit_save() {
     local dir="$1" kit="$2"
     mkdir -p "$kit/checkpoints"
@@ -138,7 +139,36 @@ kit_save() {
     for f in "$dir"/checkpoints/*; do
         [ -f "$f" ] && cp "$f" "$kit/checkpoints/"
     done
-    return 0
+    kit_trajectories "$dir" "$kit"
+    kit_returns "$dir" "$kit"
+}
+# Every finished hyper-episode's returns (from the run's CSV records), kept in the kit after its
+# trajectory has left it.
+kit_returns() {
+    python3 "$ROOT/scripts/study_protocol.py" --episodes "$1" "$2/episodes.jsonl"
+}
+# The finished episodes of the stage in progress (7 KB each), so that a fresh machine resumes
+# mid-stage: the learner loads only the complete trajectories planned for its stage. The kit
+# drops them once their stage is done.
+kit_trajectories() {
+    local dir="$1" kit="$2" stage per first f name episode
+    [ -f "$dir/state.json" ] && [ -f "$dir/config.toml" ] || return 0
+    stage="$(awk -F': ' '$1 ~ /"stage"/ { gsub(/[^0-9]/, "", $2); print $2 }' "$dir/state.json")"
+    per="$(awk -F' = ' '$1 == "episodes_per_stage" { print $2 }' "$dir/config.toml")"
+    first=$(( stage * per ))
+    mkdir -p "$kit/trajectories"
+    for f in "$kit"/trajectories/ep*.bin "$dir"/trajectories/ep*.bin; do
+        [ -f "$f" ] || continue
+        name="$(basename "$f")"
+        episode="${name#ep}"
+        episode=$(( 10#${episode%%-*} ))
+        if [ "$episode" -lt "$first" ]; then
+            rm -f "$kit/trajectories/$name"
+        elif [ "${f%-incomplete.bin}" = "$f" ] && [ ! -f "$kit/trajectories/$name" ]; then
+            cp "$f" "$kit/trajectories/"
+        fi
+    done
+    rmdir "$kit/trajectories" 2>/dev/null || true
 }
 kit_restore() {
     local dir="$1" kit="$2"
@@ -147,19 +177,26 @@ kit_restore() {
         cp "$kit"/state.json "$kit"/config.toml "$dir/"
         [ -f "$kit/stages.jsonl" ] && cp "$kit/stages.jsonl" "$dir/"
         cp "$kit"/checkpoints/* "$dir/checkpoints/"
+        if [ -d "$kit/trajectories" ]; then
+            mkdir -p "$dir/trajectories"
+            cp "$kit"/trajectories/* "$dir/trajectories/"
+        fi
         cp "$BASELINE" "$dir/baseline.json"
         say "$(basename "$kit"): restored from docs/study/protocol-1/"
     fi
 }
-# While a training run goes on, its kit follows every finished stage.
+# While a training run goes on, its kit follows every finished hyper-episode and stage.
 kit_follow() {
-    local dir="$1" kit="$2"
+    local dir="$1" kit="$2" seen="" now
     while sleep 20; do
-        [ -f "$dir/stages.jsonl" ] || continue
-        if ! cmp -s "$dir/stages.jsonl" "$kit/stages.jsonl" 2>/dev/null; then
+        now="$(ls "$dir/trajectories" 2>/dev/null | grep -cv -- '-incomplete' || true)"
+        if [ -f "$dir/stages.jsonl" ] && ! cmp -s "$dir/stages.jsonl" "$kit/stages.jsonl" 2>/dev/null; then
             kit_save "$dir" "$kit"
             say "$(basename "$kit"): stage $(wc -l <"$dir/stages.jsonl") done, kit in docs/study/protocol-1/"
+        elif [ "$now" != "$seen" ]; then
+            kit_save "$dir" "$kit"
         fi
+        seen="$now"
     done
 }
 
@@ -256,17 +293,19 @@ for p in $PHASES; do
         ror)
             p1_check
             train_run train-ror 40000 --set learner.algorithm=ror
+            arm ror 3000 32 controller "$DOCS/train-ror/checkpoints/best.ot"
             ;;
         arms)
             p1_check
             arm mbpo 3000 32 fixed
             arm best-fixed 3000 32 fixed --set mbpo.fixed_model_train_every=25
+            # The primary test's arms first: an unfinished study then reports them.
             for S in 1 2 3; do
                 arm "autombpo-s$S" 3000 32 controller "$DOCS/train-s$S/checkpoints/best.ot"
+            done
+            for S in 1 2 3; do
                 arm "untrained-s$S" 3000 32 controller "$DOCS/train-s$S/checkpoints/initial.ot"
             done
-            [ -f "$DOCS/train-ror/checkpoints/best.ot" ] &&
-                arm ror 3000 32 controller "$DOCS/train-ror/checkpoints/best.ot"
             ;;
         long)
             p1_check
@@ -314,6 +353,6 @@ for p in $PHASES; do
                 done
             done
             ;;
-        *) echo "study: unknown phase $p (grid baseline train ror arms long pbt report reeval)" >&2; exit 1 ;;
+        *) echo "study: unknown phase $p (grid baseline train arms ror long pbt report reeval)" >&2; exit 1 ;;
     esac
 done

@@ -3,19 +3,25 @@ results that `make study` commits into docs/study/protocol-1/results/ARM/cK.json
 
     python3 scripts/study_protocol.py docs/study/protocol-1 [--durations study-results/durations.tsv]
     python3 scripts/study_protocol.py --same COMMITTED.json NEW.json   # make study-eval's check
+    python3 scripts/study_protocol.py --episodes RUN_DIR KIT/episodes.jsonl  # a training kit's returns
 
-Writes docs/study/protocol-1/summary.json and table.md; prints the table. Every statistic is
-the protocol's: final-epoch return (primary), mean over epochs (auc), success = final >= -300;
-Welch's t-test on the pooled arm's per-seed means, the paired t-test by seed and Mann-Whitney U.
+Writes docs/study/protocol-1/summary.json, table.md, finals.svg and schedules.svg; prints the
+table. Every statistic is the protocol's: final-epoch return (primary), mean over epochs (auc),
+success = final >= -300; Welch's t-test on the pooled arm's per-seed means, the paired t-test by
+seed and Mann-Whitney U. Beside them: each PPO seed's training (stage means, best stage, final-
+epoch mean per stage) and the controllers' schedules against the fixed ones (issue 32, item 6).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
+import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +32,8 @@ PPO_SEEDS = [1, 2, 3]
 EVAL_SEEDS = list(range(3000, 3032))
 LONG_SEEDS = list(range(4000, 4016))
 POOLED = "autombpo"
+# The protocol's best fixed schedule trains the model every 25 real steps (MBPO's: the preset's).
+BEST_FIXED_MODEL_EVERY = 25
 
 
 def runs_of(result: dict) -> dict[int, list[float]]:
@@ -110,6 +118,133 @@ def tests(a: dict[int, float], b: dict[int, float]) -> dict:
 
 def finals(arms: dict, name: str, seeds: list[int]) -> dict[int, float]:
     return {s: r[-1] for s, r in arms.get(name, {}).items() if s in seeds and r and finite(r)}
+
+
+TRAJECTORY_FILE = re.compile(r"^ep(\d{6})-([0-9a-f]{16})\.bin$")
+
+
+def csv_returns(path: Path, attempt: int) -> list[float]:
+    """Per-epoch evaluation returns of one attempt in a hyper-episode's CSV record."""
+    if not path.exists():
+        return []
+    by_epoch = {}
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("attempt") == str(attempt) and row.get("charts/eval_return"):
+                by_epoch[int(row["epoch"])] = float(row["charts/eval_return"])
+    return [by_epoch[e] for e in sorted(by_epoch)]
+
+
+def training_episodes(run_dir: Path, out: Path) -> int:
+    """Adds to OUT (JSON lines) the per-epoch returns of every complete hyper-episode of a
+    training run dir that OUT lacks, from the CSV rows of the attempt that counted (the one its
+    trajectory file names). A training kit keeps them, since it drops the trajectories of finished
+    stages. Returns the number of episodes OUT holds."""
+    known: dict[int, dict] = {}
+    if out.exists():
+        for line in out.read_text().splitlines():
+            record = json.loads(line)
+            known[record["episode"]] = record
+    n_epochs = tomllib.loads((run_dir / "config.toml").read_text())["mbpo"]["n_epochs"]
+    for path in sorted((run_dir / "trajectories").glob("ep*.bin")):
+        match = TRAJECTORY_FILE.match(path.name)
+        if not match or int(match[1]) in known:
+            continue
+        episode, attempt = int(match[1]), int(match[2], 16)
+        returns = csv_returns(run_dir / "csv" / f"train-episode-{episode:04}.csv", attempt)
+        if len(returns) == n_epochs:
+            known[episode] = {"episode": episode, "attempt": attempt, "returns": returns}
+    out.write_text("".join(json.dumps(known[e]) + "\n" for e in sorted(known)))
+    return len(known)
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def training(docs: Path) -> dict:
+    """Per training kit: its learner seed, the stage means (mean over a stage's hyper-episodes of
+    their mean return over epochs, what `best` is chosen on), the final-epoch mean of each stage
+    where the kit holds all its episodes' returns, and the best stage."""
+    out = {}
+    for kit in sorted(p for p in docs.glob("train-*") if (p / "state.json").exists()):
+        state = json.loads((kit / "state.json").read_text())
+        episodes = {r["episode"]: r["returns"] for r in read_jsonl(kit / "episodes.jsonl")}
+        stages = []
+        for record in read_jsonl(kit / "stages.jsonl"):
+            finals_ = [episodes[e][-1] for e in record["episodes"] if e in episodes]
+            stages.append({
+                "stage": record["stage"],
+                "episodes": len(record["episodes"]),
+                "mean_return": record["mean_return"],
+                "final_mean": float(np.mean(finals_)) if len(finals_) == len(record["episodes"]) else None,
+                "ppo_loss": record.get("ppo_loss"),
+                "clip_fraction": record.get("clip_fraction"),
+            })
+        out[kit.name] = {
+            "learner_seed": state.get("seed"),
+            "finished": bool(state.get("finished")),
+            "best_stage": state.get("best_stage"),
+            "best_return": state.get("best_return"),
+            "stages": stages,
+        }
+    return out
+
+
+def load_schedules(results: Path) -> dict[str, dict[int, dict]]:
+    """Arm -> seed -> the per-hyper-step schedule a controller chose (evaluation results only)."""
+    out: dict[str, dict[int, dict]] = {}
+    for arm_dir in sorted(p for p in results.iterdir() if p.is_dir()):
+        for chunk in sorted(arm_dir.glob("c*.json")):
+            for run in json.loads(chunk.read_text()).get("controller_runs", []):
+                if run.get("schedule"):
+                    out.setdefault(arm_dir.name, {})[run["seed"]] = {**run["schedule"], "returns": run["returns"]}
+    return out
+
+
+def fixed_schedule(config: dict, every: int) -> dict:
+    """A fixed arm's schedule in the controllers' terms: hyper-steps a model training falls in."""
+    mbpo, hyper = config["mbpo"], config["hyper"]
+    per_epoch = mbpo["epoch_length"] // hyper["hyper_step"]
+    return {
+        "model_trainings_per_epoch": mbpo["epoch_length"] / every,
+        "model_trained_share": min(1.0, hyper["hyper_step"] / every),
+        "hyper_steps_per_epoch": per_epoch,
+        "real_ratio": mbpo["fixed"]["real_ratio"],
+        "policy_updates": mbpo["fixed"]["policy_updates"],
+    }
+
+
+def schedules(per_arm: dict[str, dict[int, dict]], config: dict) -> dict:
+    """Per controller arm: the share of runs training the model at each hyper-step, model
+    trainings per epoch, mean β and G per epoch, and whether a run's model trainings go with
+    its final return (Spearman over the arm's runs); beside them the fixed arms' schedules."""
+    per_epoch = config["mbpo"]["epoch_length"] // config["hyper"]["hyper_step"]
+    out = {
+        "mbpo": fixed_schedule(config, config["mbpo"]["fixed_model_train_every"]),
+        "best-fixed": fixed_schedule(config, BEST_FIXED_MODEL_EVERY),
+    }
+    for arm, runs in per_arm.items():
+        trained = np.array([r["model_trained"] for r in runs.values()], dtype=float)
+        beta = np.array([r["real_ratio"] for r in runs.values()], dtype=float)
+        updates = np.array([r["policy_updates"] for r in runs.values()], dtype=float)
+        epochs = trained.shape[1] // per_epoch
+        by_epoch = lambda x: x[:, : epochs * per_epoch].reshape(len(x), epochs, per_epoch)
+        totals = trained.sum(axis=1)
+        final = np.array([r["returns"][-1] for r in runs.values()], dtype=float)
+        rho = stats.spearmanr(totals, final) if len(runs) > 2 and totals.std() > 0 else None
+        out[arm] = {
+            "n": len(runs),
+            "hyper_steps_per_epoch": per_epoch,
+            "model_trained_share": trained.mean(axis=0).tolist(),
+            "model_trainings_per_epoch": by_epoch(trained).sum(axis=2).mean(axis=0).tolist(),
+            "model_trainings_per_run": float(totals.mean()),
+            "real_ratio_per_epoch": by_epoch(beta).mean(axis=(0, 2)).tolist(),
+            "policy_updates_per_epoch": by_epoch(updates).mean(axis=(0, 2)).tolist(),
+            "spearman_trainings_vs_final": None if rho is None else
+                {"rho": float(rho.statistic), "p": float(rho.pvalue)},
+        }
+    return out
 
 
 def protocol_commit(docs: Path) -> str | None:
@@ -200,8 +335,13 @@ def report(docs: Path, durations: Path | None) -> dict:
             name, secs = line.split("\t")
             seconds[name] = seconds.get(name, 0) + int(secs)
         summary["hours_by_phase"] = {k: round(v / 3600, 3) for k, v in sorted(seconds.items())}
+    summary["training"] = training(docs)
+    config = tomllib.loads((docs.parent / "record" / "config.toml").read_text())
+    summary["schedules"] = schedules(load_schedules(docs / "results"), config)
     (docs / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (docs / "table.md").write_text(table(summary))
+    (docs / "finals.svg").write_text(finals_svg(arms, summary))
+    (docs / "schedules.svg").write_text(schedules_svg(summary["schedules"]))
     return summary
 
 
@@ -222,7 +362,131 @@ def table(summary: dict) -> str:
                 f"{fmt(d.get('p_vs_mbpo'), 3)} | {fmt(d.get('p_vs_best_fixed'), 3)} |"
             )
         lines.append("")
+    if summary.get("training"):
+        lines += ["### Training runs (PPO seeds)", "",
+                  "| run | learner seed | stage | mean over epochs | final-epoch mean | PPO loss | clip fraction |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for name, run in summary["training"].items():
+            for st in run["stages"]:
+                best = " (best)" if st["stage"] == run["best_stage"] else ""
+                lines.append(f"| {name} | {run['learner_seed']} | {st['stage']}{best} | {fmt(st['mean_return'])} | "
+                             f"{fmt(st['final_mean'])} | {fmt(st['ppo_loss'], 3)} | {fmt(st['clip_fraction'], 3)} |")
+            if not run["finished"]:
+                lines.append(f"| {name} | {run['learner_seed']} | (in progress) | | | | |")
+        lines.append("")
+    sched = summary.get("schedules", {})
+    if len(sched) > 2:
+        lines += ["### Schedules: model trainings per epoch, mean β and G (evaluation runs)", "",
+                  "| arm | n | model trainings per epoch | β per epoch | G per epoch | Spearman ρ (trainings, final) |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for name, d in sched.items():
+            if "n" not in d:
+                lines.append(f"| {name} (fixed) | — | {fmt(d['model_trainings_per_epoch'])} every epoch | "
+                             f"{fmt(d['real_ratio'], 2)} | {d['policy_updates']} | — |")
+                continue
+            rho = d["spearman_trainings_vs_final"]
+            rho_text = "—" if rho is None else f"{rho['rho']:.2f} (p {rho['p']:.3f})"
+            lines.append(
+                f"| {name} | {d['n']} | {' '.join(fmt(x) for x in d['model_trainings_per_epoch'])} | "
+                f"{' '.join(fmt(x, 2) for x in d['real_ratio_per_epoch'])} | "
+                f"{' '.join(fmt(x) for x in d['policy_updates_per_epoch'])} | "
+                f"{rho_text} |")
+        lines.append("")
     return "\n".join(lines)
+
+
+# ---- drawings: plain SVG, so the report needs nothing beyond NumPy and SciPy ----
+
+PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf"]
+
+
+def svg(width: int, height: int, body: list[str]) -> str:
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+            f'viewBox="0 0 {width} {height}" font-family="sans-serif" font-size="12">\n'
+            f'<rect width="{width}" height="{height}" fill="white"/>\n' + "\n".join(body) + "\n</svg>\n")
+
+
+def ticks(lo: float, hi: float, count: int = 6) -> list[float]:
+    raw = (hi - lo) / max(count - 1, 1)
+    step = 10 ** math.floor(math.log10(raw)) if raw > 0 else 1.0
+    step *= min((m for m in (1, 2, 5, 10) if m * step >= raw), default=10)
+    return [v * step for v in range(math.ceil(lo / step), math.floor(hi / step) + 1)]
+
+
+def finals_svg(arms: dict, summary: dict) -> str:
+    """Each arm's final-epoch returns, one dot a run, with the mean and its 95 % interval; the
+    axis spans what was observed."""
+    rows = [(name, d) for key in ("arms", "long_horizon") for name, d in summary[key].items() if d.get("n")]
+    values = {name: list(d["finals"].values()) if "finals" in d else
+              [arms[a][s][-1] for a in d["arms"] for s in arms[a] if finite(arms[a][s])] for name, d in rows}
+    everything = [v for vs in values.values() for v in vs] or [0.0]
+    lo, hi = min(everything), max(everything)
+    pad = (hi - lo) * 0.05 or 1.0
+    lo, hi = lo - pad, hi + pad
+    left, right, top, row_h = 170, 30, 40, 26
+    width, height = 900, top + row_h * len(rows) + 50
+    x = lambda v: left + (v - lo) / (hi - lo) * (width - left - right)
+    body = ['<text x="450" y="20" text-anchor="middle" font-size="14">Final-epoch return per run '
+            '(dot), mean and 95 % interval (bar)</text>']
+    for t in ticks(lo, hi):
+        body.append(f'<line x1="{x(t):.1f}" y1="{top - 5}" x2="{x(t):.1f}" y2="{height - 45}" stroke="#ddd"/>')
+        body.append(f'<text x="{x(t):.1f}" y="{height - 30}" text-anchor="middle">{t:g}</text>')
+    body.append(f'<line x1="{x(SUCCESS):.1f}" y1="{top - 5}" x2="{x(SUCCESS):.1f}" y2="{height - 45}" '
+                'stroke="#2ca02c" stroke-dasharray="4 3"/>' if lo < SUCCESS < hi else "")
+    rng = np.random.default_rng(0)
+    for i, (name, d) in enumerate(rows):
+        y = top + row_h * i + row_h / 2
+        color = PALETTE[i % len(PALETTE)]
+        body.append(f'<text x="{left - 8}" y="{y + 4:.1f}" text-anchor="end">{name} (n {d["n"]})</text>')
+        for v in values[name]:
+            body.append(f'<circle cx="{x(v):.1f}" cy="{y + rng.uniform(-6, 6):.1f}" r="2.5" '
+                        f'fill="{color}" fill-opacity="0.5"/>')
+        mean, half = d.get("final_mean"), d.get("final_ci95")
+        if mean is not None:
+            if half is not None and math.isfinite(half):
+                body.append(f'<line x1="{x(max(lo, mean - half)):.1f}" y1="{y:.1f}" '
+                            f'x2="{x(min(hi, mean + half)):.1f}" y2="{y:.1f}" stroke="black" stroke-width="2"/>')
+            body.append(f'<line x1="{x(mean):.1f}" y1="{y - 8:.1f}" x2="{x(mean):.1f}" y2="{y + 8:.1f}" '
+                        'stroke="black" stroke-width="2"/>')
+    body.append(f'<text x="{(left + width - right) / 2:.0f}" y="{height - 10}" text-anchor="middle">'
+                f'final-epoch evaluation return (dashed: success threshold {SUCCESS:g})</text>')
+    return svg(width, height, body)
+
+
+def schedules_svg(sched: dict) -> str:
+    """The share of runs training the model at each hyper-step, per controller arm, with the
+    fixed arms' shares as dashed lines."""
+    arms = [(name, d) for name, d in sched.items() if "n" in d and not name.startswith("long-")]
+    steps = max((len(d["model_trained_share"]) for _, d in arms), default=1)
+    left, right, top, bottom = 60, 190, 40, 50
+    width, height = 900, 360
+    x = lambda h: left + h / max(steps - 1, 1) * (width - left - right)
+    y = lambda v: top + (1 - v) * (height - top - bottom)
+    body = ['<text x="400" y="20" text-anchor="middle" font-size="14">Share of runs that train the model, '
+            'per hyper-step (evaluation runs)</text>']
+    for t in (0, 0.25, 0.5, 0.75, 1.0):
+        body.append(f'<line x1="{left}" y1="{y(t):.1f}" x2="{width - right}" y2="{y(t):.1f}" stroke="#ddd"/>')
+        body.append(f'<text x="{left - 6}" y="{y(t) + 4:.1f}" text-anchor="end">{t:g}</text>')
+    per_epoch = next((d["hyper_steps_per_epoch"] for _, d in arms), 8)
+    for h in range(0, steps, per_epoch):
+        body.append(f'<text x="{x(h):.1f}" y="{height - bottom + 16}" text-anchor="middle">{h}</text>')
+    legend = 0
+    for name, dash in (("mbpo", "6 3"), ("best-fixed", "2 2")):
+        share = sched[name]["model_trained_share"]
+        body.append(f'<line x1="{left}" y1="{y(share):.1f}" x2="{width - right}" y2="{y(share):.1f}" '
+                    f'stroke="black" stroke-dasharray="{dash}"/>')
+        body.append(f'<text x="{width - right + 10}" y="{top + 14 * legend + 4}">- - {name} (fixed)</text>')
+        legend += 1
+    for i, (name, d) in enumerate(arms):
+        color = PALETTE[i % len(PALETTE)]
+        points = " ".join(f"{x(h):.1f},{y(v):.1f}" for h, v in enumerate(d["model_trained_share"]))
+        body.append(f'<polyline points="{points}" fill="none" stroke="{color}" stroke-width="1.5"/>')
+        body.append(f'<text x="{width - right + 10}" y="{top + 14 * legend + 4}" fill="{color}">'
+                    f'{name} (n {d["n"]})</text>')
+        legend += 1
+    body.append(f'<text x="{(left + width - right) / 2:.0f}" y="{height - 10}" text-anchor="middle">'
+                f'hyper-step ({per_epoch} an epoch)</text>')
+    return svg(width, height, body)
 
 
 def same(committed: Path, new: Path) -> None:
@@ -239,9 +503,13 @@ def main() -> None:
     parser.add_argument("docs", nargs="?", type=Path)
     parser.add_argument("--durations", type=Path)
     parser.add_argument("--same", nargs=2, type=Path, metavar=("COMMITTED", "NEW"))
+    parser.add_argument("--episodes", nargs=2, type=Path, metavar=("RUN_DIR", "OUT"))
     args = parser.parse_args()
     if args.same:
         same(*args.same)
+        return
+    if args.episodes:
+        training_episodes(*args.episodes)
         return
     if args.docs is None:
         parser.error("the protocol's docs folder (docs/study/protocol-1) is needed")

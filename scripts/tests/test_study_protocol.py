@@ -1,0 +1,143 @@
+"""The study protocol's report (scripts/study_protocol.py) on small made-up results: the pooled
+arm's tests on per-seed means, a training kit's returns from the attempt that counted, the
+schedules against the fixed arms, and the drawings."""
+
+import json
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import study_protocol as sp  # noqa: E402
+
+CONFIG = """
+[mbpo]
+epoch_length = 200
+n_epochs = 2
+fixed_model_train_every = 50
+[mbpo.fixed]
+real_ratio = 0.05
+policy_updates = 20
+[hyper]
+hyper_step = 25
+"""
+
+
+def write_chunk(results: Path, arm: str, k: int, data: dict) -> None:
+    (results / arm).mkdir(parents=True, exist_ok=True)
+    (results / arm / f"c{k}.json").write_text(json.dumps(data))
+
+
+def controller_run(seed: int, returns: list[float], trained: list[bool]) -> dict:
+    steps = len(trained)
+    return {"seed": seed, "returns": returns,
+            "schedule": {"model_trained": trained, "real_ratio": [0.1] * steps, "policy_updates": [10] * steps}}
+
+
+@pytest.fixture
+def docs(tmp_path: Path) -> Path:
+    study = tmp_path / "study"
+    (study / "record").mkdir(parents=True)
+    (study / "record" / "config.toml").write_text(CONFIG)
+    docs = study / "protocol-1"
+    results = docs / "results"
+    rng = __import__("numpy").random.default_rng(1)
+    seeds = list(range(3000, 3032))
+    for k in range(4):
+        chunk = seeds[8 * k: 8 * k + 8]
+        for arm, centre in (("mbpo", -700.0), ("best-fixed", -300.0)):
+            write_chunk(results, arm, k, {"seeds": chunk, "runs": [[-1200.0, centre + rng.normal(0, 50)] for _ in chunk]})
+        for s, centre in ((1, -250.0), (2, -350.0), (3, -300.0)):
+            runs = [controller_run(seed, [-1100.0, centre + rng.normal(0, 50)], [True] * 8 + [seed % 2 == 0] * 8)
+                    for seed in chunk]
+            write_chunk(results, f"autombpo-s{s}", k, {"controller_runs": runs, "fixed_runs": []})
+    return docs
+
+
+def test_the_pooled_arm_is_tested_on_its_per_seed_means(docs: Path) -> None:
+    summary = sp.report(docs, None)
+    pooled = summary["arms"]["autombpo"]
+    assert pooled["n"] == 96 and pooled["n_seeds"] == 32
+    assert pooled["vs_mbpo"]["n"] == [32, 32] and pooled["vs_mbpo"]["paired_n"] == 32
+    assert pooled["vs_mbpo"]["welch_p"] < 1e-6 and pooled["vs_mbpo"]["mean_difference"] > 0
+    # Centred at -300 like best-fixed: not below it.
+    assert pooled["vs_best_fixed"]["welch_p_below"] >= 0.05
+    assert summary["decision"] == {"complete": True, "beats_mbpo": True, "not_below_best_fixed": True}
+    means = pooled["per_seed_means"]
+    arms = sp.load_arms(docs / "results")
+    expected = sum(arms[f"autombpo-s{s}"][3005][-1] for s in (1, 2, 3)) / 3
+    assert means["3005"] == pytest.approx(expected)
+
+
+def test_an_unfinished_study_is_not_complete(docs: Path) -> None:
+    (docs / "results" / "autombpo-s3" / "c3.json").unlink()
+    summary = sp.report(docs, None)
+    assert summary["arms"]["autombpo-s3"]["n"] == 24
+    assert summary["arms"]["autombpo"]["n_seeds"] == 24
+    assert summary["decision"]["complete"] is False
+
+
+def test_schedules_count_the_controllers_model_trainings(docs: Path) -> None:
+    sched = sp.report(docs, None)["schedules"]
+    assert sched["mbpo"]["model_trainings_per_epoch"] == 4 and sched["mbpo"]["model_trained_share"] == 0.5
+    assert sched["best-fixed"]["model_trainings_per_epoch"] == 8 and sched["best-fixed"]["model_trained_share"] == 1
+    s1 = sched["autombpo-s1"]
+    assert s1["n"] == 32 and len(s1["model_trained_share"]) == 16
+    assert s1["model_trainings_per_epoch"] == [8.0, 4.0]  # half the seeds train in the second epoch
+    assert s1["model_trained_share"][:8] == [1.0] * 8 and s1["model_trained_share"][8] == 0.5
+    assert s1["real_ratio_per_epoch"] == pytest.approx([0.1, 0.1])
+
+
+def test_the_drawings_are_svg_with_a_mark_per_run(docs: Path) -> None:
+    sp.report(docs, None)
+    finals = ET.parse(docs / "finals.svg").getroot()
+    circles = finals.findall(".//{http://www.w3.org/2000/svg}circle")
+    assert len(circles) == 32 + 32 + 3 * 32 + 96  # every arm's runs, the pooled arm's again
+    schedules = ET.parse(docs / "schedules.svg").getroot()
+    assert len(schedules.findall(".//{http://www.w3.org/2000/svg}polyline")) == 3
+
+
+def test_a_kit_keeps_the_returns_of_the_attempt_that_counted(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    (run / "trajectories").mkdir(parents=True)
+    (run / "csv").mkdir()
+    (run / "config.toml").write_text(CONFIG)
+    counted, lost = 0xABCDEF, 0x123
+    (run / "trajectories" / f"ep000007-{counted:016x}.bin").write_bytes(b"")
+    (run / "trajectories" / f"ep000008-{lost:016x}-incomplete.bin").write_bytes(b"")
+    rows = ["epoch,env_steps,time_ms,source,attempt,charts/eval_return",
+            f"0,200,1,w,{lost},-5.0", f"0,200,2,w,{counted},-1000.5", f"1,400,3,w,{counted},-300.25"]
+    (run / "csv" / "train-episode-0007.csv").write_text("\n".join(rows) + "\n")
+    out = tmp_path / "episodes.jsonl"
+    assert sp.training_episodes(run, out) == 1
+    assert json.loads(out.read_text()) == {"episode": 7, "attempt": counted, "returns": [-1000.5, -300.25]}
+    # Once the trajectory has left the run dir, what the kit has stays.
+    (run / "trajectories" / f"ep000007-{counted:016x}.bin").unlink()
+    assert sp.training_episodes(run, out) == 1
+
+
+def test_a_training_kit_reports_stage_means_and_final_means(tmp_path: Path) -> None:
+    kit = tmp_path / "train-s1"
+    kit.mkdir()
+    (kit / "state.json").write_text(json.dumps({"seed": 10000, "stage": 2, "best_stage": 1,
+                                                 "best_return": -400.0, "finished": True}))
+    (kit / "stages.jsonl").write_text(
+        json.dumps({"stage": 0, "episodes": [0, 1], "mean_return": -900.0}) + "\n"
+        + json.dumps({"stage": 1, "episodes": [2, 3], "mean_return": -400.0}) + "\n")
+    (kit / "episodes.jsonl").write_text("".join(json.dumps({"episode": e, "returns": [-1000.0, -100.0 * e]}) + "\n"
+                                                for e in (1, 2, 3)))
+    run = sp.training(tmp_path)["train-s1"]
+    assert run["best_stage"] == 1 and run["learner_seed"] == 10000
+    assert run["stages"][0]["final_mean"] is None  # episode 0's returns are not in the kit
+    assert run["stages"][1]["final_mean"] == -250.0
+
+
+def test_same_refuses_returns_that_differ_in_one_bit(tmp_path: Path) -> None:
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"controller_runs": [{"seed": 1, "returns": [-100.0, -50.0]}]}))
+    b.write_text(json.dumps({"controller_runs": [{"seed": 1, "returns": [-100.0, -50.00000000000001]}]}))
+    sp.same(a, a)
+    with pytest.raises(SystemExit):
+        sp.same(a, b)

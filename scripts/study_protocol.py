@@ -248,11 +248,11 @@ def schedules(per_arm: dict[str, dict[int, dict]], config: dict) -> dict:
 
 
 def protocol_commit(docs: Path) -> str | None:
-    protocol = docs.parent / "PROTOCOL.md"
+    protocol = (docs.parent / "PROTOCOL.md").resolve()
     try:
         out = subprocess.run(
             ["git", "log", "--diff-filter=A", "--format=%H", "--", str(protocol)],
-            capture_output=True, text=True, check=True, cwd=docs,
+            capture_output=True, text=True, check=True, cwd=protocol.parent,
         )
     except (OSError, subprocess.CalledProcessError):
         return None
@@ -340,8 +340,10 @@ def report(docs: Path, durations: Path | None) -> dict:
     summary["schedules"] = schedules(load_schedules(docs / "results"), config)
     (docs / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (docs / "table.md").write_text(table(summary))
-    (docs / "finals.svg").write_text(finals_svg(arms, summary))
-    (docs / "schedules.svg").write_text(schedules_svg(summary["schedules"]))
+    if arms:
+        (docs / "finals.svg").write_text(finals_svg(arms, summary))
+    if len(summary["schedules"]) > 2:
+        (docs / "schedules.svg").write_text(schedules_svg(summary["schedules"]))
     return summary
 
 

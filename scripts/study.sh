@@ -22,7 +22,10 @@
 #             bit for bit with the committed results (STUDY_REEVAL_ARMS, STUDY_REEVAL_CHUNKS)
 #
 #   STUDY_PHASES      phases to run (default: "grid baseline train arms ror long pbt report")
-#   STUDY_SLOTS       hyper-episodes at once (default 2), STUDY_THREADS libtorch threads (default 2)
+#   STUDY_SLOTS       hyper-episodes at once (default 2), each on one libtorch thread: a run's
+#                     returns are then the same bits on any number of slots (on two threads a
+#                     slot's matrix products sum in another order, and the returns drift apart
+#                     from the third epoch on: docs/study/protocol-1/RUNS.md)
 #
 # Results under study-results/ (run dirs and logs; commit only what lands in docs/study/).
 set -euo pipefail
@@ -33,7 +36,7 @@ PHASES="${STUDY_PHASES:-grid baseline train arms ror long pbt report}"
 PRESET=study-pendulum
 GRID_SEEDS="${STUDY_GRID_SEEDS:-3}"
 SLOTS="${STUDY_SLOTS:-2}"
-THREADS="${STUDY_THREADS:-2}"
+THREADS="$SLOTS"
 PORT="${STUDY_PORT:-7471}"
 ENDPOINT="tcp/127.0.0.1:$PORT"
 OUT="$ROOT/study-results"

@@ -1,6 +1,6 @@
 //! The paper's baselines and studies on the smoke preset, with the real binaries over loopback:
 //! PBT exchanging a snapshot, a controller transferred to another env, an ablation that shrinks
-//! the controller's input.
+//! the controller's input, an evaluation that gives the same bits on any number of slots.
 
 use std::path::Path;
 use std::sync::Mutex;
@@ -141,6 +141,74 @@ fn a_controller_trained_on_one_env_drives_mbpo_on_another() {
     let controlled: Vec<Trajectory> =
         persisted(&target.join("eval")).into_iter().filter(|t| t.mode == autombpo_proto::RunMode::Eval).collect();
     assert!(controlled.iter().any(|t| t.steps.iter().any(|s| s.answered)), "the transferred controller answered");
+}
+
+/// Each evaluation run's returns and schedule, by seed.
+fn eval_runs(report: &serde_json::Value) -> std::collections::BTreeMap<u64, serde_json::Value> {
+    let runs = report["controller_runs"].as_array().unwrap_or_else(|| panic!("no controller runs: {report}"));
+    runs.iter().map(|r| (r["seed"].as_u64().unwrap(), serde_json::json!([r["returns"], r["schedule"]]))).collect()
+}
+
+#[test]
+fn an_evaluation_gives_the_same_bits_on_two_slots_as_on_one_in_another_order() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    let rig = rig("bits");
+    let (logs, hub) = (&rig.logs, &rig.hub);
+    let source = smoke_run_dir(&logs.path().join("source"));
+    let src = source.to_string_lossy().into_owned();
+    let mut train = learner(
+        logs.path(),
+        "train",
+        &[
+            "train",
+            "--preset",
+            "smoke",
+            "--run-dir",
+            &src,
+            "--set",
+            "learner.total_episodes=1",
+            "--set",
+            "learner.episodes_per_stage=1",
+        ],
+        hub,
+        "b1",
+    );
+    let mut w = worker(logs.path(), "w-train", hub, "b1", 1);
+    finish(&mut w, secs(300));
+    finish(&mut train, secs(60));
+
+    // The study's evaluation: the controller samples, each run from its own generator, and each
+    // slot computes on one libtorch thread (the test workers' threads = slots).
+    let (controller, baseline) = (format!("{src}/checkpoints/best.ot"), format!("{src}/baseline.json"));
+    let evaluate = |run: &str, seeds: &str, slots: u32| {
+        let dir = logs.path().join(run).to_string_lossy().into_owned();
+        let eval_args = [
+            "eval",
+            "--preset",
+            "smoke",
+            "--controller",
+            &controller,
+            "--controller-only",
+            "--seeds",
+            seeds,
+            "--baseline",
+            &baseline,
+            "--run-dir",
+            &dir,
+        ];
+        let mut eval = learner(logs.path(), &format!("eval-{run}"), &eval_args, hub, run);
+        let mut w = worker(logs.path(), &format!("w-{run}"), hub, run, slots);
+        finish(&mut w, secs(300));
+        finish(&mut eval, secs(60));
+        eval_runs(&read_json(&logs.path().join(run).join("eval.json")))
+    };
+    let side_by_side = evaluate("b2", "0,1", 2);
+    let one_by_one = evaluate("b3", "1,0", 1);
+    assert_eq!(side_by_side.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
+    for (seed, run) in &side_by_side {
+        assert!(run[0].as_array().is_some_and(|r| r.len() >= 2), "returns of several epochs, seed {seed}: {run}");
+    }
+    assert_eq!(side_by_side, one_by_one, "the same seeds on one slot, in the other order");
 }
 
 #[test]

@@ -36,7 +36,6 @@ PHASES="${STUDY_PHASES:-grid baseline train arms ror long pbt report}"
 PRESET=study-pendulum
 GRID_SEEDS="${STUDY_GRID_SEEDS:-3}"
 SLOTS="${STUDY_SLOTS:-2}"
-THREADS="$SLOTS"
 PORT="${STUDY_PORT:-7471}"
 ENDPOINT="tcp/127.0.0.1:$PORT"
 OUT="$ROOT/study-results"
@@ -81,13 +80,14 @@ for file in "$RECORD"/*.json; do
     fi
 done
 
-# One learner run (its arguments) with an env server and a worker, watched by the monitor; its
-# wall time is added to durations.tsv (the summary's hours).
+# One learner run (its arguments) with an env server and a worker of PHASE_SLOTS slots (default
+# STUDY_SLOTS), one libtorch thread each, watched by the monitor; its wall time is added to
+# durations.tsv (the summary's hours).
 phase() {
     local name="$1"; shift
-    local started
+    local started slots="${PHASE_SLOTS:-$SLOTS}"
     started=$(date +%s)
-    local_run "$OUT/logs" "$name" "study-$name" --slots "$SLOTS" --threads "$THREADS" -- "$@" || exit 1
+    local_run "$OUT/logs" "$name" "study-$name" --slots "$slots" --threads "$slots" -- "$@" || exit 1
     local line
     line="$(printf '%s\t%s' "$name" $(( $(date +%s) - started )))"
     echo "$line" >>"$OUT/durations.tsv"
@@ -325,13 +325,14 @@ for p in $PHASES; do
                 result="$DOCS/results/pbt/c$k.json" dir="$P1/arms/pbt/c$k"
                 if [ -f "$result" ]; then say "pbt c$k: done"; continue; fi
                 mkdir -p "$(dirname "$result")"
+                # Members wait for each other at every epoch's end: each needs a slot of its own.
                 if [ -f "$dir/state.json" ]; then
                     say "pbt c$k: resuming"
-                    phase pbt pbt --resume "$dir"
+                    PHASE_SLOTS=8 phase pbt pbt --resume "$dir"
                 else
                     say "pbt c$k: seeds $(( 3000 + 8 * k ))-$(( 3007 + 8 * k ))"
-                    phase pbt pbt --preset "$PRESET" --population 8 --seed $(( 3000 + 8 * k )) --run-dir "$dir" \
-                        --set mbpo.checkpoint_every=1
+                    PHASE_SLOTS=8 phase pbt pbt --preset "$PRESET" --population 8 --seed $(( 3000 + 8 * k )) \
+                        --run-dir "$dir" --set mbpo.checkpoint_every=1
                 fi
                 cp "$dir/pbt.json" "$result"
             done

@@ -5,7 +5,7 @@ VENV := $(ROOT)/.venv
 export LIBTORCH_USE_PYTORCH := 1
 export PATH := $(VENV)/bin:$(PATH)
 
-.PHONY: setup demo test test-rust test-python lint test-cluster bench bench-learning study study-eval
+.PHONY: setup demo test test-rust test-python lint test-cluster bench bench-learning study study-eval study-check
 
 setup:
 	@scripts/setup.sh
@@ -47,3 +47,9 @@ study: setup
 # bit against the committed results; no training.
 study-eval: setup
 	@STUDY_PHASES=reeval scripts/study.sh
+
+# Every phase of the study script at smoke scale, into target/study-check (about 15 minutes
+# here): run it after changing scripts/study.sh or scripts/study_protocol.py. Not the protocol.
+study-check: setup
+	@rm -rf target/study-check
+	@STUDY_CHECK="$(CURDIR)/target/study-check" STUDY_PHASES="baseline train arms ror long pbt report reeval" scripts/study.sh

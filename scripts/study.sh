@@ -22,6 +22,10 @@
 #             bit for bit with the committed results (STUDY_REEVAL_ARMS, STUDY_REEVAL_CHUNKS)
 #
 #   STUDY_PHASES      phases to run (default: "grid baseline train arms ror long pbt report")
+#   STUDY_CHECK=DIR   the whole pipeline at smoke scale into DIR, not the protocol: preset smoke,
+#                     8 evaluation and 8 long-horizon seeds (one chunk an arm), DIR/study/record
+#                     and DIR/study/protocol-1 in place of docs/study/ (minutes; a check of this
+#                     script, its numbers mean nothing)
 #   STUDY_SLOTS       hyper-episodes at once (default 2), each on one libtorch thread: a run's
 #                     returns are then the same bits on any number of slots (on two threads a
 #                     slot's matrix products sum in another order, and the returns drift apart
@@ -34,11 +38,20 @@ cd "$ROOT"
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
 PHASES="${STUDY_PHASES:-grid baseline train arms ror long pbt report}"
 PRESET=study-pendulum
+# The protocol's seed counts (chunks of 8).
+EVAL_RUNS=32
+LONG_RUNS=16
+STUDY="$ROOT/docs/study"
+OUT="$ROOT/study-results"
+CHECK="${STUDY_CHECK:-}"
+if [ -n "$CHECK" ]; then
+    PRESET=smoke EVAL_RUNS=8 LONG_RUNS=8 STUDY="$CHECK/study" OUT="$CHECK/study-results"
+    : "${STUDY_PORT:=7472}"   # beside a study on 7471
+fi
 GRID_SEEDS="${STUDY_GRID_SEEDS:-3}"
 SLOTS="${STUDY_SLOTS:-2}"
 PORT="${STUDY_PORT:-7471}"
 ENDPOINT="tcp/127.0.0.1:$PORT"
-OUT="$ROOT/study-results"
 BIN="$ROOT/target/release"
 mkdir -p "$OUT/logs"
 
@@ -50,7 +63,7 @@ trap stop_all EXIT
 
 say() { echo "study: $*"; echo "$(date -u +%FT%TZ) $*" >>"$OUT/progress.log"; }
 
-RECORD="$ROOT/docs/study/record"
+RECORD="$STUDY/record"
 # Where a recorded curve file lives in study-results/.
 recorded_path() {
     case "$1" in
@@ -92,7 +105,7 @@ phase() {
     line="$(printf '%s\t%s' "$name" $(( $(date +%s) - started )))"
     echo "$line" >>"$OUT/durations.tsv"
     # Protocol 1's costs stay with its results in the repository.
-    case "$name" in grid-*|baseline) ;; *) echo "$line" >>"$ROOT/docs/study/protocol-1/durations.tsv" ;; esac
+    case "$name" in grid-*|baseline) ;; *) echo "$line" >>"$DOCS/durations.tsv" ;; esac
 }
 
 # Plain-MBPO runs into DIR (DIR/baseline.json when done), resumed where a run dir exists.
@@ -113,8 +126,10 @@ fixed_runs() {
 
 # ---- protocol 1 (docs/study/PROTOCOL.md) ----
 P1="$OUT/p1"
-DOCS="$ROOT/docs/study/protocol-1"
+DOCS="$STUDY/protocol-1"
 mkdir -p "$P1" "$DOCS/results"
+# A check writes its own protocol's config hash: the smoke preset's.
+[ -z "$CHECK" ] || "$BIN/autombpo-learner" config --preset "$PRESET" | sha256sum >"$DOCS/config.sha256"
 BASELINE="$RECORD/baseline.json"
 
 # The protocol names its preset's resolved config by hash: a different one is another study.
@@ -296,32 +311,32 @@ for p in $PHASES; do
         ror)
             p1_check
             train_run train-ror 40000 --set learner.algorithm=ror
-            arm ror 3000 32 controller "$DOCS/train-ror/checkpoints/best.ot"
+            arm ror 3000 "$EVAL_RUNS" controller "$DOCS/train-ror/checkpoints/best.ot"
             ;;
         arms)
             p1_check
-            arm mbpo 3000 32 fixed
-            arm best-fixed 3000 32 fixed --set mbpo.fixed_model_train_every=25
+            arm mbpo 3000 "$EVAL_RUNS" fixed
+            arm best-fixed 3000 "$EVAL_RUNS" fixed --set mbpo.fixed_model_train_every=25
             # The primary test's arms first: an unfinished study then reports them.
             for S in 1 2 3; do
-                arm "autombpo-s$S" 3000 32 controller "$DOCS/train-s$S/checkpoints/best.ot"
+                arm "autombpo-s$S" 3000 "$EVAL_RUNS" controller "$DOCS/train-s$S/checkpoints/best.ot"
             done
             for S in 1 2 3; do
-                arm "untrained-s$S" 3000 32 controller "$DOCS/train-s$S/checkpoints/initial.ot"
+                arm "untrained-s$S" 3000 "$EVAL_RUNS" controller "$DOCS/train-s$S/checkpoints/initial.ot"
             done
             ;;
         long)
             p1_check
-            arm long-mbpo 4000 16 fixed --set mbpo.n_epochs=12
-            arm long-best-fixed 4000 16 fixed --set mbpo.n_epochs=12 --set mbpo.fixed_model_train_every=25
+            arm long-mbpo 4000 "$LONG_RUNS" fixed --set mbpo.n_epochs=12
+            arm long-best-fixed 4000 "$LONG_RUNS" fixed --set mbpo.n_epochs=12 --set mbpo.fixed_model_train_every=25
             for S in 1 2 3; do
-                arm "long-autombpo-s$S" 4000 16 controller "$DOCS/train-s$S/checkpoints/best.ot" \
+                arm "long-autombpo-s$S" 4000 "$LONG_RUNS" controller "$DOCS/train-s$S/checkpoints/best.ot" \
                     --set mbpo.eval_epochs=12
             done
             ;;
         pbt)
             p1_check
-            for k in 0 1 2 3; do
+            for k in $(seq 0 $(( EVAL_RUNS / 8 - 1 ))); do
                 result="$DOCS/results/pbt/c$k.json" dir="$P1/arms/pbt/c$k"
                 if [ -f "$result" ]; then say "pbt c$k: done"; continue; fi
                 mkdir -p "$(dirname "$result")"
@@ -339,14 +354,14 @@ for p in $PHASES; do
             ;;
         report)
             python3 "$ROOT/scripts/study_protocol.py" "$DOCS" --durations "$DOCS/durations.tsv"
-            say "report: docs/study/protocol-1/ (summary.json, table.md, plots)"
+            say "report: $DOCS (summary.json, table.md, plots)"
             ;;
         reeval)
             p1_check
             for name in ${STUDY_REEVAL_ARMS:-autombpo-s1 autombpo-s2 autombpo-s3}; do
                 ckpt="$DOCS/train-${name#autombpo-}/checkpoints/best.ot"
                 case "$name" in untrained-*) ckpt="$DOCS/train-${name#untrained-}/checkpoints/initial.ot" ;; esac
-                for k in ${STUDY_REEVAL_CHUNKS:-0 1 2 3}; do
+                for k in ${STUDY_REEVAL_CHUNKS:-$(seq 0 $(( EVAL_RUNS / 8 - 1 )))}; do
                     committed="$DOCS/results/$name/c$k.json" dir="$OUT/reeval/$name/c$k"
                     [ -f "$committed" ] || { say "reeval $name c$k: no committed result to compare with"; continue; }
                     rm -rf "$dir"

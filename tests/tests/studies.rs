@@ -30,6 +30,20 @@ fn persisted(dir: &Path) -> Vec<Trajectory> {
     trajectories(dir).into_iter().map(|(_, t)| t).collect()
 }
 
+/// `train` on the smoke preset for one stage of one hyper-episode into `dir`, as run `run`;
+/// returns the run dir's path.
+fn train_one_stage(rig: &Rig, dir: &Path, run: &str) -> String {
+    let logs = rig.logs.path();
+    let src = smoke_run_dir(dir).to_string_lossy().into_owned();
+    let mut train_args = vec!["train", "--preset", "smoke", "--run-dir", &src];
+    train_args.extend(["--set", "learner.total_episodes=1", "--set", "learner.episodes_per_stage=1"]);
+    let mut train = learner(logs, &format!("train-{run}"), &train_args, &rig.hub, run);
+    let mut w = worker(logs, &format!("w-train-{run}"), &rig.hub, run, 1);
+    finish(&mut w, secs(300));
+    finish(&mut train, secs(60));
+    src
+}
+
 #[test]
 fn pbt_population_of_three_exchanges_a_snapshot_and_the_copy_continues_from_it() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
@@ -92,16 +106,8 @@ fn a_controller_trained_on_one_env_drives_mbpo_on_another() {
     let (logs, hub) = (&rig.logs, &rig.hub);
 
     // A controller trained (one short stage) on InvertedPendulum...
-    let source = smoke_run_dir(&logs.path().join("source"));
-    let src = source.to_string_lossy().into_owned();
-    let one_stage = ["--set", "learner.total_episodes=1", "--set", "learner.episodes_per_stage=1"];
-    let mut train_args = vec!["train", "--preset", "smoke", "--run-dir", &src];
-    train_args.extend(one_stage);
-    let mut train = learner(logs.path(), "train", &train_args, hub, "s2");
-    let mut w = worker(logs.path(), "w-train", hub, "s2", 1);
-    finish(&mut w, secs(300));
-    finish(&mut train, secs(60));
-    assert!(source.join("checkpoints/best.ot").is_file());
+    let src = train_one_stage(&rig, &logs.path().join("source"), "s2");
+    assert!(Path::new(&src).join("checkpoints/best.ot").is_file());
 
     // ...evaluated on Pendulum, with a Pendulum baseline.
     let target = logs.path().join("target");
@@ -154,28 +160,7 @@ fn an_evaluation_gives_the_same_bits_on_two_slots_as_on_one_in_another_order() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
     let rig = rig("bits");
     let (logs, hub) = (&rig.logs, &rig.hub);
-    let source = smoke_run_dir(&logs.path().join("source"));
-    let src = source.to_string_lossy().into_owned();
-    let mut train = learner(
-        logs.path(),
-        "train",
-        &[
-            "train",
-            "--preset",
-            "smoke",
-            "--run-dir",
-            &src,
-            "--set",
-            "learner.total_episodes=1",
-            "--set",
-            "learner.episodes_per_stage=1",
-        ],
-        hub,
-        "b1",
-    );
-    let mut w = worker(logs.path(), "w-train", hub, "b1", 1);
-    finish(&mut w, secs(300));
-    finish(&mut train, secs(60));
+    let src = train_one_stage(&rig, &logs.path().join("source"), "b1");
 
     // The study's evaluation: the controller samples, each run from its own generator, and each
     // slot computes on one libtorch thread (the test workers' threads = slots).

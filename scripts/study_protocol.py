@@ -339,12 +339,28 @@ def report(docs: Path, durations: Path | None) -> dict:
     config = tomllib.loads((docs.parent / "record" / "config.toml").read_text())
     summary["schedules"] = schedules(load_schedules(docs / "results"), config)
     (docs / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    merge_into_study_summary(docs.parent / "summary.json", summary)
     (docs / "table.md").write_text(table(summary))
     if arms:
         (docs / "finals.svg").write_text(finals_svg(arms, summary))
     if len(summary["schedules"]) > 2:
         (docs / "schedules.svg").write_text(schedules_svg(summary["schedules"]))
     return summary
+
+
+ARM_KEYS = ("n", "final_mean", "final_ci95", "auc_mean", "success_rate", "p_vs_mbpo", "p_vs_best_fixed")
+
+
+def merge_into_study_summary(path: Path, summary: dict) -> None:
+    """The protocol's headline numbers beside the study summary's earlier keys (docs/study/
+    summary.json): its commit, seeds, decision and, per arm, the table's columns."""
+    study = json.loads(path.read_text()) if path.exists() else {}
+    for key in ("protocol", "protocol_commit", "ppo_seeds", "eval_seeds", "long_horizon_seeds",
+                "success_threshold", "decision"):
+        study[key] = summary[key]
+    for key in ("arms", "long_horizon"):
+        study[key] = {name: {k: row.get(k) for k in ARM_KEYS} for name, row in summary[key].items()}
+    path.write_text(json.dumps(study, indent=2) + "\n")
 
 
 def table(summary: dict) -> str:

@@ -71,6 +71,19 @@ def test_the_pooled_arm_is_tested_on_its_per_seed_means(docs: Path) -> None:
     assert means["3005"] == pytest.approx(expected)
 
 
+def test_the_study_summary_gets_the_protocols_numbers_beside_its_own(docs: Path) -> None:
+    (docs.parent / "summary.json").write_text(json.dumps({"p_value": 0.014, "machine": "m"}))
+    summary = sp.report(docs, None)
+    study = json.loads((docs.parent / "summary.json").read_text())
+    assert study["p_value"] == 0.014 and study["machine"] == "m"
+    assert study["eval_seeds"] == list(range(3000, 3032)) and study["ppo_seeds"] == [1, 2, 3]
+    assert set(study["arms"]) == {"mbpo", "best-fixed", "autombpo-s1", "autombpo-s2", "autombpo-s3", "autombpo"}
+    pooled = study["arms"]["autombpo"]
+    assert set(pooled) == set(sp.ARM_KEYS) and pooled["n"] == 96
+    assert pooled["success_rate"] == summary["arms"]["autombpo"]["success_rate"] > 0
+    assert pooled["p_vs_mbpo"] < 1e-6 and study["arms"]["mbpo"]["p_vs_mbpo"] is None
+
+
 def test_an_unfinished_study_is_not_complete(docs: Path) -> None:
     (docs / "results" / "autombpo-s3" / "c3.json").unlink()
     summary = sp.report(docs, None)

@@ -26,6 +26,11 @@
 #                     8 evaluation and 8 long-horizon seeds (one chunk an arm), DIR/study/record
 #                     and DIR/study/protocol-1 in place of docs/study/ (minutes; a check of this
 #                     script, its numbers mean nothing)
+#   STUDY_ONLY        only these units of the phases (space-separated patterns over train-s1,
+#                     train-ror, baseline, grid-CELL, ARM/cK such as mbpo/c0 or 'autombpo-*/c*',
+#                     pbt/cK); units that share the checkout may run at once on other machines,
+#                     on a built checkout (deploy/slurm/study.sbatch runs one unit an array task)
+#   STUDY_LIST=1      print the phases' units not yet done, one a line, and run nothing
 #   STUDY_SLOTS       hyper-episodes at once (default 2), each on one libtorch thread: a run's
 #                     returns are then the same bits on any number of slots (on two threads a
 #                     slot's matrix products sum in another order, and the returns drift apart
@@ -52,16 +57,36 @@ GRID_SEEDS="${STUDY_GRID_SEEDS:-3}"
 SLOTS="${STUDY_SLOTS:-2}"
 PORT="${STUDY_PORT:-7471}"
 ENDPOINT="tcp/127.0.0.1:$PORT"
-BIN="$ROOT/target/release"
+BIN="${STUDY_BIN:-$ROOT/target/release}"   # STUDY_BIN: other binaries (a check's debug build)
 mkdir -p "$OUT/logs"
+read -ra ONLY <<<"${STUDY_ONLY:-}"
+LIST="${STUDY_LIST:-}"
+# Whether this is one of several runs of the script that share the checkout (or a listing).
+split() { [ "${#ONLY[@]}" -gt 0 ] || [ -n "$LIST" ]; }
+# pending UNIT: whether to run UNIT now (it is one of STUDY_ONLY's); under STUDY_LIST it is
+# printed instead.
+pending() {
+    local pattern chosen=$(( ${#ONLY[@]} == 0 ))
+    for pattern in "${ONLY[@]}"; do
+        # shellcheck disable=SC2053
+        [[ "$1" == $pattern ]] && chosen=1
+    done
+    [ "$chosen" = 1 ] || return 1
+    [ -z "$LIST" ] || { echo "$1"; return 1; }
+}
 
-cargo build --release --quiet -p autombpo-learner -p autombpo-worker
+if split || [ -n "${STUDY_BIN:-}" ]; then
+    [ -x "$BIN/autombpo-learner" ] && [ -x "$BIN/autombpo-worker" ] ||
+        { echo "study: STUDY_ONLY and STUDY_LIST run on a built checkout: cargo build --release first" >&2; exit 1; }
+else
+    cargo build --release --quiet -p autombpo-learner -p autombpo-worker
+fi
 
 source "$ROOT/scripts/procs.sh"
 trap 'echo; echo "study: stopped; run it again to continue"; stop_all; exit 130' INT TERM
 trap stop_all EXIT
 
-say() { echo "study: $*"; echo "$(date -u +%FT%TZ) $*" >>"$OUT/progress.log"; }
+say() { [ -z "$LIST" ] || return 0; echo "study: $*"; echo "$(date -u +%FT%TZ) $*" >>"$OUT/progress.log"; }
 
 RECORD="$STUDY/record"
 # Where a recorded curve file lives in study-results/.
@@ -75,13 +100,23 @@ recorded_path() {
 # while those sections of the resolved config are unchanged ([hyper], [learner] and [pbt] are
 # the controller's).
 fixed_part() { awk '/^\[/ { keep = ($1 !~ /^\[(hyper|learner|pbt)/) } keep' "$1"; }
-"$BIN/autombpo-learner" config --preset "$PRESET" >"$OUT/config.toml"
+RESOLVED="$(mktemp)"
+"$BIN/autombpo-learner" config --preset "$PRESET" >"$RESOLVED"
 mkdir -p "$RECORD"
-if [ -f "$RECORD/config.toml" ] && ! cmp -s <(fixed_part "$RECORD/config.toml") <(fixed_part "$OUT/config.toml"); then
+if [ -f "$RECORD/config.toml" ] && ! cmp -s <(fixed_part "$RECORD/config.toml") <(fixed_part "$RESOLVED"); then
+    if split; then
+        echo "study: $RECORD holds runs of another env or MBPO config: run the study whole once to start a new record" >&2
+        exit 1
+    fi
     say "docs/study/record/ holds runs of another env or MBPO config: starting a new record"
     rm -f "$RECORD"/*.json
 fi
-cp "$OUT/config.toml" "$RECORD/config.toml"
+# Renamed into place: runs that share the checkout write the same file at once.
+if ! split || [ ! -f "$RECORD/config.toml" ]; then
+    cp "$RESOLVED" "$RECORD/.config.toml.$$" && mv "$RECORD/.config.toml.$$" "$RECORD/config.toml"
+fi
+split || cp "$RESOLVED" "$OUT/config.toml"
+rm -f "$RESOLVED"
 for file in "$RECORD"/*.json; do
     [ -e "$file" ] || continue
     name="$(basename "$file" .json)"
@@ -113,9 +148,10 @@ fixed_runs() {
     local name="$1" dir="$2" runs="$3"; shift 3
     if [ -f "$dir/baseline.json" ]; then
         say "$name: done"
-        [ -f "$RECORD/$name.json" ] || cp "$dir/baseline.json" "$RECORD/$name.json"
+        [ -n "$LIST" ] || [ -f "$RECORD/$name.json" ] || cp "$dir/baseline.json" "$RECORD/$name.json"
         return
     fi
+    pending "$name" || return 0
     local resume=()
     [ -f "$dir/baseline/state.json" ] && resume=(--resume)
     say "$name: $runs run(s) ${resume[*]}"
@@ -129,7 +165,10 @@ P1="$OUT/p1"
 DOCS="$STUDY/protocol-1"
 mkdir -p "$P1" "$DOCS/results"
 # A check writes its own protocol's config hash: the smoke preset's.
-[ -z "$CHECK" ] || "$BIN/autombpo-learner" config --preset "$PRESET" | sha256sum >"$DOCS/config.sha256"
+if [ -n "$CHECK" ]; then
+    "$BIN/autombpo-learner" config --preset "$PRESET" | sha256sum >"$DOCS/.config.sha256.$$"
+    mv "$DOCS/.config.sha256.$$" "$DOCS/config.sha256"
+fi
 BASELINE="$RECORD/baseline.json"
 
 # The protocol names its preset's resolved config by hash: a different one is another study.
@@ -222,6 +261,11 @@ kit_follow() {
 train_run() {
     local name="$1" seed="$2"; shift 2
     local dir="$P1/$name" kit="$DOCS/$name"
+    if grep -qs '"finished": true' "$dir/state.json" "$kit/state.json"; then
+        [ -z "$LIST" ] || return 0
+    else
+        pending "$name" || return 0
+    fi
     kit_restore "$dir" "$kit"
     if [ -f "$dir/state.json" ] && grep -q '"finished": true' "$dir/state.json"; then
         say "$name: done"
@@ -256,6 +300,7 @@ chunk() {
         say "$arm c$k: done"
         return
     fi
+    pending "$arm/c$k" || return 0
     mkdir -p "$(dirname "$result")"
     case "$kind" in
         fixed)
@@ -339,6 +384,7 @@ for p in $PHASES; do
             for k in $(seq 0 $(( EVAL_RUNS / 8 - 1 ))); do
                 result="$DOCS/results/pbt/c$k.json" dir="$P1/arms/pbt/c$k"
                 if [ -f "$result" ]; then say "pbt c$k: done"; continue; fi
+                pending "pbt/c$k" || continue
                 mkdir -p "$(dirname "$result")"
                 # Members wait for each other at every epoch's end: each needs a slot of its own.
                 if [ -f "$dir/state.json" ]; then
@@ -353,10 +399,12 @@ for p in $PHASES; do
             done
             ;;
         report)
+            [ -z "$LIST" ] || continue
             python3 "$ROOT/scripts/study_protocol.py" "$DOCS" --durations "$DOCS/durations.tsv"
             say "report: $DOCS (summary.json, table.md, plots)"
             ;;
         reeval)
+            [ -z "$LIST" ] || continue
             p1_check
             for name in ${STUDY_REEVAL_ARMS:-autombpo-s1 autombpo-s2 autombpo-s3}; do
                 ckpt="$DOCS/train-${name#autombpo-}/checkpoints/best.ot"

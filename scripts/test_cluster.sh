@@ -18,6 +18,8 @@
 #   two_jobs  two jobs at once, same run name, heads on the same node: neither sees the other
 #   scancel   with every env server gone, scancel ends every process within KillWait; a
 #             resubmission resumes and completes
+#   study     the study's units as job arrays (deploy/slurm/study-submit.sh, smoke scale): three
+#             waves, each after the one it needs, every unit on a node, the results shared
 #
 # TEST_CLUSTER_NODES=1 TEST_CLUSTER_TESTS=smoke is the one-node case (everything beside the
 # learner on amn1; 55 s here). The daemons, namespaces and /etc/hosts lines are removed on exit,
@@ -28,7 +30,7 @@ cd "$ROOT"
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
 WORK="$ROOT/target/test-cluster"
 NODES="${TEST_CLUSTER_NODES:-3}"
-TESTS="${TEST_CLUSTER_TESTS:-smoke node_lost requeue two_jobs scancel}"
+TESTS="${TEST_CLUSTER_TESTS:-smoke node_lost requeue two_jobs scancel study}"
 TIMEOUT="${TEST_CLUSTER_TIMEOUT:-900}"   # per job
 P=amc                                    # namespaces amc-br, amc-ctl, amc-n1...; hosts amctl, amn1...
 NET=10.231.7
@@ -479,10 +481,62 @@ wait_until_gone() {
     done
 }
 
+# The states of a job array's tasks, sorted, once each.
+array_states() { ctl scontrol show job "$1" 2>/dev/null | grep -o 'JobState=[A-Z_]*' | cut -d= -f2 | sort -u | tr '\n' ' '; }
+# wait_array JOB SECONDS: until no task of the array is waiting or running; fails unless every
+# task COMPLETED.
+wait_array() {
+    local deadline=$(( $(date +%s) + $2 )) states
+    while states="$(array_states "$1")"; [[ "$states" =~ PENDING|CONFIGURING|RUNNING|COMPLETING|REQUEUED ]]; do
+        if [ "$(date +%s)" -ge "$deadline" ]; then
+            ctl scancel "$1" || true
+            fail "job array $1 still ${states}after $2 s"
+        fi
+        sleep 1
+    done
+    [ "$states" = "COMPLETED " ] || { tail -n 20 "$WORK"/jobs/study-"$1"_*.log; fail "job array $1 ended ${states}"; }
+}
+
+test_study() {
+    # The study's units as job arrays (deploy/slurm/study-submit.sh), at smoke scale
+    # (STUDY_CHECK): the reward baseline, then a training run beside MBPO's first chunk of 8
+    # seeds, then the trained controller's first chunk; each wave after the one it needs, each
+    # unit on a node of the cluster, their results in the shared dir.
+    local check="$WORK/study" out jobs unit
+    rm -rf "$check"
+    mkdir -p "$check"
+    chown "$USER_NAME" "$check"
+    out="$(as_user env HOME="$WORK/home" STUDY_CHECK="$check" STUDY_BIN="$ROOT/target/debug" STUDY_PHASES="baseline train arms" \
+        STUDY_ONLY="baseline train-s1 mbpo/c0 autombpo-s1/c0" \
+        deploy/slurm/study-submit.sh --cpus-per-task="$cpus" --output="$WORK/jobs/study-%A_%a.log" 2>&1)" ||
+        fail "study-submit failed: $out"
+    echo "$out"
+    mapfile -t jobs < <(echo "$out" | sed -n 's/^study-submit: job \([0-9]*\): .*/\1/p')
+    [ "${#jobs[@]}" = 3 ] || fail "three waves expected (baseline; train-s1 and mbpo/c0; autombpo-s1/c0): $out"
+    for job in "${jobs[@]}"; do wait_array "$job" "$TIMEOUT"; done
+    for unit in baseline train-s1 mbpo/c0 autombpo-s1/c0; do
+        cat "$WORK"/jobs/study-*.log | hasline -E "^study\[[0-9]+\]: $unit \([a-z]+\) on amn[0-9]+$" ||
+            fail "no task ran $unit on a cluster node: $(cat "$WORK"/jobs/study-*.log | grep '^study\[')"
+    done
+    python3 - "$check/study/protocol-1" <<'PY' || fail "the study's units left no results in $check"
+import json, math, pathlib, sys
+docs = pathlib.Path(sys.argv[1])
+assert '"finished": true' in (docs / "train-s1/state.json").read_text(), "train-s1 not finished"
+for arm, key in (("mbpo", "runs"), ("autombpo-s1", "controller_runs")):
+    result = json.loads((docs / f"results/{arm}/c0.json").read_text())
+    runs = result[key]
+    seeds = result["seeds"] if key == "runs" else [r["seed"] for r in runs]
+    returns = runs if key == "runs" else [r["returns"] for r in runs]
+    assert sorted(seeds) == list(range(3000, 3008)), f"{arm}: seeds {seeds}"
+    assert all(r and all(math.isfinite(x) for x in r) for r in returns), f"{arm}: returns {returns}"
+PY
+    say "study: 3 waves, 4 units on the cluster's nodes, their results in the shared dir"
+}
+
 started=$(date +%s)
 for t in $TESTS; do
-    declare -F "test_$t" >/dev/null || fail "no test $t (tests: smoke node_lost requeue two_jobs scancel)"
-    [ "$t" = smoke ] || [ -f "$WORK/runs/smoke/baseline.json" ] || fail "test $t needs the smoke test first (its baseline)"
+    declare -F "test_$t" >/dev/null || fail "no test $t (tests: smoke node_lost requeue two_jobs scancel study)"
+    [ "$t" = smoke ] || [ "$t" = study ] || [ -f "$WORK/runs/smoke/baseline.json" ] || fail "test $t needs the smoke test first (its baseline)"
     "test_$t"
 done
 say "passed: $TESTS ($(( $(date +%s) - started ))s)"

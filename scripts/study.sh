@@ -63,21 +63,25 @@ read -ra ONLY <<<"${STUDY_ONLY:-}"
 LIST="${STUDY_LIST:-}"
 # Whether this is one of several runs of the script that share the checkout (or a listing).
 split() { [ "${#ONLY[@]}" -gt 0 ] || [ -n "$LIST" ]; }
-# pending UNIT: whether to run UNIT now (it is one of STUDY_ONLY's); under STUDY_LIST it is
-# printed instead.
-pending() {
-    local pattern chosen=$(( ${#ONLY[@]} == 0 ))
+# chosen UNIT: whether UNIT is one of STUDY_ONLY's (every unit is without it).
+chosen() {
+    [ "${#ONLY[@]}" -gt 0 ] || return 0
+    local pattern
     for pattern in "${ONLY[@]}"; do
         # shellcheck disable=SC2053
-        [[ "$1" == $pattern ]] && chosen=1
+        [[ "$1" == $pattern ]] && return 0
     done
-    [ "$chosen" = 1 ] || return 1
+    return 1
+}
+# pending UNIT (not done): whether to run it now; under STUDY_LIST it is printed instead.
+pending() {
+    chosen "$1" || return 1
     [ -z "$LIST" ] || { echo "$1"; return 1; }
 }
 
 if split || [ -n "${STUDY_BIN:-}" ]; then
     [ -x "$BIN/autombpo-learner" ] && [ -x "$BIN/autombpo-worker" ] ||
-        { echo "study: STUDY_ONLY and STUDY_LIST run on a built checkout: cargo build --release first" >&2; exit 1; }
+        { echo "study: no learner and worker in $BIN (STUDY_ONLY, STUDY_LIST and STUDY_BIN build nothing): cargo build --release first" >&2; exit 1; }
 else
     cargo build --release --quiet -p autombpo-learner -p autombpo-worker
 fi
@@ -262,7 +266,7 @@ train_run() {
     local name="$1" seed="$2"; shift 2
     local dir="$P1/$name" kit="$DOCS/$name"
     if grep -qs '"finished": true' "$dir/state.json" "$kit/state.json"; then
-        [ -z "$LIST" ] || return 0
+        [ -z "$LIST" ] && chosen "$name" || return 0
     else
         pending "$name" || return 0
     fi

@@ -5,8 +5,8 @@ results that `make study` commits into docs/study/protocol-1/results/ARM/cK.json
     python3 scripts/study_protocol.py --same COMMITTED.json NEW.json   # make study-eval's check
     python3 scripts/study_protocol.py --episodes RUN_DIR KIT/episodes.jsonl  # a training kit's returns
 
-Writes docs/study/protocol-1/summary.json, table.md, finals.svg and schedules.svg; prints the
-table. Every statistic is the protocol's: final-epoch return (primary), mean over epochs (auc),
+Writes docs/study/protocol-1/summary.json, table.md, finals.svg and schedules.svg, and the
+headline numbers into docs/study/summary.json beside its earlier keys; prints the table. Every statistic is the protocol's: final-epoch return (primary), mean over epochs (auc),
 success = final >= -300; Welch's t-test on the pooled arm's per-seed means, the paired t-test by
 seed and Mann-Whitney U. Beside them: each PPO seed's training (stage means, best stage, final-
 epoch mean per stage) and the controllers' schedules against the fixed ones (issue 32, item 6).

@@ -52,4 +52,4 @@ study-eval: setup
 # here): run it after changing scripts/study.sh or scripts/study_protocol.py. Not the protocol.
 study-check: setup
 	@rm -rf target/study-check
-	@STUDY_CHECK="$(CURDIR)/target/study-check" STUDY_PHASES="baseline train arms ror long pbt report reeval" scripts/study.sh
+	@STUDY_CHECK="$(CURDIR)/target/study-check" STUDY_PHASES="baseline train arms ror long pbt p2 report reeval" scripts/study.sh

@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # make study: does AutoMBPO's trained controller schedule MBPO better than MBPO's fixed
 # schedule, on the compute-scaled study problem (preset study-pendulum)? It runs the frozen
-# protocol docs/study/PROTOCOL.md (protocol 1). Resumable: every phase skips what is done and
-# continues what was interrupted; run it again to go on. Finished pieces are copied into
-# docs/study/protocol-1/ (per-run results, the training runs' checkpoints and stage records), so
-# a fresh checkout continues from the repository.
+# protocols docs/study/PROTOCOL.md (protocol 1) and PROTOCOL-2.md (protocol 2: acting by argmax
+# at evaluation, an ablation). Resumable: every phase skips what is done and continues what was
+# interrupted; run it again to go on. Finished pieces are copied into docs/study/protocol-N/
+# (per-run results, the training runs' checkpoints and stage records), so a fresh checkout
+# continues from the repository.
 #
 #   grid      headroom first: fixed schedules β ∈ {0.05, 0.5} × G ∈ {1, 5, 20} × model training
 #             every {τ, 4τ} steps, STUDY_GRID_SEEDS seeds each (seeds 0, 1, ...); restored from
@@ -17,18 +18,21 @@
 #   ror       RoR trained on the same budget (learner seed 40000), its best on 3000-3031
 #   long      the long-horizon arms (12 epochs) on seeds 4000-4015
 #   pbt       PBT populations of 8 on seeds 3000-3031
-#   report    the protocol's table, tests and plots (scripts/study_protocol.py) into docs/study/
+#   p2        protocol 2: protocol 1's trained controllers acting by argmax and by sampling, the
+#             best fixed schedule and MBPO's on seeds 5000-5015 (units p2/ARM/cK)
+#   report    the protocols' tables, tests and plots (scripts/study_protocol.py,
+#             scripts/study_protocol2.py) into docs/study/
 #   reeval    make study-eval: the shipped controllers on the protocol's seeds again, compared
 #             bit for bit with the committed results (STUDY_REEVAL_ARMS, STUDY_REEVAL_CHUNKS)
 #
-#   STUDY_PHASES      phases to run (default: "grid baseline train arms ror long pbt report")
+#   STUDY_PHASES      phases to run (default: "grid baseline train arms ror long pbt p2 report")
 #   STUDY_CHECK=DIR   the whole pipeline at smoke scale into DIR, not the protocol: preset smoke,
-#                     8 evaluation and 8 long-horizon seeds (one chunk an arm), DIR/study/record
-#                     and DIR/study/protocol-1 in place of docs/study/ (minutes; a check of this
-#                     script, its numbers mean nothing)
+#                     8 seeds an arm (one chunk), DIR/study/record and DIR/study/protocol-N in
+#                     place of docs/study/ (minutes; a check of this script, its numbers mean
+#                     nothing)
 #   STUDY_ONLY        only these units of the phases (space-separated patterns over train-s1,
 #                     train-ror, baseline, grid-CELL, ARM/cK such as mbpo/c0 or 'autombpo-*/c*',
-#                     pbt/cK); units that share the checkout may run at once on other machines,
+#                     pbt/cK, p2/ARM/cK); units that share the checkout may run at once on other machines,
 #                     on a built checkout (deploy/slurm/study.sbatch runs one unit an array task)
 #   STUDY_LIST=1      print the phases' units not yet done, one a line, and run nothing
 #   STUDY_SLOTS       hyper-episodes at once (default 2), each on one libtorch thread: a run's
@@ -41,16 +45,17 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
-PHASES="${STUDY_PHASES:-grid baseline train arms ror long pbt report}"
+PHASES="${STUDY_PHASES:-grid baseline train arms ror long pbt p2 report}"
 PRESET=study-pendulum
 # The protocol's seed counts (chunks of 8).
 EVAL_RUNS=32
 LONG_RUNS=16
+P2_RUNS=16
 STUDY="$ROOT/docs/study"
 OUT="$ROOT/study-results"
 CHECK="${STUDY_CHECK:-}"
 if [ -n "$CHECK" ]; then
-    PRESET=smoke EVAL_RUNS=8 LONG_RUNS=8 STUDY="$CHECK/study" OUT="$CHECK/study-results"
+    PRESET=smoke EVAL_RUNS=8 LONG_RUNS=8 P2_RUNS=8 STUDY="$CHECK/study" OUT="$CHECK/study-results"
     : "${STUDY_PORT:=7472}"   # beside a study on 7471
 fi
 GRID_SEEDS="${STUDY_GRID_SEEDS:-3}"
@@ -168,20 +173,26 @@ fixed_runs() {
 P1="$OUT/p1"
 DOCS="$STUDY/protocol-1"
 mkdir -p "$P1" "$DOCS/results"
-# A check writes its own protocol's config hash: the smoke preset's.
+# A check writes its own protocols' config hash: the smoke preset's.
 if [ -n "$CHECK" ]; then
-    "$BIN/autombpo-learner" config --preset "$PRESET" | sha256sum >"$DOCS/.config.sha256.$$"
-    mv "$DOCS/.config.sha256.$$" "$DOCS/config.sha256"
+    for docs in "$DOCS" "$STUDY/protocol-2"; do
+        mkdir -p "$docs"
+        "$BIN/autombpo-learner" config --preset "$PRESET" | sha256sum >"$docs/.config.sha256.$$"
+        mv "$docs/.config.sha256.$$" "$docs/config.sha256"
+    done
 fi
 BASELINE="$RECORD/baseline.json"
 
-# The protocol names its preset's resolved config by hash: a different one is another study.
-p1_check() {
+# The protocol (in DOCS) names its preset's resolved config by hash: a different one is another
+# study.
+protocol_check() {
     local want got
+    [ -f "$DOCS/config.sha256" ] ||
+        { echo "study: $DOCS/config.sha256 is missing: a protocol names its config by hash" >&2; exit 1; }
     want="$(cut -d' ' -f1 "$DOCS/config.sha256")"
     got="$("$BIN/autombpo-learner" config --preset "$PRESET" | sha256sum | cut -d' ' -f1)"
     if [ "$want" != "$got" ]; then
-        echo "study: the resolved $PRESET config ($got) is not protocol 1's ($want): write a new protocol" >&2
+        echo "study: the resolved $PRESET config ($got) is not $(basename "$DOCS")'s ($want): write a new protocol" >&2
         exit 1
     fi
 }
@@ -253,7 +264,7 @@ kit_follow() {
         now="$(ls "$dir/trajectories" 2>/dev/null | grep -cv -- '-incomplete' || true)"
         if [ -f "$dir/stages.jsonl" ] && ! cmp -s "$dir/stages.jsonl" "$kit/stages.jsonl" 2>/dev/null; then
             kit_save "$dir" "$kit"
-            say "$(basename "$kit"): stage $(wc -l <"$dir/stages.jsonl") done, kit in docs/study/protocol-1/"
+            say "$(basename "$kit"): $(wc -l <"$dir/stages.jsonl") stage(s) done, kit in docs/study/protocol-1/"
         elif [ "$now" != "$seen" ]; then
             kit_save "$dir" "$kit"
         fi
@@ -294,24 +305,25 @@ train_run() {
 }
 
 # chunk ARM CHUNK KIND FIRST_SEED [ARGS...]: 8 runs of an arm (KIND fixed: plain MBPO with the
-# given --set; KIND controller: the checkpoint in ARGS[0], then --set ...), its result copied to
-# docs/study/protocol-1/results/ARM/cCHUNK.json. A finished chunk in the repository is not run
-# again.
+# given --set; KIND controller: the checkpoint in ARGS[0], then eval's options), its result
+# copied to DOCS/results/ARM/cCHUNK.json (the protocol's folder; its runs under P1). A finished
+# chunk in the repository is not run again. The unit is UNIT_PREFIX + ARM/cCHUNK.
+UNIT_PREFIX=""
 chunk() {
     local arm="$1" k="$2" kind="$3" first="$4"; shift 4
     local result="$DOCS/results/$arm/c$k.json" dir="$P1/arms/$arm/c$k"
     if [ -f "$result" ]; then
-        say "$arm c$k: done"
+        say "$UNIT_PREFIX$arm c$k: done"
         return
     fi
-    pending "$arm/c$k" || return 0
+    pending "$UNIT_PREFIX$arm/c$k" || return 0
     mkdir -p "$(dirname "$result")"
     case "$kind" in
         fixed)
             local resume=()
             [ -f "$dir/baseline/state.json" ] && resume=(--resume)
-            say "$arm c$k: seeds $first-$(( first + 7 )) ${resume[*]}"
-            phase "$arm" baseline --preset "$PRESET" --runs 8 --seed "$first" --run-dir "$dir" \
+            say "$UNIT_PREFIX$arm c$k: seeds $first-$(( first + 7 )) ${resume[*]}"
+            phase "${UNIT_PREFIX//\//-}$arm" baseline --preset "$PRESET" --runs 8 --seed "$first" --run-dir "$dir" \
                 --set mbpo.checkpoint_every=1 "$@" "${resume[@]}"
             cp "$dir/baseline.json" "$dir/result.json"
             ;;
@@ -319,8 +331,8 @@ chunk() {
             local controller="$1"; shift
             # An interrupted evaluation starts over: its episodes are not checkpointed.
             rm -rf "$dir"
-            say "$arm c$k: seeds $first-$(( first + 7 ))"
-            phase "$arm" eval --preset "$PRESET" --controller "$controller" --controller-only \
+            say "$UNIT_PREFIX$arm c$k: seeds $first-$(( first + 7 ))"
+            phase "${UNIT_PREFIX//\//-}$arm" eval --preset "$PRESET" --controller "$controller" --controller-only \
                 --seeds "$(seeds "$first" 8)" --run-dir "$dir" --baseline "$BASELINE" "$@"
             cp "$dir/eval.json" "$dir/result.json"
             ;;
@@ -354,16 +366,16 @@ for p in $PHASES; do
                 awk -F' = ' '$1 == "baseline_runs" {print $2}')"
             ;;
         train)
-            p1_check
+            protocol_check
             for S in 1 2 3; do train_run "train-s$S" $(( 10000 * S )); done
             ;;
         ror)
-            p1_check
+            protocol_check
             train_run train-ror 40000 --set learner.algorithm=ror
             arm ror 3000 "$EVAL_RUNS" controller "$DOCS/train-ror/checkpoints/best.ot"
             ;;
         arms)
-            p1_check
+            protocol_check
             arm mbpo 3000 "$EVAL_RUNS" fixed
             arm best-fixed 3000 "$EVAL_RUNS" fixed --set mbpo.fixed_model_train_every=25
             # The primary test's arms first: an unfinished study then reports them.
@@ -375,7 +387,7 @@ for p in $PHASES; do
             done
             ;;
         long)
-            p1_check
+            protocol_check
             arm long-mbpo 4000 "$LONG_RUNS" fixed --set mbpo.n_epochs=12
             arm long-best-fixed 4000 "$LONG_RUNS" fixed --set mbpo.n_epochs=12 --set mbpo.fixed_model_train_every=25
             for S in 1 2 3; do
@@ -384,7 +396,7 @@ for p in $PHASES; do
             done
             ;;
         pbt)
-            p1_check
+            protocol_check
             for k in $(seq 0 $(( EVAL_RUNS / 8 - 1 ))); do
                 result="$DOCS/results/pbt/c$k.json" dir="$P1/arms/pbt/c$k"
                 if [ -f "$result" ]; then say "pbt c$k: done"; continue; fi
@@ -402,14 +414,45 @@ for p in $PHASES; do
                 cp "$dir/pbt.json" "$result"
             done
             ;;
+        p2)
+            # Protocol 2 (docs/study/PROTOCOL-2.md) on protocol 1's finished training runs.
+            unfinished=""
+            for S in 1 2 3; do
+                grep -qs '"finished": true' "$DOCS/train-s$S/state.json" || unfinished+=" train-s$S"
+            done
+            # A listing names the units all the same: on Slurm they run after the training wave.
+            if [ -n "$unfinished" ] && [ -z "$LIST" ]; then
+                say "p2: waits for protocol 1's training runs ($unfinished )"
+                continue
+            fi
+            P1_DOCS="$DOCS" P1_RUNS="$P1"
+            DOCS="$STUDY/protocol-2" P1="$OUT/p2" UNIT_PREFIX="p2/"
+            mkdir -p "$DOCS/results" "$P1"
+            protocol_check
+            for k in $(seq 0 $(( P2_RUNS / 8 - 1 ))); do
+                for S in 1 2 3; do
+                    best="$P1_DOCS/train-s$S/checkpoints/best.ot"
+                    chunk "argmax-s$S" "$k" controller $(( 5000 + 8 * k )) "$best" --act argmax
+                    chunk "sample-s$S" "$k" controller $(( 5000 + 8 * k )) "$best" --act sample
+                done
+            done
+            arm best-fixed 5000 "$P2_RUNS" fixed --set mbpo.fixed_model_train_every=25
+            arm mbpo 5000 "$P2_RUNS" fixed
+            DOCS="$P1_DOCS" P1="$P1_RUNS" UNIT_PREFIX=""
+            ;;
         report)
             [ -z "$LIST" ] || continue
             python3 "$ROOT/scripts/study_protocol.py" "$DOCS" --durations "$DOCS/durations.tsv"
             say "report: $DOCS (summary.json, table.md, plots)"
+            if [ -d "$STUDY/protocol-2/results" ]; then
+                python3 "$ROOT/scripts/study_protocol2.py" "$STUDY/protocol-2" \
+                    --durations "$STUDY/protocol-2/durations.tsv"
+                say "report: $STUDY/protocol-2 (summary.json, table.md)"
+            fi
             ;;
         reeval)
             [ -z "$LIST" ] || continue
-            p1_check
+            protocol_check
             for name in ${STUDY_REEVAL_ARMS:-autombpo-s1 autombpo-s2 autombpo-s3}; do
                 ckpt="$DOCS/train-${name#autombpo-}/checkpoints/best.ot"
                 case "$name" in untrained-*) ckpt="$DOCS/train-${name#untrained-}/checkpoints/initial.ot" ;; esac
@@ -424,6 +467,6 @@ for p in $PHASES; do
                 done
             done
             ;;
-        *) echo "study: unknown phase $p (grid baseline train arms ror long pbt report reeval)" >&2; exit 1 ;;
+        *) echo "study: unknown phase $p (grid baseline train arms ror long pbt p2 report reeval)" >&2; exit 1 ;;
     esac
 done

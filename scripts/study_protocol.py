@@ -247,8 +247,9 @@ def schedules(per_arm: dict[str, dict[int, dict]], config: dict) -> dict:
     return out
 
 
-def protocol_commit(docs: Path) -> str | None:
-    protocol = (docs.parent / "PROTOCOL.md").resolve()
+def protocol_commit(docs: Path, name: str = "PROTOCOL.md") -> str | None:
+    """The commit that added the protocol file `name` beside the protocol's folder `docs`."""
+    protocol = (docs.parent / name).resolve()
     try:
         out = subprocess.run(
             ["git", "log", "--diff-filter=A", "--format=%H", "--", str(protocol)],
@@ -258,6 +259,15 @@ def protocol_commit(docs: Path) -> str | None:
         return None
     commits = out.stdout.split()
     return commits[-1] if commits else None
+
+
+def hours_by_phase(durations: Path) -> dict[str, float]:
+    """Lines "name<TAB>seconds" summed by name, in hours."""
+    seconds: dict[str, int] = {}
+    for line in durations.read_text().splitlines():
+        name, secs = line.split("\t")
+        seconds[name] = seconds.get(name, 0) + int(secs)
+    return {k: round(v / 3600, 3) for k, v in sorted(seconds.items())}
 
 
 def fmt(x, digits=1) -> str:
@@ -330,11 +340,7 @@ def report(docs: Path, durations: Path | None) -> dict:
                                      and against_best["welch_p_below"] >= 0.05),
     }
     if durations and durations.exists():
-        seconds: dict[str, int] = {}
-        for line in durations.read_text().splitlines():
-            name, secs = line.split("\t")
-            seconds[name] = seconds.get(name, 0) + int(secs)
-        summary["hours_by_phase"] = {k: round(v / 3600, 3) for k, v in sorted(seconds.items())}
+        summary["hours_by_phase"] = hours_by_phase(durations)
     summary["training"] = training(docs)
     config = tomllib.loads((docs.parent / "record" / "config.toml").read_text())
     summary["schedules"] = schedules(load_schedules(docs / "results"), config)

@@ -6,18 +6,19 @@
 # arguments go to every sbatch (e.g. --partition, --cpus-per-task). Run it again after a failure:
 # only what is not done is submitted.
 #
-#   STUDY_PHASES   the phases whose units are submitted (default: grid baseline train arms ror long pbt)
+#   STUDY_PHASES   the phases whose units are submitted (default: grid baseline train arms ror long pbt p2)
 #   STUDY_CHECK    the smoke-scale check of scripts/study.sh, into that dir
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 export AUTOMBPO_HOME="$ROOT"
-phases="${STUDY_PHASES:-grid baseline train arms ror long pbt}"
+phases="${STUDY_PHASES:-grid baseline train arms ror long pbt p2}"
 mapfile -t units < <(STUDY_LIST=1 STUDY_PHASES="$phases" "$ROOT/scripts/study.sh")
 first=() second=() third=()
 for unit in "${units[@]}"; do
     case "$unit" in
         baseline) first+=("$unit") ;;
-        grid-* | train-* | mbpo/* | best-fixed/* | long-mbpo/* | long-best-fixed/* | pbt/*) second+=("$unit") ;;
+        grid-* | train-* | mbpo/* | best-fixed/* | long-mbpo/* | long-best-fixed/* | pbt/* | p2/mbpo/* | p2/best-fixed/*)
+            second+=("$unit") ;;
         *) third+=("$unit") ;;
     esac
 done

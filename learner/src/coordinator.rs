@@ -13,6 +13,8 @@ use autombpo_proto::{AssignReply, Assignment, F32s, PbtKnobs, RunConfig, RunMode
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+use crate::controller::Acting;
+
 /// What a run consists of.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Plan {
@@ -21,8 +23,8 @@ pub enum Plan {
     /// `runs` plain-MBPO episodes, for the reward baseline.
     Baseline { runs: u32 },
     /// For each seed, one controller-driven eval episode and (with `fixed`) one
-    /// fixed-schedule one.
-    Eval { seeds: Vec<u64>, fixed: bool },
+    /// fixed-schedule one; the controller picks its actions as `acting` says.
+    Eval { seeds: Vec<u64>, fixed: bool, acting: Acting },
     /// Population-based training: one member per knob set, run side by side (the server
     /// fills the knobs from the run's population).
     Pbt { initial: Vec<PbtKnobs> },
@@ -165,7 +167,7 @@ impl Coordinator {
                     self.specs.insert(episode, spec);
                 }
             }
-            Plan::Eval { seeds, fixed } => {
+            Plan::Eval { seeds, fixed, .. } => {
                 self.epsilon = 0.0;
                 for (i, seed) in seeds.iter().enumerate() {
                     let n_epochs = c.mbpo.eval_epochs;
@@ -505,7 +507,7 @@ mod tests {
     #[test]
     fn eval_plan_pairs_controller_and_fixed_runs_on_the_same_seeds() {
         let config = RunConfig::preset("smoke").unwrap();
-        let plan = Plan::Eval { seeds: vec![5, 6], fixed: true };
+        let plan = Plan::Eval { seeds: vec![5, 6], fixed: true, acting: Acting::Sample };
         let mut c = Coordinator::new("r", config.clone(), plan, vec![], 0, 0);
         let got: Vec<(RunMode, u64, u32)> =
             (0..4).map(|_| take(&mut c, "w/0")).map(|a| (a.mode, a.seed, a.n_epochs)).collect();
@@ -514,7 +516,14 @@ mod tests {
             got,
             vec![(RunMode::Eval, 5, n), (RunMode::Fixed, 5, n), (RunMode::Eval, 6, n), (RunMode::Fixed, 6, n)]
         );
-        let mut alone = Coordinator::new("r", config, Plan::Eval { seeds: vec![5, 6], fixed: false }, vec![], 0, 0);
+        let mut alone = Coordinator::new(
+            "r",
+            config,
+            Plan::Eval { seeds: vec![5, 6], fixed: false, acting: Acting::Sample },
+            vec![],
+            0,
+            0,
+        );
         let got: Vec<(RunMode, u64)> = (0..2).map(|_| take(&mut alone, "w/0")).map(|a| (a.mode, a.seed)).collect();
         assert_eq!(got, vec![(RunMode::Eval, 5), (RunMode::Eval, 6)], "--controller-only: no fixed runs");
         assert!(matches!(alone.assign("w/0"), AssignReply::Wait { .. }), "and nothing else");

@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context};
 use autombpo_learner::calibrate::Calibration;
+use autombpo_learner::controller::Acting;
 use autombpo_learner::coordinator::Plan;
 use autombpo_learner::server::{resolve_controller, Pretrained};
 use autombpo_learner::store::RunDir;
@@ -105,6 +106,10 @@ enum Command {
         /// runs each fixed schedule once, as its own arm).
         #[arg(long)]
         controller_only: bool,
+        /// How the controller picks its actions: sample them, as the authors evaluate, or take
+        /// each head's most probable one (an ablation).
+        #[arg(long, value_enum, default_value_t = Acting::Sample)]
+        act: Acting,
     },
     /// Population-based training, the paper's PBT baseline: members with randomly drawn
     /// hyperparameters; after each epoch the bottom ones copy the top ones or re-draw.
@@ -272,11 +277,11 @@ async fn main() -> anyhow::Result<()> {
         Command::Calibrate { mut run, env, runs, out } => {
             return calibrate(&mut run, env, runs, out).await;
         }
-        Command::Eval { run, controller, seeds, baseline, controller_only } => {
+        Command::Eval { run, controller, seeds, baseline, controller_only, act } => {
             if seeds.is_empty() {
                 bail!("--seeds needs at least one seed");
             }
-            let mut settings = run.settings(Plan::Eval { seeds, fixed: !controller_only })?;
+            let mut settings = run.settings(Plan::Eval { seeds, fixed: !controller_only, acting: act })?;
             if run.run_dir.is_none() {
                 settings.run_dir = PathBuf::from("runs").join(format!("{}-eval", run.run));
             }

@@ -1,6 +1,7 @@
 //! The paper's baselines and studies on the smoke preset, with the real binaries over loopback:
 //! PBT exchanging a snapshot, a controller transferred to another env, an ablation that shrinks
-//! the controller's input, an evaluation that gives the same bits on any number of slots.
+//! the controller's input, an evaluation that gives the same bits on any number of slots, and
+//! one that acts by argmax.
 
 use std::path::Path;
 use std::sync::Mutex;
@@ -194,6 +195,53 @@ fn an_evaluation_gives_the_same_bits_on_two_slots_as_on_one_in_another_order() {
         assert!(run[0].as_array().is_some_and(|r| r.len() >= 2), "returns of several epochs, seed {seed}: {run}");
     }
     assert_eq!(side_by_side, one_by_one, "the same seeds on one slot, in the other order");
+}
+
+/// `eval --act argmax` (study protocol 2's ablation) takes each head's most probable action:
+/// under two learner seeds, whose draws differ, its runs are the same bits, while sampling's
+/// schedules differ with the seed.
+#[test]
+fn argmax_acting_gives_the_same_runs_whatever_the_learner_seed_and_sampling_does_not() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    let rig = rig("argmax");
+    let (logs, hub) = (&rig.logs, &rig.hub);
+    let src = train_one_stage(&rig, &logs.path().join("source"), "a1");
+    let (controller, baseline) = (format!("{src}/checkpoints/best.ot"), format!("{src}/baseline.json"));
+    let evaluate = |run: &str, act: &str, seed: &str| {
+        let dir = logs.path().join(run).to_string_lossy().into_owned();
+        let eval_args = [
+            "eval",
+            "--preset",
+            "smoke",
+            "--set",
+            "mbpo.eval_epochs=2",
+            "--controller",
+            &controller,
+            "--controller-only",
+            "--seeds",
+            "3",
+            "--act",
+            act,
+            "--seed",
+            seed,
+            "--baseline",
+            &baseline,
+            "--run-dir",
+            &dir,
+        ];
+        let mut eval = learner(logs.path(), &format!("eval-{run}"), &eval_args, hub, run);
+        let mut w = worker(logs.path(), &format!("w-{run}"), hub, run, 1);
+        finish(&mut w, secs(300));
+        finish(&mut eval, secs(60));
+        let report = read_json(&logs.path().join(run).join("eval.json"));
+        assert_eq!(report["acting"], act, "eval.json says how the controller acted");
+        eval_runs(&report)
+    };
+    let (argmax_1, argmax_2) = (evaluate("a2", "argmax", "1"), evaluate("a3", "argmax", "2"));
+    assert_eq!(argmax_1, argmax_2, "argmax draws nothing: the learner seed changes no bit");
+    let schedule = |runs: &std::collections::BTreeMap<u64, serde_json::Value>| runs[&3][1].clone();
+    let (sample_1, sample_2) = (evaluate("a4", "sample", "1"), evaluate("a5", "sample", "2"));
+    assert_ne!(schedule(&sample_1), schedule(&sample_2), "sampling's draws follow the learner seed");
 }
 
 #[test]

@@ -50,6 +50,17 @@ pub struct PpoStats {
     pub steps: usize,
 }
 
+/// How a controller picks an action from its distribution outside training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Acting {
+    /// Draw from each head's distribution, as in training (the authors' evaluation).
+    #[default]
+    Sample,
+    /// Take each head's most probable action (an ablation of the evaluation).
+    Argmax,
+}
+
 pub(crate) struct ControllerNet {
     pub(crate) heads: Vec<nn::Sequential>,
     pub(crate) n_actions: Vec<i64>,
@@ -74,6 +85,8 @@ pub struct HyperController {
     draw_seed: u64,
     /// RoR's value learner state; `None` for PPO, whose heads are policies.
     pub(crate) ror: Option<crate::ror::RorState>,
+    /// How PPO's heads pick their actions (RoR always acts greedily).
+    acting: Acting,
 }
 
 impl HyperController {
@@ -106,7 +119,13 @@ impl HyperController {
             rng: StdRng::seed_from_u64(seed ^ 0x5eed),
             draw_seed: seed,
             ror,
+            acting: Acting::Sample,
         })
+    }
+
+    /// Sets how the heads pick their actions from now on.
+    pub fn set_acting(&mut self, acting: Acting) {
+        self.acting = acting;
     }
 
     pub fn version(&self) -> u64 {
@@ -192,7 +211,7 @@ impl HyperController {
                     let row = &lp[r * n..(r + 1) * n];
                     let choice = if random {
                         rng.random_range(0..n)
-                    } else if self.ror.is_some() {
+                    } else if self.ror.is_some() || self.acting == Acting::Argmax {
                         // RoR acts greedily on its action values (the log-softmax keeps their order).
                         argmax(row)
                     } else {
@@ -292,6 +311,28 @@ mod tests {
         assert!((sibling_moved - 0.5).abs() < 0.08, "P(model head random | ratio head random) = {sibling_moved}");
         // A random action's log-probs are the controller's own: far below log(1/n) here.
         assert!(moved.iter().all(|a| a.logps[1] < -40.0));
+    }
+
+    /// Argmax takes each head's most probable action whatever the draw key: the same action
+    /// for one state under 64 keys, and never less probable than any action sampling draws.
+    #[test]
+    fn argmax_acting_takes_the_most_probable_action_of_each_head() {
+        let config = RunConfig::preset("study-pendulum").unwrap();
+        let state = vec![0.3f32; config.hyper.state_dim(0)];
+        let requests = vec![vec![state]; 64];
+        let draws: Vec<DrawKey> = (0..64).map(|i| DrawKey { run_seed: 3000 + i, hyper_step: 2 }).collect();
+        let mut controller = HyperController::new(&config.hyper, &config.learner, 7).unwrap();
+        let sampled = controller.act_batch(&requests, &[0.0; 64], &draws).unwrap();
+        controller.set_acting(Acting::Argmax);
+        let greedy = controller.act_batch(&requests, &[0.0; 64], &draws).unwrap();
+        assert!(greedy.iter().all(|a| a == &greedy[0]), "one action for one state");
+        let distinct: std::collections::BTreeSet<Vec<u32>> = sampled.iter().map(|a| a[0].heads.clone()).collect();
+        assert!(distinct.len() > 1, "sampling draws several actions, so the check below can fail");
+        for a in &sampled {
+            for (h, logp) in a[0].logps.iter().enumerate() {
+                assert!(greedy[0][0].logps[h] >= *logp, "head {h}: argmax {} < sampled {logp}", greedy[0][0].logps[h]);
+            }
+        }
     }
 
     #[test]

@@ -278,6 +278,9 @@ fn start_controller(
     } else if let Some(path) = &settings.controller {
         controller.load(path)?;
     }
+    if let Plan::Eval { acting, .. } = settings.plan {
+        controller.set_acting(acting);
+    }
     if matches!(settings.plan, Plan::Train) && !settings.resume {
         // The untrained controller, kept for evaluation beside the trained ones.
         let path = dir.checkpoint("initial");

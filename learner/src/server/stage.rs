@@ -230,6 +230,10 @@ fn write_eval(ctx: &Ctx, trajectories: &[&Trajectory]) -> Result<()> {
     let report = serde_json::json!({
         "env": ctx.settings.config.env.name,
         "controller": ctx.settings.controller.as_ref().map(|p| p.display().to_string()),
+        "acting": match ctx.settings.plan {
+            Plan::Eval { acting, .. } => Some(acting),
+            _ => None,
+        },
         "controller_runs": curves(RunMode::Eval),
         "fixed_runs": curves(RunMode::Fixed),
     });

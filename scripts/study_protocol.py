@@ -94,6 +94,27 @@ def per_seed(arms: dict, names: list[str], seeds: list[int]) -> dict[int, float]
     return out
 
 
+def pooled_row(arms: dict, names: list[str], seeds: list[int]) -> dict:
+    """The named arms' runs on `seeds` described together, and their per-seed means (a seed
+    counts where every named arm ran it)."""
+    flat = [arms[a][s] for a in names for s in seeds if s in arms.get(a, {}) and arms[a][s] and finite(arms[a][s])]
+    finals_all = np.array([r[-1] for r in flat], dtype=float)
+    means = per_seed(arms, names, seeds)
+    n = len(finals_all)
+    std = float(finals_all.std(ddof=1)) if n > 1 else 0.0
+    return {
+        "n": n,
+        "n_seeds": len(means),
+        "final_mean": float(finals_all.mean()) if n else None,
+        "final_std": std,
+        "final_ci95": float(stats.t.ppf(0.975, n - 1) * std / math.sqrt(n)) if n > 1 else None,
+        "auc_mean": float(np.mean([np.mean(r) for r in flat])) if n else None,
+        "success_rate": float(np.mean(finals_all >= SUCCESS)) if n else None,
+        "arms": names,
+        "per_seed_means": {str(s): v for s, v in means.items()},
+    }
+
+
 def tests(a: dict[int, float], b: dict[int, float]) -> dict:
     """Welch (two-sided, and one-sided for a < b), paired t by seed, Mann-Whitney U."""
     xa, xb = np.array(list(a.values())), np.array(list(b.values()))
@@ -303,25 +324,9 @@ def report(docs: Path, durations: Path | None) -> dict:
             d["p_vs_best_fixed"] = tests(mine, best_fixed).get("welch_p") if name != f"{prefix}best-fixed" else None
             rows[name] = d
         if pooled:
-            runs = {}
-            for name in pooled:
-                for s, r in arms[name].items():
-                    runs[(name, s)] = r
-            flat = [r for r in runs.values() if r and finite(r)]
-            finals_all = np.array([r[-1] for r in flat])
             means = per_seed(arms, pooled, seeds)
-            n = len(finals_all)
-            std = float(finals_all.std(ddof=1)) if n > 1 else 0.0
             rows[f"{prefix}{POOLED}"] = {
-                "n": n,
-                "n_seeds": len(means),
-                "final_mean": float(finals_all.mean()) if n else None,
-                "final_std": std,
-                "final_ci95": float(stats.t.ppf(0.975, n - 1) * std / math.sqrt(n)) if n > 1 else None,
-                "auc_mean": float(np.mean([np.mean(r) for r in flat])) if n else None,
-                "success_rate": float(np.mean(finals_all >= SUCCESS)) if n else None,
-                "arms": pooled,
-                "per_seed_means": {str(s): v for s, v in means.items()},
+                **pooled_row(arms, pooled, seeds),
                 "vs_mbpo": tests(means, mbpo),
                 "vs_best_fixed": tests(means, best_fixed),
             }

@@ -95,29 +95,6 @@ def paired(a: dict[int, float], b: dict[int, float]) -> dict:
     }
 
 
-def pooled_row(arms: dict, runs_trainings: dict, names: list[str], seeds: list[int]) -> dict:
-    """A pooled arm's runs described together, as protocol 1 describes its pooled arm, and its
-    per-seed means (a seed counts where all three PPO seeds ran it)."""
-    flat = [arms[a][s] for a in names for s in seeds if s in arms.get(a, {}) and arms[a][s] and p1.finite(arms[a][s])]
-    finals = np.array([r[-1] for r in flat], dtype=float)
-    counts = [c for a in names for c in runs_trainings[a].values()]
-    means = p1.per_seed(arms, names, seeds)
-    n = len(finals)
-    std = float(finals.std(ddof=1)) if n > 1 else None
-    return {
-        "n": n,
-        "n_seeds": len(means),
-        "final_mean": float(finals.mean()) if n else None,
-        "final_std": std,
-        "final_ci95": float(stats.t.ppf(0.975, n - 1) * std / math.sqrt(n)) if n > 1 else None,
-        "auc_mean": float(np.mean([np.mean(r) for r in flat])) if n else None,
-        "success_rate": float(np.mean(finals >= p1.SUCCESS)) if n else None,
-        "model_trainings_per_run": float(np.mean(counts)) if counts else None,
-        "arms": names,
-        "per_seed_means": {str(s): v for s, v in means.items()},
-    }
-
-
 def report(docs: Path, durations: Path | None) -> dict:
     results = docs / "results"
     arms, sched = {}, {}
@@ -141,7 +118,9 @@ def report(docs: Path, durations: Path | None) -> dict:
     means, mean_trainings, vs_fixed = {}, {}, {}
     for acting in ACTINGS:
         names = [f"{acting}-s{s}" for s in PPO_SEEDS]
-        row = pooled_row(arms, runs_trainings, names, seeds)
+        row = p1.pooled_row(arms, names, seeds)
+        counts = [c for a in names for c in runs_trainings[a].values()]
+        row["model_trainings_per_run"] = float(np.mean(counts)) if counts else None
         means[acting] = p1.per_seed(arms, names, seeds)
         mean_trainings[acting] = seed_means(runs_trainings, names, seeds)
         # The pooled arms against the fixed ones on the per-seed means, 16 against 16.

@@ -151,45 +151,38 @@ fn a_controller_trained_on_one_env_drives_mbpo_on_another() {
 }
 
 /// Each evaluation run's returns and schedule, by seed.
-fn eval_runs(report: &serde_json::Value) -> std::collections::BTreeMap<u64, serde_json::Value> {
+type EvalRuns = std::collections::BTreeMap<u64, serde_json::Value>;
+
+/// `eval --controller-only` of the smoke run `src`'s best controller as run `run`, on a worker
+/// of `slots` slots (one libtorch thread each); `extra` goes to the learner. Returns the report
+/// and its runs.
+fn evaluate(rig: &Rig, src: &str, run: &str, slots: u32, extra: &[&str]) -> (serde_json::Value, EvalRuns) {
+    let logs = rig.logs.path();
+    let (controller, baseline) = (format!("{src}/checkpoints/best.ot"), format!("{src}/baseline.json"));
+    let dir = logs.join(run).to_string_lossy().into_owned();
+    let mut eval_args = vec!["eval", "--preset", "smoke", "--controller", &controller, "--controller-only"];
+    eval_args.extend(["--baseline", &baseline, "--run-dir", &dir]);
+    eval_args.extend(extra);
+    let mut eval = learner(logs, &format!("eval-{run}"), &eval_args, &rig.hub, run);
+    let mut w = worker(logs, &format!("w-{run}"), &rig.hub, run, slots);
+    finish(&mut w, secs(300));
+    finish(&mut eval, secs(60));
+    let report = read_json(&logs.join(run).join("eval.json"));
     let runs = report["controller_runs"].as_array().unwrap_or_else(|| panic!("no controller runs: {report}"));
-    runs.iter().map(|r| (r["seed"].as_u64().unwrap(), serde_json::json!([r["returns"], r["schedule"]]))).collect()
+    let runs = runs.iter().map(|r| (r["seed"].as_u64().unwrap(), serde_json::json!([r["returns"], r["schedule"]])));
+    let runs = runs.collect();
+    (report, runs)
 }
 
 #[test]
 fn an_evaluation_gives_the_same_bits_on_two_slots_as_on_one_in_another_order() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
     let rig = rig("bits");
-    let (logs, hub) = (&rig.logs, &rig.hub);
-    let src = train_one_stage(&rig, &logs.path().join("source"), "b1");
-
+    let src = train_one_stage(&rig, &rig.logs.path().join("source"), "b1");
     // The study's evaluation: the controller samples, each run from its own generator, and each
     // slot computes on one libtorch thread (the test workers' threads = slots).
-    let (controller, baseline) = (format!("{src}/checkpoints/best.ot"), format!("{src}/baseline.json"));
-    let evaluate = |run: &str, seeds: &str, slots: u32| {
-        let dir = logs.path().join(run).to_string_lossy().into_owned();
-        let eval_args = [
-            "eval",
-            "--preset",
-            "smoke",
-            "--controller",
-            &controller,
-            "--controller-only",
-            "--seeds",
-            seeds,
-            "--baseline",
-            &baseline,
-            "--run-dir",
-            &dir,
-        ];
-        let mut eval = learner(logs.path(), &format!("eval-{run}"), &eval_args, hub, run);
-        let mut w = worker(logs.path(), &format!("w-{run}"), hub, run, slots);
-        finish(&mut w, secs(300));
-        finish(&mut eval, secs(60));
-        eval_runs(&read_json(&logs.path().join(run).join("eval.json")))
-    };
-    let side_by_side = evaluate("b2", "0,1", 2);
-    let one_by_one = evaluate("b3", "1,0", 1);
+    let (_, side_by_side) = evaluate(&rig, &src, "b2", 2, &["--seeds", "0,1"]);
+    let (_, one_by_one) = evaluate(&rig, &src, "b3", 1, &["--seeds", "1,0"]);
     assert_eq!(side_by_side.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
     for (seed, run) in &side_by_side {
         assert!(run[0].as_array().is_some_and(|r| r.len() >= 2), "returns of several epochs, seed {seed}: {run}");
@@ -204,44 +197,17 @@ fn an_evaluation_gives_the_same_bits_on_two_slots_as_on_one_in_another_order() {
 fn argmax_acting_gives_the_same_runs_whatever_the_learner_seed_and_sampling_does_not() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
     let rig = rig("argmax");
-    let (logs, hub) = (&rig.logs, &rig.hub);
-    let src = train_one_stage(&rig, &logs.path().join("source"), "a1");
-    let (controller, baseline) = (format!("{src}/checkpoints/best.ot"), format!("{src}/baseline.json"));
-    let evaluate = |run: &str, act: &str, seed: &str| {
-        let dir = logs.path().join(run).to_string_lossy().into_owned();
-        let eval_args = [
-            "eval",
-            "--preset",
-            "smoke",
-            "--set",
-            "mbpo.eval_epochs=2",
-            "--controller",
-            &controller,
-            "--controller-only",
-            "--seeds",
-            "3",
-            "--act",
-            act,
-            "--seed",
-            seed,
-            "--baseline",
-            &baseline,
-            "--run-dir",
-            &dir,
-        ];
-        let mut eval = learner(logs.path(), &format!("eval-{run}"), &eval_args, hub, run);
-        let mut w = worker(logs.path(), &format!("w-{run}"), hub, run, 1);
-        finish(&mut w, secs(300));
-        finish(&mut eval, secs(60));
-        let report = read_json(&logs.path().join(run).join("eval.json"));
+    let src = train_one_stage(&rig, &rig.logs.path().join("source"), "a1");
+    let act = |run: &str, act: &str, seed: &str| {
+        let extra = ["--set", "mbpo.eval_epochs=2", "--seeds", "3", "--act", act, "--seed", seed];
+        let (report, runs) = evaluate(&rig, &src, run, 1, &extra);
         assert_eq!(report["acting"], act, "eval.json says how the controller acted");
-        eval_runs(&report)
+        runs
     };
-    let (argmax_1, argmax_2) = (evaluate("a2", "argmax", "1"), evaluate("a3", "argmax", "2"));
+    let (argmax_1, argmax_2) = (act("a2", "argmax", "1"), act("a3", "argmax", "2"));
     assert_eq!(argmax_1, argmax_2, "argmax draws nothing: the learner seed changes no bit");
-    let schedule = |runs: &std::collections::BTreeMap<u64, serde_json::Value>| runs[&3][1].clone();
-    let (sample_1, sample_2) = (evaluate("a4", "sample", "1"), evaluate("a5", "sample", "2"));
-    assert_ne!(schedule(&sample_1), schedule(&sample_2), "sampling's draws follow the learner seed");
+    let (sample_1, sample_2) = (act("a4", "sample", "1"), act("a5", "sample", "2"));
+    assert_ne!(sample_1[&3][1], sample_2[&3][1], "sampling's draws follow the learner seed");
 }
 
 #[test]

@@ -48,7 +48,7 @@ study: setup
 study-eval: setup
 	@STUDY_PHASES=reeval scripts/study.sh
 
-# Every phase of the study script at smoke scale, into target/study-check (about 15 minutes
+# Every phase of the study script at smoke scale, into target/study-check (30 minutes
 # here): run it after changing scripts/study.sh or scripts/study_protocol.py. Not the protocol.
 study-check: setup
 	@rm -rf target/study-check

@@ -212,7 +212,7 @@ impl HyperController {
                     let choice = if random {
                         rng.random_range(0..n)
                     } else if self.ror.is_some() || self.acting == Acting::Argmax {
-                        // RoR acts greedily on its action values (the log-softmax keeps their order).
+                        // Greedy on RoR's action values or the policy's logits (the log-softmax keeps their order).
                         argmax(row)
                     } else {
                         sample_categorical(row, rng.random::<f32>())

@@ -48,14 +48,21 @@ def runs_of(result: dict) -> dict[int, list[float]]:
     return dict(zip(seeds, result["runs"]))
 
 
-def load_arms(results: Path) -> dict[str, dict[int, list[float]]]:
+def load_results(results: Path) -> tuple[dict[str, dict[int, list[float]]], dict[str, dict[int, dict]]]:
+    """Each chunk file read once: arm -> seed -> per-epoch returns, and arm -> seed -> the
+    per-hyper-step schedule a controller chose (evaluation results only)."""
     arms: dict[str, dict[int, list[float]]] = {}
+    chosen: dict[str, dict[int, dict]] = {}
     for arm_dir in sorted(p for p in results.iterdir() if p.is_dir()):
         runs: dict[int, list[float]] = {}
         for chunk in sorted(arm_dir.glob("c*.json")):
-            runs.update(runs_of(json.loads(chunk.read_text())))
+            result = json.loads(chunk.read_text())
+            runs.update(runs_of(result))
+            for run in result.get("controller_runs", []):
+                if run.get("schedule"):
+                    chosen.setdefault(arm_dir.name, {})[run["seed"]] = {**run["schedule"], "returns": run["returns"]}
         arms[arm_dir.name] = runs
-    return arms
+    return arms, chosen
 
 
 def finite(values) -> bool:
@@ -212,17 +219,6 @@ def training(docs: Path) -> dict:
     return out
 
 
-def load_schedules(results: Path) -> dict[str, dict[int, dict]]:
-    """Arm -> seed -> the per-hyper-step schedule a controller chose (evaluation results only)."""
-    out: dict[str, dict[int, dict]] = {}
-    for arm_dir in sorted(p for p in results.iterdir() if p.is_dir()):
-        for chunk in sorted(arm_dir.glob("c*.json")):
-            for run in json.loads(chunk.read_text()).get("controller_runs", []):
-                if run.get("schedule"):
-                    out.setdefault(arm_dir.name, {})[run["seed"]] = {**run["schedule"], "returns": run["returns"]}
-    return out
-
-
 def fixed_schedule(config: dict, every: int) -> dict:
     """A fixed arm's schedule in the controllers' terms: hyper-steps a model training falls in."""
     mbpo, hyper = config["mbpo"], config["hyper"]
@@ -296,7 +292,7 @@ def fmt(x, digits=1) -> str:
 
 
 def report(docs: Path, durations: Path | None) -> dict:
-    arms = load_arms(docs / "results")
+    arms, chosen = load_results(docs / "results")
     pooled_names = [f"autombpo-s{s}" for s in PPO_SEEDS if f"autombpo-s{s}" in arms]
     long_pooled = [f"long-autombpo-s{s}" for s in PPO_SEEDS if f"long-autombpo-s{s}" in arms]
     summary = {
@@ -348,7 +344,7 @@ def report(docs: Path, durations: Path | None) -> dict:
         summary["hours_by_phase"] = hours_by_phase(durations)
     summary["training"] = training(docs)
     config = tomllib.loads((docs.parent / "record" / "config.toml").read_text())
-    summary["schedules"] = schedules(load_schedules(docs / "results"), config)
+    summary["schedules"] = schedules(chosen, config)
     (docs / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     merge_into_study_summary(docs.parent / "summary.json", summary)
     (docs / "table.md").write_text(table(summary))

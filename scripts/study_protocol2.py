@@ -101,7 +101,7 @@ def report(docs: Path, durations: Path | None) -> dict:
     # Before its first chunk a protocol has no results folder: every arm is missing.
     if results.is_dir():
         check_acting(results)
-        arms, sched = p1.load_arms(results), p1.load_schedules(results)
+        arms, sched = p1.load_results(results)
     seeds = EVAL_SEEDS
     runs_trainings = {a: trainings(sched.get(a, {}), seeds) for a in CONTROLLER_ARMS}
     fixed = {name: p1.finals(arms, name, seeds) for name in FIXED}

@@ -66,7 +66,7 @@ def test_the_pooled_arm_is_tested_on_its_per_seed_means(docs: Path) -> None:
     assert pooled["vs_best_fixed"]["welch_p_below"] >= 0.05
     assert summary["decision"] == {"complete": True, "beats_mbpo": True, "not_below_best_fixed": True}
     means = pooled["per_seed_means"]
-    arms = sp.load_arms(docs / "results")
+    arms, _ = sp.load_results(docs / "results")
     expected = sum(arms[f"autombpo-s{s}"][3005][-1] for s in (1, 2, 3)) / 3
     assert means["3005"] == pytest.approx(expected)
 

@@ -170,9 +170,9 @@ fixed_runs() {
 }
 
 # ---- protocol 1 (docs/study/PROTOCOL.md) ----
-P1="$OUT/p1"
+RUNS="$OUT/p1"   # the protocol's run dirs (DOCS: its folder in the repository)
 DOCS="$STUDY/protocol-1"
-mkdir -p "$P1" "$DOCS/results"
+mkdir -p "$RUNS" "$DOCS/results"
 # A check writes its own protocols' config hash: the smoke preset's.
 if [ -n "$CHECK" ]; then
     for docs in "$DOCS" "$STUDY/protocol-2"; do
@@ -196,6 +196,9 @@ protocol_check() {
         exit 1
     fi
 }
+
+# finished STATE...: whether any of these training runs' state files says it is finished.
+finished() { grep -qs '"finished": true' "$@"; }
 
 # seeds FIRST COUNT: "FIRST,FIRST+1,..."
 seeds() { seq -s, "$1" $(( $1 + $2 - 1 )); }
@@ -275,14 +278,14 @@ kit_follow() {
 # train_run NAME LEARNER_SEED [--set ...]: one training run of 100 hyper-episodes, resumed.
 train_run() {
     local name="$1" seed="$2"; shift 2
-    local dir="$P1/$name" kit="$DOCS/$name"
-    if grep -qs '"finished": true' "$dir/state.json" "$kit/state.json"; then
+    local dir="$RUNS/$name" kit="$DOCS/$name"
+    if finished "$dir/state.json" "$kit/state.json"; then
         [ -z "$LIST" ] && chosen "$name" || return 0
     else
         pending "$name" || return 0
     fi
     kit_restore "$dir" "$kit"
-    if [ -f "$dir/state.json" ] && grep -q '"finished": true' "$dir/state.json"; then
+    if finished "$dir/state.json"; then
         say "$name: done"
         kit_save "$dir" "$kit"
         return
@@ -306,12 +309,12 @@ train_run() {
 
 # chunk ARM CHUNK KIND FIRST_SEED [ARGS...]: 8 runs of an arm (KIND fixed: plain MBPO with the
 # given --set; KIND controller: the checkpoint in ARGS[0], then eval's options), its result
-# copied to DOCS/results/ARM/cCHUNK.json (the protocol's folder; its runs under P1). A finished
+# copied to DOCS/results/ARM/cCHUNK.json (the protocol's folder; its runs under RUNS). A finished
 # chunk in the repository is not run again. The unit is UNIT_PREFIX + ARM/cCHUNK.
 UNIT_PREFIX=""
 chunk() {
     local arm="$1" k="$2" kind="$3" first="$4"; shift 4
-    local result="$DOCS/results/$arm/c$k.json" dir="$P1/arms/$arm/c$k"
+    local result="$DOCS/results/$arm/c$k.json" dir="$RUNS/arms/$arm/c$k"
     if [ -f "$result" ]; then
         say "$UNIT_PREFIX$arm c$k: done"
         return
@@ -398,7 +401,7 @@ for p in $PHASES; do
         pbt)
             protocol_check
             for k in $(seq 0 $(( EVAL_RUNS / 8 - 1 ))); do
-                result="$DOCS/results/pbt/c$k.json" dir="$P1/arms/pbt/c$k"
+                result="$DOCS/results/pbt/c$k.json" dir="$RUNS/arms/pbt/c$k"
                 if [ -f "$result" ]; then say "pbt c$k: done"; continue; fi
                 pending "pbt/c$k" || continue
                 mkdir -p "$(dirname "$result")"
@@ -418,16 +421,16 @@ for p in $PHASES; do
             # Protocol 2 (docs/study/PROTOCOL-2.md) on protocol 1's finished training runs.
             unfinished=""
             for S in 1 2 3; do
-                grep -qs '"finished": true' "$DOCS/train-s$S/state.json" || unfinished+=" train-s$S"
+                finished "$DOCS/train-s$S/state.json" || unfinished+=" train-s$S"
             done
             # A listing names the units all the same: on Slurm they run after the training wave.
             if [ -n "$unfinished" ] && [ -z "$LIST" ]; then
                 say "p2: waits for protocol 1's training runs ($unfinished )"
                 continue
             fi
-            P1_DOCS="$DOCS" P1_RUNS="$P1"
-            DOCS="$STUDY/protocol-2" P1="$OUT/p2" UNIT_PREFIX="p2/"
-            mkdir -p "$DOCS/results" "$P1"
+            P1_DOCS="$DOCS" P1_RUNS="$RUNS"
+            DOCS="$STUDY/protocol-2" RUNS="$OUT/p2" UNIT_PREFIX="p2/"
+            mkdir -p "$DOCS/results" "$RUNS"
             protocol_check
             for k in $(seq 0 $(( P2_RUNS / 8 - 1 ))); do
                 for S in 1 2 3; do
@@ -438,7 +441,7 @@ for p in $PHASES; do
             done
             arm best-fixed 5000 "$P2_RUNS" fixed --set mbpo.fixed_model_train_every=25
             arm mbpo 5000 "$P2_RUNS" fixed
-            DOCS="$P1_DOCS" P1="$P1_RUNS" UNIT_PREFIX=""
+            DOCS="$P1_DOCS" RUNS="$P1_RUNS" UNIT_PREFIX=""
             ;;
         report)
             [ -z "$LIST" ] || continue

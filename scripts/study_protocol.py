@@ -50,7 +50,7 @@ def runs_of(result: dict) -> dict[int, list[float]]:
 
 def load_results(results: Path) -> tuple[dict[str, dict[int, list[float]]], dict[str, dict[int, dict]]]:
     """Each chunk file read once: arm -> seed -> per-epoch returns, and arm -> seed -> the
-    per-hyper-step schedule a controller chose (evaluation results only)."""
+    per-hyper-step schedule a controller chose and how it acted (evaluation results only)."""
     arms: dict[str, dict[int, list[float]]] = {}
     chosen: dict[str, dict[int, dict]] = {}
     for arm_dir in sorted(p for p in results.iterdir() if p.is_dir()):
@@ -60,7 +60,8 @@ def load_results(results: Path) -> tuple[dict[str, dict[int, list[float]]], dict
             runs.update(runs_of(result))
             for run in result.get("controller_runs", []):
                 if run.get("schedule"):
-                    chosen.setdefault(arm_dir.name, {})[run["seed"]] = {**run["schedule"], "returns": run["returns"]}
+                    chosen.setdefault(arm_dir.name, {})[run["seed"]] = {
+                        **run["schedule"], "returns": run["returns"], "acting": result.get("acting")}
         arms[arm_dir.name] = runs
     return arms, chosen
 

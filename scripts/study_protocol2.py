@@ -50,21 +50,14 @@ def clean(value):
     return value
 
 
-def check_acting(results: Path) -> None:
-    """Refuses a controller result filed under the other acting's arm: the whole comparison
-    rests on each file's `acting` being its arm's."""
-    for arm_dir in sorted(p for p in results.iterdir() if p.is_dir() and p.name.split("-")[0] in ACTINGS):
-        for chunk in sorted(arm_dir.glob("c*.json")):
-            acting = json.loads(chunk.read_text()).get("acting")
-            if acting is not None and acting != arm_dir.name.split("-")[0]:
-                raise ValueError(f"{chunk}: acting {acting!r} in arm {arm_dir.name}")
-
-
-def trainings(schedules: dict[int, dict], seeds: list[int]) -> dict[int, float]:
-    """Seed -> model trainings (hyper-steps whose action trained the model) of one arm's runs;
-    a failed run is missing here too."""
-    return {s: float(sum(r["model_trained"])) for s, r in schedules.items()
-            if s in seeds and r["returns"] and p1.finite(r["returns"])}
+def check_acting(sched: dict[str, dict[int, dict]]) -> None:
+    """Refuses a controller run filed under the other acting's arm: the whole comparison rests
+    on each result's `acting` being its arm's."""
+    for arm, runs in sched.items():
+        for seed, run in runs.items():
+            acting = run.get("acting")
+            if arm.split("-")[0] in ACTINGS and acting is not None and acting != arm.split("-")[0]:
+                raise ValueError(f"seed {seed}: acting {acting!r} in arm {arm}")
 
 
 def seed_means(values: dict[str, dict[int, float]], names: list[str], seeds: list[int]) -> dict[int, float]:
@@ -100,10 +93,15 @@ def report(docs: Path, durations: Path | None) -> dict:
     arms, sched = {}, {}
     # Before its first chunk a protocol has no results folder: every arm is missing.
     if results.is_dir():
-        check_acting(results)
         arms, sched = p1.load_results(results)
+        check_acting(sched)
     seeds = EVAL_SEEDS
-    runs_trainings = {a: trainings(sched.get(a, {}), seeds) for a in CONTROLLER_ARMS}
+    # Failed runs are missing from the schedules too.
+    usable = {arm: {s: r for s, r in runs.items() if s in seeds and r["returns"] and p1.finite(r["returns"])}
+              for arm, runs in sched.items()}
+    # Seed -> model trainings (hyper-steps whose action trained the model) of each controller arm.
+    runs_trainings = {a: {s: float(sum(r["model_trained"])) for s, r in usable.get(a, {}).items()}
+                      for a in CONTROLLER_ARMS}
     fixed = {name: p1.finals(arms, name, seeds) for name in FIXED}
     rows = {}
     for name in ARMS:
@@ -152,9 +150,7 @@ def report(docs: Path, durations: Path | None) -> dict:
     if durations and durations.exists():
         summary["hours_by_phase"] = p1.hours_by_phase(durations)
     config = tomllib.loads((docs.parent / "record" / "config.toml").read_text())
-    # Failed runs are missing from the schedules too; an arm without a run has none.
-    usable = {arm: {s: r for s, r in runs.items() if s in seeds and r["returns"] and p1.finite(r["returns"])}
-              for arm, runs in sched.items()}
+    # An arm without a usable run has no schedule.
     summary["schedules"] = p1.schedules({a: r for a, r in usable.items() if r}, config)
     summary = clean(summary)
     (docs / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")

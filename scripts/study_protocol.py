@@ -265,6 +265,45 @@ def schedules(per_arm: dict[str, dict[int, dict]], config: dict) -> dict:
     return out
 
 
+def hyper_rewards(arms: dict, chosen: dict[str, dict[int, dict]], config: dict, baseline: list[float],
+                  seeds: list[int]) -> dict:
+    """What the hyper-MDP's reward (the one PPO maximises) scores each arm's runs on the training
+    horizon, split into its two terms: the epochs' (return - baseline[epoch]) / reward_scale and
+    the model decisions' bonus (+ for skipping, - for training). A fixed arm is scored as if a
+    controller had made its decisions: a hyper-step trains the model where a training falls in it.
+    Exploratory (issue 32, item 6): whether the reward ranks the arms as their returns do."""
+    hyper = config["hyper"]
+    scale, bonus = hyper["reward_scale"], hyper["model_decision_bonus"]
+    steps = config["mbpo"]["n_epochs"] * (config["mbpo"]["epoch_length"] // hyper["hyper_step"])
+    fixed_every = {"mbpo": config["mbpo"]["fixed_model_train_every"], "best-fixed": BEST_FIXED_MODEL_EVERY}
+
+    def return_term(returns: list[float]) -> float:
+        return sum((r - (baseline[e] if e < len(baseline) else baseline[-1])) / scale for e, r in enumerate(returns))
+
+    out = {}
+    for name, runs in arms.items():
+        if name.startswith("long-"):
+            continue
+        terms = []
+        for seed, returns in runs.items():
+            if seed not in seeds or not (returns and finite(returns)):
+                continue
+            if name in fixed_every:
+                share = min(1.0, hyper["hyper_step"] / fixed_every[name])
+                decisions = bonus * steps * (1.0 - 2.0 * share)
+            elif seed in chosen.get(name, {}):
+                trained = chosen[name][seed]["model_trained"]
+                decisions = bonus * (len(trained) - 2.0 * sum(trained))
+            else:
+                continue
+            terms.append((returns[-1], return_term(returns), decisions))
+        if terms:
+            final, r, d = np.array(terms).T
+            out[name] = {"n": len(terms), "final_mean": float(final.mean()), "return_term": float(r.mean()),
+                         "decision_term": float(d.mean()), "total": float((r + d).mean())}
+    return out
+
+
 def protocol_commit(docs: Path, name: str = "PROTOCOL.md") -> str | None:
     """The commit that added the protocol file `name` beside the protocol's folder `docs`."""
     protocol = (docs.parent / name).resolve()
@@ -346,6 +385,8 @@ def report(docs: Path, durations: Path | None) -> dict:
     summary["training"] = training(docs)
     config = tomllib.loads((docs.parent / "record" / "config.toml").read_text())
     summary["schedules"] = schedules(chosen, config)
+    baseline = json.loads((docs.parent / "record" / "baseline.json").read_text())["curve"]
+    summary["hyper_rewards"] = hyper_rewards(arms, chosen, config, baseline, EVAL_SEEDS)
     (docs / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     merge_into_study_summary(docs.parent / "summary.json", summary)
     (docs / "table.md").write_text(table(summary))
@@ -417,6 +458,15 @@ def table(summary: dict) -> str:
                 f"{' '.join(fmt(x, 2) for x in d['real_ratio_per_epoch'])} | "
                 f"{' '.join(fmt(x) for x in d['policy_updates_per_epoch'])} | "
                 f"{rho_text} |")
+        lines.append("")
+    rewards = summary.get("hyper_rewards", {})
+    if rewards:
+        lines += ["### The hyper-MDP's reward of each arm's runs (exploratory; return term + model-decision term)", "",
+                  "| arm | n | final mean | return term | model-decision term | reward |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for name, d in sorted(rewards.items(), key=lambda kv: -kv[1]["total"]):
+            lines.append(f"| {name} | {d['n']} | {fmt(d['final_mean'])} | {fmt(d['return_term'], 2)} | "
+                         f"{fmt(d['decision_term'], 2)} | {fmt(d['total'], 2)} |")
         lines.append("")
     return "\n".join(lines)
 

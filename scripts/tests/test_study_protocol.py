@@ -22,7 +22,10 @@ real_ratio = 0.05
 policy_updates = 20
 [hyper]
 hyper_step = 25
+reward_scale = 300.0
+model_decision_bonus = 0.05
 """
+BASELINE = [-1300.0, -1000.0]
 
 
 def write_chunk(results: Path, arm: str, k: int, data: dict) -> None:
@@ -41,6 +44,7 @@ def docs(tmp_path: Path) -> Path:
     study = tmp_path / "study"
     (study / "record").mkdir(parents=True)
     (study / "record" / "config.toml").write_text(CONFIG)
+    (study / "record" / "baseline.json").write_text(json.dumps({"curve": BASELINE}))
     docs = study / "protocol-1"
     results = docs / "results"
     rng = __import__("numpy").random.default_rng(1)
@@ -101,6 +105,21 @@ def test_schedules_count_the_controllers_model_trainings(docs: Path) -> None:
     assert s1["model_trainings_per_epoch"] == [8.0, 4.0]  # half the seeds train in the second epoch
     assert s1["model_trained_share"][:8] == [1.0] * 8 and s1["model_trained_share"][8] == 0.5
     assert s1["real_ratio_per_epoch"] == pytest.approx([0.1, 0.1])
+
+
+def test_the_hyper_reward_scores_fixed_arms_as_if_a_controller_had_decided(docs: Path) -> None:
+    rewards = sp.report(docs, None)["hyper_rewards"]
+    # 16 hyper-steps: MBPO trains in half of them (no net bonus), the best fixed one in all.
+    assert rewards["mbpo"]["decision_term"] == pytest.approx(0.0)
+    assert rewards["best-fixed"]["decision_term"] == pytest.approx(-0.05 * 16)
+    # autombpo-s1 trains in all 16 on even seeds (-0.8) and in 8 on odd ones (0).
+    assert rewards["autombpo-s1"]["decision_term"] == pytest.approx(-0.4)
+    arms, _ = sp.load_results(docs / "results")
+    returns = [arms["mbpo"][s] for s in sp.EVAL_SEEDS]
+    expected = sum((r[0] + 1300.0) / 300 + (r[1] + 1000.0) / 300 for r in returns) / len(returns)
+    assert rewards["mbpo"]["return_term"] == pytest.approx(expected)
+    assert rewards["mbpo"]["total"] == pytest.approx(rewards["mbpo"]["return_term"])
+    assert "| best-fixed | 32 |" in (docs / "table.md").read_text().split("hyper-MDP's reward")[1]
 
 
 def test_the_drawings_are_svg_with_a_mark_per_run(docs: Path) -> None:

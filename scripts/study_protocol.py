@@ -333,8 +333,9 @@ def fmt(x, digits=1) -> str:
 
 def report(docs: Path, durations: Path | None) -> dict:
     arms, chosen = load_results(docs / "results")
-    pooled_names = [f"autombpo-s{s}" for s in PPO_SEEDS if f"autombpo-s{s}" in arms]
-    long_pooled = [f"long-autombpo-s{s}" for s in PPO_SEEDS if f"long-autombpo-s{s}" in arms]
+    # A PPO seed joins the pooled arm once it has runs (its folder appears when its first chunk starts).
+    pooled_names = [f"autombpo-s{s}" for s in PPO_SEEDS if arms.get(f"autombpo-s{s}")]
+    long_pooled = [f"long-autombpo-s{s}" for s in PPO_SEEDS if arms.get(f"long-autombpo-s{s}")]
     summary = {
         "protocol": "docs/study/PROTOCOL.md",
         "protocol_commit": protocol_commit(docs),

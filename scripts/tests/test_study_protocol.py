@@ -96,6 +96,15 @@ def test_an_unfinished_study_is_not_complete(docs: Path) -> None:
     assert summary["decision"]["complete"] is False
 
 
+def test_a_ppo_seed_whose_first_chunk_is_running_stays_out_of_the_pooled_arm(docs: Path) -> None:
+    for chunk in (docs / "results" / "autombpo-s3").glob("c*.json"):
+        chunk.unlink()
+    summary = sp.report(docs, None)
+    pooled = summary["arms"]["autombpo"]
+    assert pooled["arms"] == ["autombpo-s1", "autombpo-s2"] and pooled["n_seeds"] == 32
+    assert pooled["p_vs_mbpo"] < 1e-6 and summary["decision"]["complete"] is False
+
+
 def test_schedules_count_the_controllers_model_trainings(docs: Path) -> None:
     sched = sp.report(docs, None)["schedules"]
     assert sched["mbpo"]["model_trainings_per_epoch"] == 4 and sched["mbpo"]["model_trained_share"] == 0.5

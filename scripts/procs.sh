@@ -10,11 +10,17 @@ stop_all() {
     pids=()
 }
 
-# wait_for_port PORT TRIES MESSAGE: until 127.0.0.1:PORT accepts, checking every 0.1 s;
-# prints MESSAGE and exits after TRIES checks.
+# port_open PORT: whether 127.0.0.1:PORT accepts a connection.
+port_open() {
+    (exec 3<>"/dev/tcp/127.0.0.1/$1") 2>/dev/null
+}
+
+# wait_for_port PORT TRIES MESSAGE [PID]: until 127.0.0.1:PORT accepts, checking every 0.1 s;
+# prints MESSAGE and exits after TRIES checks, or at once when process PID has exited.
 wait_for_port() {
     for _ in $(seq 1 "$2"); do
-        (exec 3<>"/dev/tcp/127.0.0.1/$1") 2>/dev/null && return 0
+        port_open "$1" && return 0
+        if [ -n "${4:-}" ] && ! kill -0 "$4" 2>/dev/null; then break; fi
         sleep 0.1
     done
     echo "$3" >&2
@@ -32,11 +38,17 @@ local_run() {
     local worker_flags=()
     while [ "$#" -gt 0 ] && [ "$1" != "--" ]; do worker_flags+=("$1"); shift; done
     [ "$#" -gt 0 ] && shift
+    # A port someone else listens on would pass the wait below and join this run's processes
+    # to that router's run.
+    if port_open "$PORT"; then
+        echo "port $PORT is in use (another learner or router on it?): choose a free one for $run" >&2
+        return 1
+    fi
     "$BIN/autombpo-learner" "$@" --run "$run" --zenoh-mode router --listen "$ENDPOINT" \
         >>"$logs/learner-$tag.log" 2>&1 &
     local learner=$!
     pids+=("$learner")
-    wait_for_port "$PORT" 300 "the learner did not open $ENDPOINT (see $logs/learner-$tag.log)"
+    wait_for_port "$PORT" 300 "the learner did not open $ENDPOINT (see $logs/learner-$tag.log)" "$learner"
     # shellcheck disable=SC2086
     "$ROOT/.venv/bin/autombpo-env-server" --connect "$ENDPOINT" --mode client --id "$run-env" ${ENV_SERVER_FLAGS:-} \
         >>"$logs/env-$tag.log" 2>&1 &

@@ -35,6 +35,7 @@
 #                     pbt/cK, p2/ARM/cK); units that share the checkout may run at once on other machines,
 #                     on a built checkout (deploy/slurm/study.sbatch runs one unit an array task)
 #   STUDY_LIST=1      print the phases' units not yet done, one a line, and run nothing
+#   STUDY_PORT        the learner's loopback port (default 7471; a check 7472, reeval 7473)
 #   STUDY_SLOTS       hyper-episodes at once (default 2), each on one libtorch thread: a run's
 #                     returns are then the same bits on any number of slots (on two threads a
 #                     slot's matrix products sum in another order, and the returns drift apart
@@ -58,6 +59,8 @@ if [ -n "$CHECK" ]; then
     PRESET=smoke EVAL_RUNS=8 LONG_RUNS=8 P2_RUNS=8 STUDY="$CHECK/study" OUT="$CHECK/study-results"
     : "${STUDY_PORT:=7472}"   # beside a study on 7471
 fi
+# make study-eval runs beside a study (7471) and a check (7472).
+case " $PHASES " in *" reeval "*) : "${STUDY_PORT:=7473}" ;; esac
 GRID_SEEDS="${STUDY_GRID_SEEDS:-3}"
 SLOTS="${STUDY_SLOTS:-2}"
 PORT="${STUDY_PORT:-7471}"

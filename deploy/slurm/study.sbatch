@@ -36,6 +36,7 @@ case "$unit" in
     train-*) phase=train ;;
     long-*) phase=long ;;
     pbt/*) phase=pbt ;;
+    p2/*) phase=p2 ;;
     *) phase=arms ;;
 esac
 echo "study[$SLURM_JOB_ID]: $unit ($phase) on $(hostname -s)"

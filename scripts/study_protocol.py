@@ -265,8 +265,8 @@ def schedules(per_arm: dict[str, dict[int, dict]], config: dict) -> dict:
     return out
 
 
-def hyper_rewards(arms: dict, chosen: dict[str, dict[int, dict]], config: dict, baseline: list[float],
-                  seeds: list[int]) -> dict:
+def hyper_rewards(arms: dict, chosen: dict[str, dict[int, dict]], sched: dict, config: dict,
+                  baseline: list[float], seeds: list[int]) -> dict:
     """What the hyper-MDP's reward (the one PPO maximises) scores each arm's runs on the training
     horizon, split into its two terms: the epochs' (return - baseline[epoch]) / reward_scale and
     the model decisions' bonus (+ for skipping, - for training). A fixed arm is scored as if a
@@ -275,7 +275,8 @@ def hyper_rewards(arms: dict, chosen: dict[str, dict[int, dict]], config: dict, 
     hyper = config["hyper"]
     scale, bonus = hyper["reward_scale"], hyper["model_decision_bonus"]
     steps = config["mbpo"]["n_epochs"] * (config["mbpo"]["epoch_length"] // hyper["hyper_step"])
-    fixed_every = {"mbpo": config["mbpo"]["fixed_model_train_every"], "best-fixed": BEST_FIXED_MODEL_EVERY}
+    # The fixed arms' schedules (those without runs of their own) in `schedules`' terms.
+    fixed_share = {name: d["model_trained_share"] for name, d in sched.items() if "n" not in d}
 
     def return_term(returns: list[float]) -> float:
         return sum((r - (baseline[e] if e < len(baseline) else baseline[-1])) / scale for e, r in enumerate(returns))
@@ -288,9 +289,8 @@ def hyper_rewards(arms: dict, chosen: dict[str, dict[int, dict]], config: dict, 
         for seed, returns in runs.items():
             if seed not in seeds or not (returns and finite(returns)):
                 continue
-            if name in fixed_every:
-                share = min(1.0, hyper["hyper_step"] / fixed_every[name])
-                decisions = bonus * steps * (1.0 - 2.0 * share)
+            if name in fixed_share:
+                decisions = bonus * steps * (1.0 - 2.0 * fixed_share[name])
             elif seed in chosen.get(name, {}):
                 trained = chosen[name][seed]["model_trained"]
                 decisions = bonus * (len(trained) - 2.0 * sum(trained))
@@ -387,7 +387,7 @@ def report(docs: Path, durations: Path | None) -> dict:
     config = tomllib.loads((docs.parent / "record" / "config.toml").read_text())
     summary["schedules"] = schedules(chosen, config)
     baseline = json.loads((docs.parent / "record" / "baseline.json").read_text())["curve"]
-    summary["hyper_rewards"] = hyper_rewards(arms, chosen, config, baseline, EVAL_SEEDS)
+    summary["hyper_rewards"] = hyper_rewards(arms, chosen, summary["schedules"], config, baseline, EVAL_SEEDS)
     (docs / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     merge_into_study_summary(docs.parent / "summary.json", summary)
     (docs / "table.md").write_text(table(summary))

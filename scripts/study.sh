@@ -23,7 +23,13 @@
 #   report    the protocols' tables, tests and plots (scripts/study_protocol.py,
 #             scripts/study_protocol2.py) into docs/study/
 #   reeval    make study-eval: the shipped controllers on the protocol's seeds again, compared
-#             bit for bit with the committed results (STUDY_REEVAL_ARMS, STUDY_REEVAL_CHUNKS)
+#             bit for bit with the committed results (STUDY_REEVAL_ARMS, STUDY_REEVAL_CHUNKS);
+#             it fails where the machine that made a result gives other bits. On another machine
+#             the bits differ (CPU-dispatched kernels), and it compares the returns instead
+#
+# Every landed result and training run is tagged with the machine that made it: a line UNIT
+# <tab> ID in docs/study/protocol-N/machines.tsv, ID described in docs/study/machines/ID.json
+# (scripts/study_reeval.py).
 #
 #   STUDY_PHASES      phases to run (default: "grid baseline train arms ror long pbt p2 report")
 #   STUDY_CHECK=DIR   the whole pipeline at smoke scale into DIR, not the protocol: preset smoke,
@@ -128,6 +134,10 @@ if ! split || [ ! -f "$RECORD/config.toml" ]; then
     cp "$RESOLVED" "$RECORD/.config.toml.$$" && mv "$RECORD/.config.toml.$$" "$RECORD/config.toml"
 fi
 split || cp "$RESOLVED" "$OUT/config.toml"
+MACHINE=""
+[ -n "$LIST" ] || MACHINE="$(python3 "$ROOT/scripts/study_reeval.py" machine "$STUDY/machines")"
+# landed UNIT: tag UNIT's result (or training run) in DOCS with this machine.
+landed() { printf '%s\t%s\n' "$1" "$MACHINE" >>"$DOCS/machines.tsv"; }
 rm -f "$RESOLVED"
 for file in "$RECORD"/*.json; do
     [ -e "$file" ] || continue
@@ -293,6 +303,7 @@ train_run() {
         kit_save "$dir" "$kit"
         return
     fi
+    landed "$name"
     kit_follow "$dir" "$kit" &
     local follower=$!
     if [ -f "$dir/state.json" ]; then
@@ -344,6 +355,7 @@ chunk() {
             ;;
     esac
     cp "$dir/result.json" "$result"
+    landed "$arm/c$k"
 }
 
 # arm ARM FIRST_SEED N KIND [ARGS...]: N seeds from FIRST_SEED in chunks of 8.
@@ -418,6 +430,7 @@ for p in $PHASES; do
                         --run-dir "$dir" --set mbpo.checkpoint_every=1
                 fi
                 cp "$dir/pbt.json" "$result"
+                landed "pbt/c$k"
             done
             ;;
         p2)
@@ -459,6 +472,7 @@ for p in $PHASES; do
         reeval)
             [ -z "$LIST" ] || continue
             protocol_check
+            elsewhere=0
             for name in ${STUDY_REEVAL_ARMS:-autombpo-s1 autombpo-s2 autombpo-s3}; do
                 ckpt="$DOCS/train-${name#autombpo-}/checkpoints/best.ot"
                 case "$name" in untrained-*) ckpt="$DOCS/train-${name#untrained-}/checkpoints/initial.ot" ;; esac
@@ -468,10 +482,22 @@ for p in $PHASES; do
                     rm -rf "$dir"
                     phase reeval eval --preset "$PRESET" --controller "$ckpt" --controller-only \
                         --seeds "$(seeds $(( 3000 + 8 * k )) 8)" --run-dir "$dir" --baseline "$BASELINE"
-                    python3 "$ROOT/scripts/study_protocol.py" --same "$committed" "$dir/eval.json"
-                    say "reeval $name c$k: the same returns, bit for bit"
+                    made="$(python3 "$ROOT/scripts/study_reeval.py" made-on "$DOCS" "$name/c$k")"
+                    if python3 "$ROOT/scripts/study_reeval.py" same "$committed" "$dir/eval.json"; then
+                        say "reeval $name c$k: the same returns, bit for bit"
+                    elif [ "$made" = "$MACHINE" ]; then
+                        say "reeval $name c$k: other returns on the machine that made them ($MACHINE): not reproducible"
+                        exit 1
+                    else
+                        say "reeval $name c$k: other bits: made on ${made:-a machine not recorded}, re-evaluated on $MACHINE"
+                        elsewhere=1
+                    fi
                 done
             done
+            if [ "$elsewhere" = 1 ]; then
+                say "reeval: results made on another machine, compared (Welch and paired by seed; $OUT/reeval/compare.json):"
+                python3 "$ROOT/scripts/study_reeval.py" compare "$DOCS" "$OUT/reeval"
+            fi
             ;;
         *) echo "study: unknown phase $p (grid baseline train arms ror long pbt p2 report reeval)" >&2; exit 1 ;;
     esac

@@ -2,7 +2,6 @@
 results that `make study` commits into docs/study/protocol-1/results/ARM/cK.json.
 
     python3 scripts/study_protocol.py docs/study/protocol-1 [--durations study-results/durations.tsv]
-    python3 scripts/study_protocol.py --same COMMITTED.json NEW.json   # make study-eval's check
     python3 scripts/study_protocol.py --episodes RUN_DIR KIT/episodes.jsonl  # a training kit's returns
 
 Writes docs/study/protocol-1/summary.json, table.md, finals.svg and schedules.svg, and the
@@ -566,25 +565,12 @@ def schedules_svg(sched: dict) -> str:
     return svg(width, height, body)
 
 
-def same(committed: Path, new: Path) -> None:
-    """Exit 1 unless the two results hold the same seeds with bit-identical returns."""
-    a, b = runs_of(json.loads(committed.read_text())), runs_of(json.loads(new.read_text()))
-    if a != b:
-        diff = sorted(s for s in set(a) | set(b) if a.get(s) != b.get(s))
-        print(f"{new}: returns differ from {committed} on seeds {diff}", file=sys.stderr)
-        sys.exit(1)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("docs", nargs="?", type=Path)
     parser.add_argument("--durations", type=Path)
-    parser.add_argument("--same", nargs=2, type=Path, metavar=("COMMITTED", "NEW"))
     parser.add_argument("--episodes", nargs=2, type=Path, metavar=("RUN_DIR", "OUT"))
     args = parser.parse_args()
-    if args.same:
-        same(*args.same)
-        return
     if args.episodes:
         training_episodes(*args.episodes)
         return

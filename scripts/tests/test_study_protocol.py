@@ -173,12 +173,3 @@ def test_a_training_kit_reports_stage_means_and_final_means(tmp_path: Path) -> N
     assert run["best_stage"] == 1 and run["learner_seed"] == 10000
     assert run["stages"][0]["final_mean"] is None  # episode 0's returns are not in the kit
     assert run["stages"][1]["final_mean"] == -250.0
-
-
-def test_same_refuses_returns_that_differ_in_one_bit(tmp_path: Path) -> None:
-    a, b = tmp_path / "a.json", tmp_path / "b.json"
-    a.write_text(json.dumps({"controller_runs": [{"seed": 1, "returns": [-100.0, -50.0]}]}))
-    b.write_text(json.dumps({"controller_runs": [{"seed": 1, "returns": [-100.0, -50.00000000000001]}]}))
-    sp.same(a, a)
-    with pytest.raises(SystemExit):
-        sp.same(a, b)

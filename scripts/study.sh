@@ -472,8 +472,8 @@ for p in $PHASES; do
         reeval)
             [ -z "$LIST" ] || continue
             protocol_check
-            elsewhere=0
-            for name in ${STUDY_REEVAL_ARMS:-autombpo-s1 autombpo-s2 autombpo-s3}; do
+            elsewhere=0 reeval_arms="${STUDY_REEVAL_ARMS:-autombpo-s1 autombpo-s2 autombpo-s3}"
+            for name in $reeval_arms; do
                 ckpt="$DOCS/train-${name#autombpo-}/checkpoints/best.ot"
                 case "$name" in untrained-*) ckpt="$DOCS/train-${name#untrained-}/checkpoints/initial.ot" ;; esac
                 for k in ${STUDY_REEVAL_CHUNKS:-$(seq 0 $(( EVAL_RUNS / 8 - 1 )))}; do
@@ -496,7 +496,8 @@ for p in $PHASES; do
             done
             if [ "$elsewhere" = 1 ]; then
                 say "reeval: results made on another machine, compared (Welch and paired by seed; $OUT/reeval/compare.json):"
-                python3 "$ROOT/scripts/study_reeval.py" compare "$DOCS" "$OUT/reeval"
+                # shellcheck disable=SC2086
+                python3 "$ROOT/scripts/study_reeval.py" compare "$DOCS" "$OUT/reeval" $reeval_arms
             fi
             ;;
         *) echo "study: unknown phase $p (grid baseline train arms ror long pbt p2 report reeval)" >&2; exit 1 ;;

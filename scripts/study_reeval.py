@@ -4,7 +4,7 @@ the study was made on.
     python3 scripts/study_reeval.py machine FOLDER            # this machine's id, described in FOLDER/ID.json
     python3 scripts/study_reeval.py made-on DOCS UNIT         # the machine DOCS/machines.tsv names for UNIT
     python3 scripts/study_reeval.py same COMMITTED.json NEW.json
-    python3 scripts/study_reeval.py compare DOCS REEVAL_DIR   # committed against re-evaluated, per arm
+    python3 scripts/study_reeval.py compare DOCS REEVAL_DIR [ARM...]   # committed against re-evaluated
 
 An evaluation's returns are the same bits on one machine whatever the slots and order, but not
 on another CPU: libtorch, MKL and numpy pick their kernels by the instructions the CPU has, and
@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import platform
 import sys
@@ -119,11 +120,12 @@ def same(committed: Path, new: Path) -> bool:
     return True
 
 
-def compare(docs: Path, reeval: Path) -> dict:
-    """Per re-evaluated arm: the committed and the re-evaluated final returns on the same seeds,
-    described, and tested (Welch, paired by seed, Mann-Whitney)."""
+def compare(docs: Path, reeval: Path, arms: list[str] | None = None) -> dict:
+    """Per re-evaluated arm (those named, else every one in REEVAL): the committed and the
+    re-evaluated final returns on the same seeds, described, and tested (Welch, paired by seed,
+    Mann-Whitney; a test of identical samples gives None)."""
     out = {}
-    for arm_dir in sorted(p for p in reeval.iterdir() if p.is_dir()):
+    for arm_dir in sorted(p for p in reeval.iterdir() if p.is_dir() and (not arms or p.name in arms)):
         new, old = {}, {}
         for chunk in sorted(arm_dir.glob("c*/eval.json")):
             committed = docs / "results" / arm_dir.name / f"{chunk.parent.name}.json"
@@ -139,7 +141,8 @@ def compare(docs: Path, reeval: Path) -> dict:
             "identical": identical,
             "committed": describe(old, seeds),
             "reevaluated": describe(new, seeds),
-            "tests": tests({s: new[s][-1] for s in seeds}, {s: old[s][-1] for s in seeds}),
+            "tests": {k: None if isinstance(v, float) and math.isnan(v) else v
+                      for k, v in tests({s: new[s][-1] for s in seeds}, {s: old[s][-1] for s in seeds}).items()},
         }
     return out
 
@@ -175,6 +178,7 @@ def main() -> None:
     p = sub.add_parser("compare")
     p.add_argument("docs", type=Path)
     p.add_argument("reeval", type=Path)
+    p.add_argument("arms", nargs="*")
     args = parser.parse_args()
     if args.command == "machine":
         print(machine(args.folder))
@@ -183,7 +187,7 @@ def main() -> None:
     elif args.command == "same":
         sys.exit(0 if same(args.committed, args.new) else 1)
     else:
-        result = compare(args.docs, args.reeval)
+        result = compare(args.docs, args.reeval, args.arms)
         (args.reeval / "compare.json").write_text(json.dumps(result, indent=1) + "\n")
         print(compare_table(result))
 

@@ -81,3 +81,16 @@ def test_compare_pairs_committed_and_reevaluated_runs_by_seed(tmp_path: Path) ->
     assert d["reevaluated"]["final_mean"] == sum(again[s][-1] for s in range(8)) / 8
     assert d["tests"]["paired_n"] == 8 and d["tests"]["mean_difference"] < 0
     assert "| autombpo-s1 | 8 | 3 |" in sr.compare_table(result)
+    assert list(sr.compare(docs, reeval, ["autombpo-s2"])) == []
+
+
+def test_compare_of_identical_returns_has_no_paired_p(tmp_path: Path) -> None:
+    docs, reeval = tmp_path / "docs", tmp_path / "reeval"
+    runs = eval_result({s: [-1000.0, -200.0 - s] for s in range(8)})
+    (docs / "results" / "mbpo").mkdir(parents=True)
+    (docs / "results" / "mbpo" / "c0.json").write_text(json.dumps(runs))
+    (reeval / "mbpo" / "c0").mkdir(parents=True)
+    (reeval / "mbpo" / "c0" / "eval.json").write_text(json.dumps(runs))
+    d = sr.compare(docs, reeval)["mbpo"]
+    assert d["identical"] == 8 and d["tests"]["paired_p"] is None
+    assert json.loads(json.dumps(d, allow_nan=False)) == d

@@ -326,6 +326,26 @@ def hours_by_phase(durations: Path) -> dict[str, float]:
     return {k: round(v / 3600, 3) for k, v in sorted(seconds.items())}
 
 
+def machine_tags(docs: Path) -> dict[str, str]:
+    """Unit -> the machine that made its result (DOCS/machines.tsv; a unit's last line counts)."""
+    path = docs / "machines.tsv"
+    tags = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            unit, _, ident = line.partition("\t")
+            tags[unit] = ident
+    return tags
+
+
+def machines_by_chunk(docs: Path) -> dict[str, dict[str, str | None]]:
+    """Arm -> chunk -> the machine that made it (None where none was recorded)."""
+    tags = machine_tags(docs)
+    out: dict[str, dict[str, str | None]] = {}
+    for chunk in sorted((docs / "results").glob("*/c*.json")):
+        out.setdefault(chunk.parent.name, {})[chunk.stem] = tags.get(f"{chunk.parent.name}/{chunk.stem}")
+    return out
+
+
 def fmt(x, digits=1) -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
@@ -383,6 +403,7 @@ def report(docs: Path, durations: Path | None) -> dict:
     if durations and durations.exists():
         summary["hours_by_phase"] = hours_by_phase(durations)
     summary["training"] = training(docs)
+    summary["machines"] = machines_by_chunk(docs)
     config = tomllib.loads((docs.parent / "record" / "config.toml").read_text())
     summary["schedules"] = schedules(chosen, config)
     baseline = json.loads((docs.parent / "record" / "baseline.json").read_text())["curve"]
@@ -458,6 +479,17 @@ def table(summary: dict) -> str:
                 f"{' '.join(fmt(x, 2) for x in d['real_ratio_per_epoch'])} | "
                 f"{' '.join(fmt(x) for x in d['policy_updates_per_epoch'])} | "
                 f"{rho_text} |")
+        lines.append("")
+    machines = summary.get("machines", {})
+    if machines:
+        lines += ["### Which machine made each arm's chunks (machines.tsv; docs/study/machines/ID.json)", "",
+                  "| arm | chunks by machine |", "| --- | --- |"]
+        for name, chunks in machines.items():
+            by: dict[str, list[str]] = {}
+            for chunk, ident in chunks.items():
+                by.setdefault(ident or "not recorded", []).append(chunk)
+            groups = [f"{ident}: {' '.join(names)}" for ident, names in by.items()]
+            lines.append(f"| {name} | {'; '.join(groups)} |")
         lines.append("")
     rewards = summary.get("hyper_rewards", {})
     if rewards:

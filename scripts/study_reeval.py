@@ -27,7 +27,7 @@ from importlib import metadata
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from study_protocol import describe, runs_of, tests  # noqa: E402
+from study_protocol import describe, machine_tags, runs_of, tests  # noqa: E402
 
 # The instruction sets that the numeric libraries here dispatch on.
 ISA_FLAGS = (
@@ -99,15 +99,8 @@ def machine(folder: Path, description: dict | None = None) -> str:
 
 
 def made_on(docs: Path, unit: str) -> str | None:
-    """The machine that made UNIT's committed result (the last line naming it), if recorded."""
-    path = docs / "machines.tsv"
-    found = None
-    if path.exists():
-        for line in path.read_text().splitlines():
-            name, _, ident = line.partition("\t")
-            if name == unit:
-                found = ident
-    return found
+    """The machine that made UNIT's committed result, if recorded."""
+    return machine_tags(docs).get(unit)
 
 
 def same(committed: Path, new: Path) -> bool:

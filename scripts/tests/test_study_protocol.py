@@ -173,3 +173,11 @@ def test_a_training_kit_reports_stage_means_and_final_means(tmp_path: Path) -> N
     assert run["best_stage"] == 1 and run["learner_seed"] == 10000
     assert run["stages"][0]["final_mean"] is None  # episode 0's returns are not in the kit
     assert run["stages"][1]["final_mean"] == -250.0
+
+
+def test_each_chunk_names_the_machine_that_made_it_or_none(docs: Path) -> None:
+    (docs / "machines.tsv").write_text("mbpo/c0\taaa\nmbpo/c1\taaa\nmbpo/c0\tbbb\ntrain-s1\tccc\n")
+    summary = sp.report(docs, None)
+    assert summary["machines"]["mbpo"] == {"c0": "bbb", "c1": "aaa", "c2": None, "c3": None}
+    assert set(summary["machines"]["autombpo-s1"].values()) == {None}
+    assert "| mbpo | bbb: c0; aaa: c1; not recorded: c2 c3 |" in (docs / "table.md").read_text()

@@ -529,8 +529,13 @@ for arm, key in (("mbpo", "runs"), ("autombpo-s1", "controller_runs")):
     returns = runs if key == "runs" else [r["returns"] for r in runs]
     assert sorted(seeds) == list(range(3000, 3008)), f"{arm}: seeds {seeds}"
     assert all(r and all(math.isfinite(x) for x in r) for r in returns), f"{arm}: returns {returns}"
+# Each unit that ran names the machine that ran it, and that machine is described.
+tags = dict(line.split("\t") for line in (docs / "machines.tsv").read_text().splitlines())
+assert set(tags) == {"train-s1", "mbpo/c0", "autombpo-s1/c0"}, f"machines.tsv: {tags}"
+for ident in tags.values():
+    assert json.loads((docs.parent / "machines" / f"{ident}.json").read_text())["cpu"], ident
 PY
-    say "study: 3 waves, 4 units on the cluster's nodes, their results in the shared dir"
+    say "study: 3 waves, 4 units on the cluster's nodes, their results and machines in the shared dir"
 }
 
 started=$(date +%s)

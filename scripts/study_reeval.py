@@ -7,9 +7,9 @@ the study was made on.
     python3 scripts/study_reeval.py compare DOCS REEVAL_DIR [ARM...]   # committed against re-evaluated
 
 An evaluation's returns are the same bits on one machine whatever the slots and order, but not
-on another CPU: libtorch, MKL and numpy pick their kernels by the instructions the CPU has, and
-a last-bit difference in one SAC update grows into another run within an epoch
-(docs/study/protocol-1/RUNS.md). So every landed result is tagged with the id of the machine
+on another CPU (docs/study/protocol-1/RUNS.md): libtorch and MKL pick their kernels by the
+instructions the CPU has, and a last-bit difference early in a run grows into another run within
+an epoch. So every landed result is tagged with the id of the machine
 that made it (DOCS/machines.tsv), `same` is the check where the ids agree, and `compare` says
 how far re-evaluated returns from another machine are from the committed ones.
 """

@@ -371,7 +371,8 @@ def report(docs: Path, durations: Path | None) -> dict:
     ):
         mbpo = finals(arms, f"{prefix}mbpo", seeds)
         best_fixed = finals(arms, f"{prefix}best-fixed", seeds)
-        names = [a for a in arms if a.startswith(prefix) and (prefix or not a.startswith("long-"))]
+        # An arm joins the table once it has runs (its folder appears when its first chunk starts).
+        names = [a for a in arms if arms[a] and a.startswith(prefix) and (prefix or not a.startswith("long-"))]
         rows = {}
         for name in names:
             d = describe(arms[name], seeds)

@@ -103,6 +103,7 @@ def test_a_ppo_seed_whose_first_chunk_is_running_stays_out_of_the_pooled_arm(doc
     pooled = summary["arms"]["autombpo"]
     assert pooled["arms"] == ["autombpo-s1", "autombpo-s2"] and pooled["n_seeds"] == 32
     assert pooled["p_vs_mbpo"] < 1e-6 and summary["decision"]["complete"] is False
+    assert "autombpo-s3" not in summary["arms"]
 
 
 def test_schedules_count_the_controllers_model_trainings(docs: Path) -> None:

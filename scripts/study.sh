@@ -482,10 +482,12 @@ for p in $PHASES; do
                     rm -rf "$dir"
                     phase reeval eval --preset "$PRESET" --controller "$ckpt" --controller-only \
                         --seeds "$(seeds $(( 3000 + 8 * k )) 8)" --run-dir "$dir" --baseline "$BASELINE"
-                    made="$(python3 "$ROOT/scripts/study_reeval.py" made-on "$DOCS" "$name/c$k")"
                     if python3 "$ROOT/scripts/study_reeval.py" same "$committed" "$dir/eval.json"; then
                         say "reeval $name c$k: the same returns, bit for bit"
-                    elif [ "$made" = "$MACHINE" ]; then
+                        continue
+                    fi
+                    made="$(python3 "$ROOT/scripts/study_reeval.py" made-on "$DOCS" "$name/c$k")"
+                    if [ "$made" = "$MACHINE" ]; then
                         say "reeval $name c$k: other returns on the machine that made them ($MACHINE): not reproducible"
                         exit 1
                     else

@@ -27,7 +27,7 @@ from importlib import metadata
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from study_protocol import describe, machine_tags, runs_of, tests  # noqa: E402
+from study_protocol import describe, fmt, machine_tags, runs_of, tests  # noqa: E402
 
 # The instruction sets that the numeric libraries here dispatch on.
 ISA_FLAGS = (
@@ -141,11 +141,7 @@ def compare(docs: Path, reeval: Path, arms: list[str] | None = None) -> dict:
 
 
 def interval(d: dict) -> str:
-    return f"{d['final_mean']:.1f} ± {d['final_ci95']:.1f}" if d.get("final_ci95") is not None else "—"
-
-
-def p_value(t: dict, key: str) -> str:
-    return f"{t[key]:.3f}" if t.get(key) is not None else "—"
+    return f"{fmt(d.get('final_mean'))} ± {fmt(d.get('final_ci95'))}" if d.get("final_ci95") is not None else "—"
 
 
 def compare_table(result: dict) -> str:
@@ -154,7 +150,7 @@ def compare_table(result: dict) -> str:
     for arm, d in result.items():
         t = d["tests"]
         lines.append(f"| {arm} | {d['seeds']} | {d['identical']} | {interval(d['committed'])} | "
-                     f"{interval(d['reevaluated'])} | {p_value(t, 'welch_p')} | {p_value(t, 'paired_p')} |")
+                     f"{interval(d['reevaluated'])} | {fmt(t.get('welch_p'), 3)} | {fmt(t.get('paired_p'), 3)} |")
     return "\n".join(lines)
 
 

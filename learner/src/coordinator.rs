@@ -320,6 +320,23 @@ impl Coordinator {
         }
     }
 
+    /// Re-queues what the worker slot `worker` (`<process>/<slot>`) still holds. A slot runs one
+    /// episode at a time, so a slot that asks for another has given up the one it held (the
+    /// episode failed on the worker, or the reply to its last assign query never reached it);
+    /// without this the episode would wait for the worker to leave, and its stage with it.
+    pub fn release_slot(&mut self, worker: &str) -> Vec<u64> {
+        let held: Vec<u64> = self
+            .slots
+            .iter()
+            .filter(|(_, s)| matches!(s, Slot::Running { worker: w, .. } if w == worker))
+            .map(|(e, _)| *e)
+            .collect();
+        for episode in &held {
+            self.slots.insert(*episode, Slot::Pending);
+        }
+        held
+    }
+
     /// Hands the episodes of a vanished worker to others.
     pub fn worker_lost(&mut self, worker: &str) -> Vec<u64> {
         let lost: Vec<u64> = self
@@ -434,6 +451,26 @@ mod tests {
         c.begin_stage(2);
         assert!(c.is_finished());
         assert_eq!(c.assign("w1/0"), AssignReply::Finished);
+    }
+
+    #[test]
+    fn a_slot_that_asks_again_gives_up_its_episode_and_it_runs_again() {
+        let mut c = coordinator();
+        let given_up = take(&mut c, "w1/0");
+        let kept = take(&mut c, "w2/0");
+        assert_eq!(c.release_slot("w2/1"), Vec::<u64>::new(), "another slot of w2 holds nothing");
+        assert_eq!(c.release_slot("w1/0"), vec![given_up.episode]);
+        assert_eq!(c.counts(), (1, 1, 0));
+        let again = take(&mut c, "w3/0");
+        assert_eq!(again.episode, given_up.episode);
+        assert_ne!(again.attempt, given_up.attempt);
+        // The first attempt still counts if it arrives after all; the slot that kept its episode
+        // submits as usual.
+        for t in [finished(&given_up, true), finished(&kept, true)] {
+            assert_eq!(c.verdict(&t), Verdict::Count);
+            c.record(t, Verdict::Count);
+        }
+        assert!(c.stage_complete());
     }
 
     #[test]

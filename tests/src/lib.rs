@@ -109,7 +109,8 @@ pub fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
-/// A scratch directory removed on drop.
+/// A scratch directory removed on drop; when a test fails, the tails of its process logs are
+/// printed first (CI shows only the test's output, and the logs go with the directory).
 pub struct TempDir(pub PathBuf);
 
 impl TempDir {
@@ -124,9 +125,35 @@ impl TempDir {
     }
 }
 
+/// How many of a log's last lines a failing test prints.
+const FAILED_LOG_TAIL: usize = 30;
+
 impl Drop for TempDir {
     fn drop(&mut self) {
+        if std::thread::panicking() {
+            print_log_tails(&self.0);
+        }
         let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn print_log_tails(dir: &Path) {
+    let mut logs: Vec<PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|entry| entry.path())
+        .filter(|path| path.extension().is_some_and(|ext| ext == "log"))
+        .collect();
+    logs.sort();
+    for log in logs {
+        let text = plain(&std::fs::read_to_string(&log).unwrap_or_default());
+        let lines: Vec<&str> = text.lines().collect();
+        let tail = &lines[lines.len().saturating_sub(FAILED_LOG_TAIL)..];
+        eprintln!("==== {} (last {} of {} lines)", log.display(), tail.len(), lines.len());
+        for line in tail {
+            eprintln!("{line}");
+        }
     }
 }
 

@@ -1,6 +1,6 @@
-//! Faults during smoke runs, each checked at the end: a worker killed with -9,
-//! the run dir's disk full, and the network between a worker and the router
-//! cut for longer than the Zenoh lease.
+//! Faults during smoke runs, each checked at the end: a worker killed with -9, an episode
+//! that fails on a live worker, the run dir's disk full, and the network between a worker and
+//! the router cut for longer than the Zenoh lease.
 
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
@@ -46,6 +46,48 @@ fn a_killed_worker_s_episode_is_reassigned_and_the_stage_completes() {
     finish(&mut rescuer, secs(300));
     finish(&mut l, secs(60));
     assert!(l.log_text().contains("worker left; its episodes go back to the queue"));
+    assert_one_stage_counted_once(&run_dir);
+}
+
+#[test]
+fn an_episode_that_fails_on_its_worker_runs_again_and_the_stage_completes() {
+    // The only env server has room for the training env but not for the eval envs beside it,
+    // so every episode fails on the worker (after its one-second reconnect window), which stays
+    // alive and asks again; once a server with room appears, the episodes run.
+    let logs = TempDir::new("failed-episode");
+    let hub = router();
+    let cramped = ["--connect", &hub.endpoint, "--mode", "client", "--id", "envCramped", "--max-envs", "1"];
+    let _cramped = Proc::spawn("envCramped", &env_server_bin(), &args(&cramped), logs.path());
+    wait_for_env_server(&hub.session, "envCramped", secs(60));
+    let run_dir = logs.path().join("run");
+    let mut l = smoke_learner(logs.path(), &run_dir, &hub.endpoint, "fe");
+    let w_args = [
+        "--run",
+        "fe",
+        "--id",
+        "wfail",
+        "--connect",
+        &hub.endpoint,
+        "--zenoh-mode",
+        "client",
+        "--threads",
+        "1",
+        "--slots",
+        "1",
+        "--reconnect-secs",
+        "1",
+    ];
+    let mut w = Proc::spawn("wfail", &bin("autombpo-worker"), &args(&w_args), logs.path());
+    wait_until(secs(120), "an episode failed on the worker", || w.log_text().contains("episode failed"));
+    let _roomy = spawn_env_server("envRoomy", &hub.endpoint, logs.path());
+    finish(&mut w, secs(300));
+    finish(&mut l, secs(60));
+    assert!(w.exited().is_some_and(|s| s.success()), "the worker stayed up through its failed episodes");
+    assert!(
+        l.log_text().contains("a worker slot asked again without submitting; its episodes run again"),
+        "{}",
+        l.log_text()
+    );
     assert_one_stage_counted_once(&run_dir);
 }
 

@@ -237,6 +237,9 @@ impl EnvClient {
     }
 }
 
+/// How many servers an eval set tries after the one it was being made on was lost.
+const PLACE_TRIES: usize = 3;
+
 /// Making an env (PyBullet loads meshes) may take longer than a step.
 const MAKE_TIMEOUT: Duration = Duration::from_secs(30);
 
@@ -376,27 +379,43 @@ impl RemoteEnvSet {
     pub fn make(client: Arc<EnvClient>, name: &str, n: usize, spec: &EnvSpec) -> Result<Self> {
         let mut set =
             Self { client, name: name.into(), spec: spec.clone(), n: n.max(1), server: None, handles: vec![] };
-        set.place(&[])?;
+        set.place()?;
         Ok(set)
     }
 
-    fn place(&mut self, avoid: &[String]) -> Result<()> {
+    /// Places the envs on a live server; on another one when the server chosen is lost while
+    /// they are made (it died between answering its status and the makes), so that costs a
+    /// placement, not the episode.
+    fn place(&mut self) -> Result<()> {
         self.release();
-        let server = self.client.wait_for_server(avoid)?;
+        let mut lost = Vec::new();
+        loop {
+            let server = self.client.wait_for_server(&lost)?;
+            match self.place_on(&server) {
+                Err(Error::EnvLost(why)) if lost.len() < PLACE_TRIES => {
+                    warn!(env = %self.name, server, why, "eval envs lost while being made; placing them anew");
+                    lost.push(server);
+                }
+                placed => return placed,
+            }
+        }
+    }
+
+    fn place_on(&mut self, server: &str) -> Result<()> {
         let mut handles = Vec::with_capacity(self.n);
         for _ in 0..self.n {
-            match self.client.make_on(&server, &self.name, None) {
+            match self.client.make_on(server, &self.name, None) {
                 Ok((handle, spec, _)) if spec == self.spec => handles.push(handle),
                 Ok(_) => return Err(Error::Env(format!("{server} serves {} with another spec", self.name))),
                 Err(e) => {
                     for h in handles {
-                        self.client.close(&server, h);
+                        self.client.close(server, h);
                     }
                     return Err(e);
                 }
             }
         }
-        self.server = Some(server);
+        self.server = Some(server.to_string());
         self.handles = handles;
         Ok(())
     }
@@ -432,7 +451,7 @@ impl EnvSet for RemoteEnvSet {
     /// Places the envs again first if they were lost, then resets them all.
     fn reset_all(&mut self, seed: Option<u64>) -> Result<Vec<Vec<f32>>> {
         if self.server.is_none() {
-            self.place(&[])?;
+            self.place()?;
             self.client.failovers.fetch_add(1, Ordering::Relaxed);
         }
         let ids: Vec<usize> = (0..self.n).collect();

@@ -15,8 +15,10 @@ use zenoh::Wait;
 /// Why a query produced no usable reply.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum QueryError {
-    #[error("no reply on {key} within {timeout:?}")]
-    NoReply { key: String, timeout: Duration },
+    /// The query ended without a reply: its timeout passed, or (`waited` well below `timeout`)
+    /// no queryable answered it, as when the server behind the key has just gone.
+    #[error("no reply on {key} after {waited:.1?} (timeout {timeout:?})")]
+    NoReply { key: String, waited: Duration, timeout: Duration },
     #[error("zenoh on {key}: {message}")]
     Zenoh { key: String, message: String },
     #[error("undecodable reply on {key}: {message}")]
@@ -40,6 +42,7 @@ impl QueryError {
 /// trip instead of one per env.
 pub struct Pending<R> {
     key: String,
+    sent: Instant,
     timeout: Duration,
     replies: zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
     reply: PhantomData<fn() -> R>,
@@ -72,6 +75,7 @@ pub fn send<Q: Message, R: Message>(
     request: &Q,
     timeout: Duration,
 ) -> Result<Pending<R>, QueryError> {
+    let sent = Instant::now();
     let replies = session
         .get(key)
         .payload(codec::encode(request))
@@ -83,16 +87,16 @@ pub fn send<Q: Message, R: Message>(
         .timeout(timeout)
         .wait()
         .map_err(|e| QueryError::Zenoh { key: key.into(), message: e.to_string() })?;
-    Ok(Pending { key: key.into(), timeout, replies, reply: PhantomData })
+    Ok(Pending { key: key.into(), sent, timeout, replies, reply: PhantomData })
 }
 
 impl<R: Message> Pending<R> {
     /// Blocks for the first reply and decodes it as `R` (or its error reply).
     pub fn wait(self) -> Result<R, QueryError> {
-        let Pending { key, timeout, replies, .. } = self;
+        let Pending { key, sent, timeout, replies, .. } = self;
         let reply = match poll_then_block(&replies) {
             Ok(reply) => reply,
-            Err(_) => return Err(QueryError::NoReply { key, timeout }),
+            Err(_) => return Err(QueryError::NoReply { key, waited: sent.elapsed(), timeout }),
         };
         let sample = match reply.result() {
             Ok(sample) => sample,

@@ -115,14 +115,24 @@ fn sleep_unless_stopped(ctx: &Ctx, d: Duration) {
 
 fn slot_loop(ctx: &Ctx, slot: u32) {
     let mut episodes = 0;
+    // After a failed episode the slot asks again (the learner then hands the episode out anew),
+    // after a pause that grows while episodes keep failing: a failure that repeats itself costs
+    // a retry every few seconds, not a busy loop.
+    let mut after_failure = Backoff::new();
     while !stopped(ctx) {
         let Some(assignment) = next_assignment(ctx, slot) else { break };
         let episode = assignment.episode;
         match run_episode(ctx, slot, &assignment) {
-            Ok(Some(trajectory)) => submit_until_acked(ctx, trajectory),
+            Ok(Some(trajectory)) => {
+                submit_until_acked(ctx, trajectory);
+                after_failure = Backoff::new();
+            }
             Ok(None) => info!(episode, "episode abandoned: another attempt superseded it"),
             Err(e) if stopped(ctx) => info!(episode, error = %e, "stopped mid-episode; the learner hands it out again"),
-            Err(e) => error!(episode, error = %e, "episode failed"),
+            Err(e) => {
+                error!(episode, error = %e, "episode failed; the learner hands it out again");
+                sleep_unless_stopped(ctx, after_failure.next());
+            }
         }
         episodes += 1;
         if ctx.settings.max_episodes > 0 && episodes >= ctx.settings.max_episodes {

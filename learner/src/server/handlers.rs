@@ -25,13 +25,19 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
     if let Err(e) = keys::validate_chunk("worker id", &request.worker) {
         return reply_error(&query, ErrorCode::InvalidArgument, e.to_string());
     }
-    let reply = {
+    let slot = format!("{}/{}", request.worker, request.slot);
+    let (released, reply) = {
         let mut shared = lock(ctx);
-        match shared.coordinator.assign(&format!("{}/{}", request.worker, request.slot)) {
+        let released = shared.coordinator.release_slot(&slot);
+        let reply = match shared.coordinator.assign(&slot) {
             AssignReply::Finished if ctx.settings.next_phase => AssignReply::Wait { retry_after_ms: 1000 },
             reply => reply,
-        }
+        };
+        (released, reply)
     };
+    if !released.is_empty() {
+        warn!(worker = %slot, episodes = ?released, "a worker slot asked again without submitting; its episodes run again");
+    }
     if let AssignReply::Assigned(a) = &reply {
         if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt) {
             warn!(error = %e, "could not record the assignment; a resumed learner would not know it");

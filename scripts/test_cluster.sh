@@ -132,7 +132,8 @@ SelectTypeParameters=CR_CPU
 # A job is requeueable only when it asks (the recipe's --requeue), as at many sites.
 JobRequeue=0
 ReturnToService=2
-SlurmdTimeout=10
+# A slurmd starved for a few seconds on a loaded 2-core machine is not a lost node.
+SlurmdTimeout=30
 KillWait=$KILL_WAIT
 MinJobAge=3600
 MpiDefault=none
@@ -220,7 +221,24 @@ show_logs() { # show_logs JOB RUN_DIR
         [ -f "$f" ] && { echo "== $f"; tail -n 20 "$f"; }
     done
     echo "== slurmctld"; tail -n 20 "$WORK/slurm/slurmctld.log"
+    show_nodes
     return 0
+}
+# Each node's slurmd: alive or not, and its log's tail (a node that stops answering loses its
+# share of a job; what its slurmd said last tells why).
+show_nodes() {
+    local node pid
+    for node in "${node_names[@]}"; do
+        pid="$(cat "$WORK/slurm/slurmd-$node.pid" 2>/dev/null || true)"
+        if [ -n "$pid" ] && kill -0 "$pid" 2>/dev/null; then
+            echo "== slurmd $node (pid $pid, alive)"
+        else
+            echo "== slurmd $node (pid ${pid:-none}, gone)"
+        fi
+        tail -n 12 "$WORK/slurm/slurmd-$node.log" 2>/dev/null || true
+    done
+    echo "== kernel (OOM kills, segfaults)"
+    dmesg 2>/dev/null | grep -i -E "oom|killed process|segfault" | tail -n 5 || true
 }
 expect_completed() { # expect_completed JOB RUN_DIR [SECONDS]
     local state
@@ -249,6 +267,7 @@ PY
 }
 # The reward baseline of the smoke run, for the fault tests' runs: they start training at once.
 with_baseline() {
+    rm -rf "$1"
     mkdir -p "$1"
     cp -a "$WORK/runs/smoke/baseline.json" "$WORK/runs/smoke/baseline" "$1/"
     chown -R "$USER_NAME" "$1"
@@ -276,6 +295,7 @@ release_requeued() {
 test_smoke() {
     local run_dir="$WORK/runs/smoke" job start wall head i
     local -a before
+    rm -rf "$run_dir"
     for i in $(seq 1 "$NODES"); do before[i]="$(link_bytes "$i")"; done
     start=$(date +%s)
     job="$(SLOTS=2 submit "$run_dir")"
@@ -362,6 +382,7 @@ test_node_lost() {
     # The node dies: its slurmd and every process of the job on it, at once.
     local pids
     mapfile -t pids < <(ip netns pids "$P-n$lost")
+    echo "amn$lost" >"$WORK/killed-node"
     kill -9 "${pids[@]}"
     # What slurmctld does once the node misses SlurmdTimeout, at once: the job is told of it now.
     ctl scontrol update NodeName="amn$lost" State=DOWN Reason="lost in test-cluster"
@@ -373,6 +394,7 @@ test_node_lost() {
     plain "$run_dir/logs/learner.log" | grep "assigned episode=$episode worker=" | hasline -v "worker=worker-$job-amn$lost" \
         || fail "episode $episode was not handed to another worker after amn$lost was lost"
     start_slurmd "$lost"
+    rm -f "$WORK/killed-node"
     # With ReturnToService=2 the node comes back by itself once its slurmd registers; the RESUME
     # is for when it has not yet, and Slurm refuses it ("Invalid node state") when it already has.
     ctl scontrol update NodeName="amn$lost" State=RESUME 2>/dev/null || true
@@ -538,10 +560,68 @@ PY
     say "study: 3 waves, 4 units on the cluster's nodes, their results and machines in the shared dir"
 }
 
+# The nodes whose slurmd has gone or that slurmctld finds not responding (its state ends in
+# `*`), but for the one node_lost killed.
+lost_slurmds() {
+    local node pid
+    for node in "${node_names[@]}"; do
+        [ "$node" != "$(cat "$WORK/killed-node" 2>/dev/null)" ] || continue
+        pid="$(cat "$WORK/slurm/slurmd-$node.pid" 2>/dev/null || true)"
+        if ! { [ -n "$pid" ] && kill -0 "$pid" 2>/dev/null; } || ctl sinfo -h -n "$node" -N -o '%t' 2>/dev/null | hasline '\*$'; then
+            echo "$node"
+        fi
+    done
+}
+# run_test T: test T in a subshell (its `fail` ends only the subshell), errexit on inside.
+run_test() {
+    local rc
+    set +e
+    ( set -e; "test_$1" )
+    rc=$?
+    set -e
+    return "$rc"
+}
+
+# reboot LABEL NODE...: what a rebooted node is, as it were: everything in its namespace
+# killed, its slurmd started anew; then the test user's jobs cancelled and gone.
+reboot() {
+    local label="$1" node pids
+    shift
+    say "$label: the slurmd of $* gone or not answering; the nodes:"
+    show_nodes
+    for node in "$@"; do
+        pids="$(ip netns pids "$P-n${node#amn}" 2>/dev/null || true)"
+        # shellcheck disable=SC2086
+        [ -z "$pids" ] || kill -9 $pids 2>/dev/null || true
+        start_slurmd "${node#amn}"
+        ctl scontrol update NodeName="$node" State=RESUME 2>/dev/null || true
+    done
+    rm -f "$WORK/killed-node"
+    ctl scancel -u "$USER_NAME" 2>/dev/null || true
+    wait_until_gone "$(( $(date +%s) + 2 * KILL_WAIT ))" || fail "processes of $USER_NAME still ran after scancel: $(cat "$WORK/last-procs")"
+    wait_for 120 "$* back in service" all_idle
+    say "$label: restarted the slurmd of $*"
+}
+
+# A slurmd that died or stopped answering is a daemon of Slurm's own lost: slurmd runs as root,
+# out of reach of the recipe's processes (they run as amtest), so that is this machine's doing
+# (a crash, the OOM killer, a starved VM), not the recipe's: once in CI a node's slurmd (Debian's
+# 22.05.8) segfaulted in libc as two jobs launched their steps on it (the kernel's log says so).
+# Its node is rebooted before the next test, and a test that failed with it runs once more on
+# the whole cluster; any other failure, or a second one, fails.
 started=$(date +%s)
 for t in $TESTS; do
     declare -F "test_$t" >/dev/null || fail "no test $t (tests: smoke node_lost requeue two_jobs scancel study)"
     [ "$t" = smoke ] || [ "$t" = study ] || [ -f "$WORK/runs/smoke/baseline.json" ] || fail "test $t needs the smoke test first (its baseline)"
-    "test_$t"
+    # Each test starts on a whole cluster.
+    lost="$(lost_slurmds | tr '\n' ' ')"
+    [ -z "$lost" ] || reboot "before test $t" $lost
+    all_idle || wait_for 120 "all $NODES nodes idle before test $t: $(ctl sinfo -N -h -o '%N %T %E' 2>&1 | tr '\n' ';') $(show_nodes | tr '\n' ' ')" all_idle
+    run_test "$t" && continue
+    lost="$(lost_slurmds | tr '\n' ' ')"
+    [ -n "$lost" ] || fail "test $t (above)"
+    reboot "test $t failed" $lost $(cat "$WORK/killed-node" 2>/dev/null || true)
+    say "running test $t once more"
+    run_test "$t" || fail "test $t failed again (above)"
 done
 say "passed: $TESTS ($(( $(date +%s) - started ))s)"

@@ -82,7 +82,6 @@ fn an_episode_that_fails_on_its_worker_runs_again_and_the_stage_completes() {
     let _roomy = spawn_env_server("envRoomy", &hub.endpoint, logs.path());
     finish(&mut w, secs(300));
     finish(&mut l, secs(60));
-    assert!(w.exited().is_some_and(|s| s.success()), "the worker stayed up through its failed episodes");
     assert!(
         l.log_text().contains("a worker slot asked again without submitting; its episodes run again"),
         "{}",

@@ -237,13 +237,15 @@ kit_returns() {
 }
 # The finished episodes of the stage in progress (7 KB each), so that a fresh machine resumes
 # mid-stage: the learner loads only the complete trajectories planned for its stage. The kit
-# drops them once their stage is done.
+# drops them once their stage is done, except RoR's: its resumed learner refills its replay
+# memory from every earlier stage's trajectories.
 kit_trajectories() {
     local dir="$1" kit="$2" stage per first f name episode
     [ -f "$dir/state.json" ] && [ -f "$dir/config.toml" ] || return 0
     stage="$(awk -F': ' '$1 ~ /"stage"/ { gsub(/[^0-9]/, "", $2); print $2 }' "$dir/state.json")"
     per="$(awk -F' = ' '$1 == "episodes_per_stage" { print $2 }' "$dir/config.toml")"
     first=$(( stage * per ))
+    grep -q '^algorithm = "ror"' "$dir/config.toml" && first=0
     mkdir -p "$kit/trajectories"
     for f in "$kit"/trajectories/ep*.bin "$dir"/trajectories/ep*.bin; do
         [ -f "$f" ] || continue
@@ -474,14 +476,17 @@ for p in $PHASES; do
             protocol_check
             elsewhere=0 reeval_arms="${STUDY_REEVAL_ARMS:-autombpo-s1 autombpo-s2 autombpo-s3}"
             for name in $reeval_arms; do
-                ckpt="$DOCS/train-${name#autombpo-}/checkpoints/best.ot"
-                case "$name" in untrained-*) ckpt="$DOCS/train-${name#untrained-}/checkpoints/initial.ot" ;; esac
-                for k in ${STUDY_REEVAL_CHUNKS:-$(seq 0 $(( EVAL_RUNS / 8 - 1 )))}; do
+                # A long-horizon arm (long-autombpo-sS) runs its controller on its own seeds and epochs.
+                base="${name#long-}" first=3000 runs="$EVAL_RUNS" horizon=()
+                [ "$base" = "$name" ] || { first=4000 runs="$LONG_RUNS" horizon=(--set mbpo.eval_epochs=12); }
+                ckpt="$DOCS/train-${base#autombpo-}/checkpoints/best.ot"
+                case "$base" in untrained-*) ckpt="$DOCS/train-${base#untrained-}/checkpoints/initial.ot" ;; esac
+                for k in ${STUDY_REEVAL_CHUNKS:-$(seq 0 $(( runs / 8 - 1 )))}; do
                     committed="$DOCS/results/$name/c$k.json" dir="$OUT/reeval/$name/c$k"
                     [ -f "$committed" ] || { say "reeval $name c$k: no committed result to compare with"; continue; }
                     rm -rf "$dir"
                     phase reeval eval --preset "$PRESET" --controller "$ckpt" --controller-only \
-                        --seeds "$(seeds $(( 3000 + 8 * k )) 8)" --run-dir "$dir" --baseline "$BASELINE"
+                        --seeds "$(seeds $(( first + 8 * k )) 8)" --run-dir "$dir" --baseline "$BASELINE" "${horizon[@]}"
                     if python3 "$ROOT/scripts/study_reeval.py" same "$committed" "$dir/eval.json"; then
                         say "reeval $name c$k: the same returns, bit for bit"
                         continue

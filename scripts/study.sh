@@ -161,8 +161,8 @@ phase() {
     local line
     line="$(printf '%s\t%s' "$name" $(( $(date +%s) - started )))"
     echo "$line" >>"$OUT/durations.tsv"
-    # Protocol 1's costs stay with its results in the repository.
-    case "$name" in grid-*|baseline) ;; *) echo "$line" >>"$DOCS/durations.tsv" ;; esac
+    # Protocol 1's costs stay with its results in the repository (a re-evaluation is not one).
+    case "$name" in grid-*|baseline|reeval) ;; *) echo "$line" >>"$DOCS/durations.tsv" ;; esac
 }
 
 # Plain-MBPO runs into DIR (DIR/baseline.json when done), resumed where a run dir exists.

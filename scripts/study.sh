@@ -422,14 +422,19 @@ for p in $PHASES; do
                 if [ -f "$result" ]; then say "pbt c$k: done"; continue; fi
                 pending "pbt/c$k" || continue
                 mkdir -p "$(dirname "$result")"
-                # Members wait for each other at every epoch's end: each needs a slot of its own.
+                # Members wait for each other at every epoch's end: each needs a slot of its own, and
+                # the env server must host every member's training env and evaluation envs at once
+                # (its default of 64 holds 5 members of 8, and the other 3 would never start).
+                eval_episodes="$(awk -F' *= *' '/^\[/ { s = $0 } s == "[env]" && $1 == "eval_episodes" { print $2 }' \
+                    "$RECORD/config.toml")"
+                pbt_env_flags="${ENV_SERVER_FLAGS:-} --max-envs $(( 8 * (1 + eval_episodes) ))"
                 if [ -f "$dir/state.json" ]; then
                     say "pbt c$k: resuming"
-                    PHASE_SLOTS=8 phase pbt pbt --resume "$dir"
+                    ENV_SERVER_FLAGS="$pbt_env_flags" PHASE_SLOTS=8 phase pbt pbt --resume "$dir"
                 else
                     say "pbt c$k: seeds $(( 3000 + 8 * k ))-$(( 3007 + 8 * k ))"
-                    PHASE_SLOTS=8 phase pbt pbt --preset "$PRESET" --population 8 --seed $(( 3000 + 8 * k )) \
-                        --run-dir "$dir" --set mbpo.checkpoint_every=1
+                    ENV_SERVER_FLAGS="$pbt_env_flags" PHASE_SLOTS=8 phase pbt pbt --preset "$PRESET" --population 8 \
+                        --seed $(( 3000 + 8 * k )) --run-dir "$dir" --set mbpo.checkpoint_every=1
                 fi
                 cp "$dir/pbt.json" "$result"
                 landed "pbt/c$k"

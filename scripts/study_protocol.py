@@ -8,7 +8,8 @@ Writes docs/study/protocol-1/summary.json, table.md, finals.svg and schedules.sv
 headline numbers into docs/study/summary.json beside its earlier keys; prints the table. Every statistic is the protocol's: final-epoch return (primary), mean over epochs (auc),
 success = final >= -300; Welch's t-test on the pooled arm's per-seed means, the paired t-test by
 seed and Mann-Whitney U. Beside them: each PPO seed's training (stage means, best stage, final-
-epoch mean per stage) and the controllers' schedules against the fixed ones (issue 32, item 6).
+epoch mean per stage), the controllers' schedules against the fixed ones (issue 32, item 6) and
+what PBT did in each population (exploits, explores, its best member's knobs).
 """
 
 from __future__ import annotations
@@ -264,6 +265,41 @@ def schedules(per_arm: dict[str, dict[int, dict]], config: dict) -> dict:
     return out
 
 
+def pbt_populations(results: Path) -> dict:
+    """What PBT did in each population (results/pbt/cK.json): its members' seeds, initial and
+    final knobs and final returns, its exploits and explores, and the population's mean final
+    return. A population is the independent unit: exploiting copies one member's networks into
+    another, so its members' results are not independent runs."""
+    populations = {}
+    for chunk in sorted((results / "pbt").glob("c*.json")):
+        report = json.loads(chunk.read_text())
+        seed_of = {t["member"]: t["seed"] for t in report.get("trajectories", [])}
+        actions = [e["action"] for e in report.get("events", [])]
+        members = []
+        for m in report.get("members", []):
+            final = m["returns"][-1] if m["returns"] else None
+            members.append({"member": m["member"], "seed": seed_of.get(m["member"]), "initial": m["initial"],
+                            "final": m["final"], "final_return": final})
+        scored = [m for m in members if m["final_return"] is not None and math.isfinite(m["final_return"])]
+        finals = [m["final_return"] for m in scored]
+        best = max(scored, key=lambda m: m["final_return"], default=None)
+        populations[chunk.stem] = {
+            "members": members,
+            "exploits": sum(isinstance(a, dict) and "Exploit" in a for a in actions),
+            "explores": sum(a == "Explore" for a in actions),
+            "final_mean": float(np.mean(finals)) if finals else None,
+            "best_member": None if best is None else {"seed": best["seed"], "final_return": best["final_return"],
+                                                      "knobs": best["final"]},
+        }
+    knobs = [m["final"] for p in populations.values() for m in p["members"] if m["final"]]
+    keys = ("real_ratio", "policy_updates", "rollout_length", "model_train_every")
+    return {
+        "populations": populations,
+        "population_means": [p["final_mean"] for p in populations.values()],
+        "final_knobs_median": {k: float(np.median([x[k] for x in knobs])) for k in keys} if knobs else {},
+    }
+
+
 def hyper_rewards(arms: dict, chosen: dict[str, dict[int, dict]], sched: dict, config: dict,
                   baseline: list[float], seeds: list[int]) -> dict:
     """What the hyper-MDP's reward (the one PPO maximises) scores each arm's runs on the training
@@ -408,6 +444,8 @@ def report(docs: Path, durations: Path | None) -> dict:
     config = tomllib.loads((docs.parent / "record" / "config.toml").read_text())
     summary["schedules"] = schedules(chosen, config)
     baseline = json.loads((docs.parent / "record" / "baseline.json").read_text())["curve"]
+    if (docs / "results" / "pbt").is_dir():
+        summary["pbt"] = pbt_populations(docs / "results")
     summary["hyper_rewards"] = hyper_rewards(arms, chosen, summary["schedules"], config, baseline, EVAL_SEEDS)
     (docs / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     merge_into_study_summary(docs.parent / "summary.json", summary)
@@ -480,6 +518,22 @@ def table(summary: dict) -> str:
                 f"{' '.join(fmt(x, 2) for x in d['real_ratio_per_epoch'])} | "
                 f"{' '.join(fmt(x) for x in d['policy_updates_per_epoch'])} | "
                 f"{rho_text} |")
+        lines.append("")
+    pbt = summary.get("pbt", {}).get("populations", {})
+    if pbt:
+        lines += ["### PBT: each population's exploits, explores, mean final return and best member's knobs "
+                  "(β, G, rollout length, real steps between model trainings)", "",
+                  "| population | seeds | exploits | explores | mean final | best member (seed: final) | its knobs |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for name, d in pbt.items():
+            seeds = [m["seed"] for m in d["members"] if m["seed"] is not None]
+            span = f"{min(seeds)}-{max(seeds)}" if seeds else "—"
+            b = d["best_member"]
+            best = "—" if b is None else f"{b['seed']}: {fmt(b['final_return'])}"
+            k = (b or {}).get("knobs") or {}
+            knobs = "—" if not k else (f"{fmt(k['real_ratio'], 2)}, {k['policy_updates']}, {k['rollout_length']}, "
+                                       f"{k['model_train_every']}")
+            lines.append(f"| {name} | {span} | {d['exploits']} | {d['explores']} | {fmt(d['final_mean'])} | {best} | {knobs} |")
         lines.append("")
     machines = summary.get("machines", {})
     if machines:

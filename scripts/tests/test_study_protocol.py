@@ -182,3 +182,31 @@ def test_each_chunk_names_the_machine_that_made_it_or_none(docs: Path) -> None:
     assert summary["machines"]["mbpo"] == {"c0": "bbb", "c1": "aaa", "c2": None, "c3": None}
     assert set(summary["machines"]["autombpo-s1"].values()) == {None}
     assert "| mbpo | bbb: c0; aaa: c1; not recorded: c2 c3 |" in (docs / "table.md").read_text()
+
+
+def pbt_chunk(first_seed: int, finals: list[float]) -> dict:
+    knobs = lambda beta: {"real_ratio": beta, "policy_updates": 20, "rollout_length": 1, "model_train_every": 50}
+    members = [{"member": m, "initial": knobs(0.05), "final": knobs(0.05 * (m + 1)), "returns": [-1200.0, f]}
+               for m, f in enumerate(finals)]
+    return {"members": members,
+            "events": [{"epoch": 0, "member": 0, "action": {"Exploit": {"from": 1}}, "knobs": knobs(0.1)},
+                       {"epoch": 0, "member": 1, "action": "Upload", "knobs": knobs(0.1)},
+                       {"epoch": 0, "member": 2, "action": "Explore", "knobs": knobs(0.2)}],
+            "trajectories": [{"member": m, "seed": first_seed + m, "returns": [-1200.0, f]}
+                             for m, f in enumerate(finals)]}
+
+
+def test_pbt_is_summarised_by_population_with_its_best_members_knobs(docs: Path) -> None:
+    write_chunk(docs / "results", "pbt", 0, pbt_chunk(3000, [-400.0, -200.0, -600.0]))
+    write_chunk(docs / "results", "pbt", 1, pbt_chunk(3008, [-300.0, float("nan"), -500.0]))
+    summary = sp.report(docs, None)
+    pbt = summary["pbt"]
+    c0, c1 = pbt["populations"]["c0"], pbt["populations"]["c1"]
+    assert (c0["exploits"], c0["explores"]) == (1, 1)
+    assert c0["best_member"]["seed"] == 3001 and c0["best_member"]["knobs"]["real_ratio"] == pytest.approx(0.1)
+    assert c0["final_mean"] == pytest.approx(-400.0)
+    assert c1["final_mean"] == pytest.approx(-400.0), "a non-finite member is left out, not averaged"
+    assert c1["best_member"]["seed"] == 3008
+    assert pbt["population_means"] == [pytest.approx(-400.0), pytest.approx(-400.0)]
+    assert summary["arms"]["pbt"]["n"] == 5 and summary["arms"]["pbt"]["failed"] == [3009]
+    assert "| c0 | 3000-3002 | 1 | 1 | -400.0 | 3001: -200.0 | 0.10, 20, 1, 50 |" in (docs / "table.md").read_text()

@@ -177,6 +177,7 @@ def table(summary: dict) -> str:
               f"[{fmt(ci[0] if ci else None)}, {fmt(ci[1] if ci else None)}], t {fmt(p.get('paired_t'), 2)}, "
               f"p {fmt(p.get('paired_p'), 4)}; Wilcoxon p {fmt(p.get('wilcoxon_p'), 4)}. "
               + (f"Argmax changes the final return ({decision['direction']})." if decision["argmax_differs"]
+                 else "Too few seeds with both pooled arms for a test." if p["n"] < 2
                  else "The data do not show a difference.")
               + ("" if decision["complete"] else " (Protocol incomplete.)"),
               "",

@@ -223,3 +223,15 @@ def test_the_command_writes_the_summary_and_the_table(tmp_path: Path) -> None:
     table = (docs / "table.md").read_text()
     assert table in out.stdout
     assert len([line for line in table.splitlines() if line.startswith("| ")]) == 2 + 10  # header, 10 arms
+
+
+def test_a_protocol_without_a_seed_that_all_ppo_seeds_ran_claims_no_result(tmp_path: Path) -> None:
+    docs = write_protocol(tmp_path, 50.0)
+    for s in (2, 3):
+        for acting in ("argmax", "sample"):
+            shutil.rmtree(docs / "results" / f"{acting}-s{s}")
+    summary = sp2.report(docs, None)
+    assert summary["primary"]["n"] == 0 and summary["decision"]["argmax_differs"] is False
+    text = (docs / "table.md").read_text()
+    assert "Too few seeds with both pooled arms for a test. (Protocol incomplete.)" in text
+    assert "The data do not show a difference." not in text

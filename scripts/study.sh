@@ -134,6 +134,8 @@ if ! split || [ ! -f "$RECORD/config.toml" ]; then
     cp "$RESOLVED" "$RECORD/.config.toml.$$" && mv "$RECORD/.config.toml.$$" "$RECORD/config.toml"
 fi
 split || cp "$RESOLVED" "$OUT/config.toml"
+# Each slot's run holds its training env and its evaluation envs at once.
+EVAL_EPISODES="$(awk -F' *= *' '/^\[/ { s = $0 } s == "[env]" && $1 == "eval_episodes" { print $2 }' "$RESOLVED")"
 MACHINE=""
 [ -n "$LIST" ] || MACHINE="$(python3 "$ROOT/scripts/study_reeval.py" machine "$STUDY/machines")"
 # landed UNIT: tag UNIT's result (or training run) in DOCS with this machine.
@@ -152,12 +154,17 @@ done
 
 # One learner run (its arguments) with an env server and a worker of PHASE_SLOTS slots (default
 # STUDY_SLOTS), one libtorch thread each, watched by the monitor; its wall time is added to
-# durations.tsv (the summary's hours).
+# durations.tsv (the summary's hours). The env server has room for every slot's envs at once
+# (beyond its default of 64 for PBT's 8 members, who would otherwise wait forever for the
+# members it refused).
 phase() {
     local name="$1"; shift
     local started slots="${PHASE_SLOTS:-$SLOTS}"
+    local envs=$(( slots * (1 + EVAL_EPISODES) ))
+    [ "$envs" -ge 64 ] || envs=64
     started=$(date +%s)
-    local_run "$OUT/logs" "$name" "study-$name" --slots "$slots" --threads "$slots" -- "$@" || exit 1
+    ENV_SERVER_FLAGS="${ENV_SERVER_FLAGS:-} --max-envs $envs" \
+        local_run "$OUT/logs" "$name" "study-$name" --slots "$slots" --threads "$slots" -- "$@" || exit 1
     local line
     line="$(printf '%s\t%s' "$name" $(( $(date +%s) - started )))"
     echo "$line" >>"$OUT/durations.tsv"
@@ -422,19 +429,14 @@ for p in $PHASES; do
                 if [ -f "$result" ]; then say "pbt c$k: done"; continue; fi
                 pending "pbt/c$k" || continue
                 mkdir -p "$(dirname "$result")"
-                # Members wait for each other at every epoch's end: each needs a slot of its own, and
-                # the env server must host every member's training env and evaluation envs at once
-                # (its default of 64 holds 5 members of 8, and the other 3 would never start).
-                eval_episodes="$(awk -F' *= *' '/^\[/ { s = $0 } s == "[env]" && $1 == "eval_episodes" { print $2 }' \
-                    "$RECORD/config.toml")"
-                pbt_env_flags="${ENV_SERVER_FLAGS:-} --max-envs $(( 8 * (1 + eval_episodes) ))"
+                # Members wait for each other at every epoch's end: each needs a slot of its own.
                 if [ -f "$dir/state.json" ]; then
                     say "pbt c$k: resuming"
-                    ENV_SERVER_FLAGS="$pbt_env_flags" PHASE_SLOTS=8 phase pbt pbt --resume "$dir"
+                    PHASE_SLOTS=8 phase pbt pbt --resume "$dir"
                 else
                     say "pbt c$k: seeds $(( 3000 + 8 * k ))-$(( 3007 + 8 * k ))"
-                    ENV_SERVER_FLAGS="$pbt_env_flags" PHASE_SLOTS=8 phase pbt pbt --preset "$PRESET" --population 8 \
-                        --seed $(( 3000 + 8 * k )) --run-dir "$dir" --set mbpo.checkpoint_every=1
+                    PHASE_SLOTS=8 phase pbt pbt --preset "$PRESET" --population 8 --seed $(( 3000 + 8 * k )) \
+                        --run-dir "$dir" --set mbpo.checkpoint_every=1
                 fi
                 cp "$dir/pbt.json" "$result"
                 landed "pbt/c$k"

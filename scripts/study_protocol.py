@@ -291,13 +291,7 @@ def pbt_populations(results: Path) -> dict:
             "best_member": None if best is None else {"seed": best["seed"], "final_return": best["final_return"],
                                                       "knobs": best["final"]},
         }
-    knobs = [m["final"] for p in populations.values() for m in p["members"] if m["final"]]
-    keys = ("real_ratio", "policy_updates", "rollout_length", "model_train_every")
-    return {
-        "populations": populations,
-        "population_means": [p["final_mean"] for p in populations.values()],
-        "final_knobs_median": {k: float(np.median([x[k] for x in knobs])) for k in keys} if knobs else {},
-    }
+    return {"populations": populations, "population_means": [p["final_mean"] for p in populations.values()]}
 
 
 def hyper_rewards(arms: dict, chosen: dict[str, dict[int, dict]], sched: dict, config: dict,

@@ -22,8 +22,9 @@
 #             best fixed schedule and MBPO's on seeds 5000-5015 (units p2/ARM/cK)
 #   report    the protocols' tables, tests and plots (scripts/study_protocol.py,
 #             scripts/study_protocol2.py) into docs/study/
-#   reeval    make study-eval: the shipped controllers on the protocol's seeds again, compared
-#             bit for bit with the committed results (STUDY_REEVAL_ARMS, STUDY_REEVAL_CHUNKS);
+#   reeval    make study-eval: the shipped controllers on the protocols' seeds again, compared
+#             bit for bit with the committed results (STUDY_REEVAL_ARMS, default protocol 1's
+#             autombpo-sS and protocol 2's p2/sample-sS; STUDY_REEVAL_CHUNKS);
 #             it fails where the machine that made a result gives other bits. On another machine
 #             the bits differ (CPU-dispatched kernels), and it compares the returns instead
 #
@@ -367,6 +368,15 @@ chunk() {
     landed "$arm/c$k"
 }
 
+# compared DOCS REEVAL ARM...: the committed and re-evaluated returns of arms another machine
+# made, side by side (Welch and paired by seed), into REEVAL/compare.json.
+compared() {
+    local docs="$1" out="$2"; shift 2
+    say "reeval: $(basename "$docs")'s results made on another machine, compared (Welch and paired by seed; $out/compare.json):"
+    # shellcheck disable=SC2046
+    python3 "$ROOT/scripts/study_reeval.py" compare "$docs" "$out" $(printf '%s\n' "$@" | sort -u)
+}
+
 # arm ARM FIRST_SEED N KIND [ARGS...]: N seeds from FIRST_SEED in chunks of 8.
 arm() {
     local name="$1" first="$2" n="$3" kind="$4"; shift 4
@@ -481,38 +491,52 @@ for p in $PHASES; do
         reeval)
             [ -z "$LIST" ] || continue
             protocol_check
-            elsewhere=0 reeval_arms="${STUDY_REEVAL_ARMS:-autombpo-s1 autombpo-s2 autombpo-s3}"
-            for name in $reeval_arms; do
-                # A long-horizon arm (long-autombpo-sS) runs its controller on its own seeds and epochs.
-                base="${name#long-}" first=3000 runs="$EVAL_RUNS" horizon=()
-                [ "$base" = "$name" ] || { first=4000 runs="$LONG_RUNS" horizon=(--set mbpo.eval_epochs=12); }
-                ckpt="$DOCS/train-${base#autombpo-}/checkpoints/best.ot"
-                case "$base" in untrained-*) ckpt="$DOCS/train-${base#untrained-}/checkpoints/initial.ot" ;; esac
+            DOCS="$STUDY/protocol-2" protocol_check
+            # Per protocol, its arms whose results another machine made (compared, not checked).
+            elsewhere_p1="" elsewhere_p2=""
+            for name in ${STUDY_REEVAL_ARMS:-autombpo-s1 autombpo-s2 autombpo-s3 p2/sample-s1 p2/sample-s2 p2/sample-s3}; do
+                # ARM, or p2/ARM for protocol 2's; a long-horizon arm (long-ARM) runs its
+                # controller on its own seeds and epochs, protocol 2's act as the arm's name says.
+                docs="$DOCS" out="$OUT/reeval" arm="$name" first=3000 runs="$EVAL_RUNS" extra=()
+                case "$name" in
+                    p2/*) docs="$STUDY/protocol-2" out="$OUT/reeval/p2" arm="${name#p2/}" first=5000 runs="$P2_RUNS" ;;
+                    long-*) first=4000 runs="$LONG_RUNS" extra=(--set mbpo.eval_epochs=12) ;;
+                esac
+                base="${arm#long-}"
+                kind="${base%-*}" checkpoint=best.ot
+                case "$kind" in
+                    autombpo) ;;
+                    untrained) checkpoint=initial.ot ;;
+                    argmax|sample) extra+=(--act "$kind") ;;
+                    *) echo "study: reeval knows no arm $name (a controller's: autombpo-sS, untrained-sS, long-autombpo-sS, p2/argmax-sS, p2/sample-sS)" >&2; exit 1 ;;
+                esac
+                ckpt="$DOCS/train-${base##*-}/checkpoints/$checkpoint"
                 for k in ${STUDY_REEVAL_CHUNKS:-$(seq 0 $(( runs / 8 - 1 )))}; do
-                    committed="$DOCS/results/$name/c$k.json" dir="$OUT/reeval/$name/c$k"
+                    committed="$docs/results/$arm/c$k.json" dir="$out/$arm/c$k"
                     [ -f "$committed" ] || { say "reeval $name c$k: no committed result to compare with"; continue; }
                     rm -rf "$dir"
                     phase reeval eval --preset "$PRESET" --controller "$ckpt" --controller-only \
-                        --seeds "$(seeds $(( first + 8 * k )) 8)" --run-dir "$dir" --baseline "$BASELINE" "${horizon[@]}"
+                        --seeds "$(seeds $(( first + 8 * k )) 8)" --run-dir "$dir" --baseline "$BASELINE" "${extra[@]}"
                     if python3 "$ROOT/scripts/study_reeval.py" same "$committed" "$dir/eval.json"; then
                         say "reeval $name c$k: the same returns, bit for bit"
                         continue
                     fi
-                    made="$(python3 "$ROOT/scripts/study_reeval.py" made-on "$DOCS" "$name/c$k")"
+                    made="$(python3 "$ROOT/scripts/study_reeval.py" made-on "$docs" "$arm/c$k")"
                     if [ "$made" = "$MACHINE" ]; then
                         say "reeval $name c$k: other returns on the machine that made them ($MACHINE): not reproducible"
                         exit 1
-                    else
-                        say "reeval $name c$k: other bits: made on ${made:-a machine not recorded}, re-evaluated on $MACHINE"
-                        elsewhere=1
                     fi
+                    say "reeval $name c$k: other bits: made on ${made:-a machine not recorded}, re-evaluated on $MACHINE"
+                    case "$name" in
+                        p2/*) elsewhere_p2+=" $arm" ;;
+                        *) elsewhere_p1+=" $arm" ;;
+                    esac
                 done
             done
-            if [ "$elsewhere" = 1 ]; then
-                say "reeval: results made on another machine, compared (Welch and paired by seed; $OUT/reeval/compare.json):"
-                # shellcheck disable=SC2086
-                python3 "$ROOT/scripts/study_reeval.py" compare "$DOCS" "$OUT/reeval" $reeval_arms
-            fi
+            # shellcheck disable=SC2086
+            [ -z "$elsewhere_p1" ] || compared "$DOCS" "$OUT/reeval" $elsewhere_p1
+            # shellcheck disable=SC2086
+            [ -z "$elsewhere_p2" ] || compared "$STUDY/protocol-2" "$OUT/reeval/p2" $elsewhere_p2
             ;;
         *) echo "study: unknown phase $p (grid baseline train arms ror long pbt p2 report reeval)" >&2; exit 1 ;;
     esac

@@ -369,12 +369,12 @@ chunk() {
 }
 
 # compared DOCS REEVAL ARM...: the committed and re-evaluated returns of arms another machine
-# made, side by side (Welch and paired by seed), into REEVAL/compare.json.
+# made, side by side (Welch and paired by seed), into REEVAL/compare.json. An arm named twice
+# (two of its chunks made elsewhere) is compared once: the names only select arms.
 compared() {
     local docs="$1" out="$2"; shift 2
     say "reeval: $(basename "$docs")'s results made on another machine, compared (Welch and paired by seed; $out/compare.json):"
-    # shellcheck disable=SC2046
-    python3 "$ROOT/scripts/study_reeval.py" compare "$docs" "$out" $(printf '%s\n' "$@" | sort -u)
+    python3 "$ROOT/scripts/study_reeval.py" compare "$docs" "$out" "$@"
 }
 
 # arm ARM FIRST_SEED N KIND [ARGS...]: N seeds from FIRST_SEED in chunks of 8.

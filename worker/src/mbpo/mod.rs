@@ -15,6 +15,7 @@ pub mod driver;
 pub mod ensemble;
 pub mod env;
 pub mod error;
+mod gemm;
 pub mod model;
 pub mod model_env;
 mod params;

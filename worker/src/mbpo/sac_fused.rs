@@ -13,6 +13,7 @@
 use tch::{Device, Tensor};
 
 use super::error::{Error, Result};
+use super::gemm::{gemm, Strided};
 use super::params::KIND;
 
 const LOG_STD_MIN: f32 = -20.0;
@@ -55,17 +56,25 @@ impl Layout {
         self.widths.len() - 1
     }
 
-    /// Weight views `[lead.., in, out]` of `flat` (`lead` = [] or [2]).
-    fn weight_views(&self, flat: &Tensor, lead: &[i64]) -> Result<Vec<Tensor>> {
-        let mut views = Vec::new();
-        for l in 0..self.layers() {
-            let (i, o) = (self.widths[l] as i64, self.widths[l + 1] as i64);
-            let mut shape = lead.to_vec();
-            shape.extend([i, o]);
-            let piece = flat.f_narrow(-1, self.w_off[l] as i64, i * o)?;
-            views.push(piece.f_view(shape.as_slice())?);
-        }
-        Ok(views)
+    /// Layer `l`'s `(in, out)`.
+    fn dims(&self, l: usize) -> (usize, usize) {
+        (self.widths[l], self.widths[l + 1])
+    }
+
+    /// Layer `l`'s weights `[in, out]` and bias in one member's parameters `flat`.
+    fn layer<'a>(&self, flat: &'a [f32], l: usize) -> (&'a [f32], &'a [f32]) {
+        let (i, o) = self.dims(l);
+        (&flat[self.w_off[l]..self.w_off[l] + i * o], &flat[self.b_off[l]..self.b_off[l] + o])
+    }
+
+    /// Per layer a buffer of `rows` rows of its output.
+    fn outputs(&self, rows: usize) -> Vec<Vec<f32>> {
+        (0..self.layers()).map(|l| vec![0.0; rows * self.widths[l + 1]]).collect()
+    }
+
+    /// Per layer a buffer for the transposes of `members` members' weights.
+    fn transposes(&self, members: usize) -> Vec<Vec<f32>> {
+        (0..self.layers()).map(|l| vec![0.0; members * self.widths[l] * self.widths[l + 1]]).collect()
     }
 }
 
@@ -79,48 +88,38 @@ pub(super) struct FusedLosses {
     pub logp_mean: f32,
 }
 
-/// Buffers and views of the fused step for one batch size.
+/// Buffers of the fused step for one batch size.
 #[derive(Debug)]
 pub(super) struct Fused {
     shapes: Shapes,
     policy: Layout,
     critic: Layout,
-    /// Parameter tensors the views below read (updated in place only, so the views stay valid).
+    /// Parameter tensors the step reads (updated in place only, so they stay these tensors).
     policy_flat: Tensor,
     critic_flat: Tensor,
     target_flat: Tensor,
-    p_w: Vec<Tensor>,
-    p_wt: Vec<Tensor>,
-    c_w: Vec<Tensor>,
-    c_wt: Vec<Tensor>,
-    t_w: Vec<Tensor>,
     /// Gradients, in the layout of the flat parameters (fully written by every step).
     pub policy_grad: Tensor,
     pub critic_grad: Tensor,
     /// Policy: input `[2B, obs]`, per layer its output `[2B, out]` (hidden: after relu).
-    xp: Tensor,
-    ph: Vec<Tensor>,
-    /// Online critics: input `[2B, obs+act]` (and its expansion to `[2, 2B, ..]`), per layer output `[2, 2B, out]`.
-    xc: Tensor,
-    xc2: Tensor,
-    ch: Vec<Tensor>,
-    /// Target critics: input `[B, obs+act]`, expanded, per layer output `[2, B, out]`.
-    xt: Tensor,
-    xt2: Tensor,
-    th: Vec<Tensor>,
-    /// Critic backward: per layer the gradient of its output `[2, 2B, out]`, the weight gradient
-    /// scratch `[2, in, out]`, and the actor rows' input gradient `[2, B, obs+act]`.
-    cd: Vec<Tensor>,
-    cd_top: Vec<Tensor>,
-    c_in_top_t: Vec<Tensor>,
-    cgw: Vec<Tensor>,
-    cd0_bottom: Tensor,
-    cdx: Tensor,
-    /// Policy backward (actor rows): per layer the gradient of its output `[B, out]`, its input
-    /// rows transposed `[in, B]` and its weight gradient view of `policy_grad`.
-    pd: Vec<Tensor>,
-    p_in_bottom_t: Vec<Tensor>,
-    p_gw: Vec<Tensor>,
+    xp: Vec<f32>,
+    ph: Vec<Vec<f32>>,
+    /// Online critics: input `[2B, obs+act]` (both members read it), per layer output `[2, 2B, out]`.
+    xc: Vec<f32>,
+    ch: Vec<Vec<f32>>,
+    /// Target critics: input `[B, obs+act]`, per layer output `[2, B, out]`.
+    xt: Vec<f32>,
+    th: Vec<Vec<f32>>,
+    /// Critic backward: per layer the gradient of its output `[2, 2B, out]`, and the actor
+    /// rows' input gradient `[2, B, obs+act]`.
+    cd: Vec<Vec<f32>>,
+    cdx: Vec<f32>,
+    /// Policy backward (actor rows): per layer the gradient of its output `[B, out]`.
+    pd: Vec<Vec<f32>>,
+    /// Per layer the transposed weights `[out, in]` the backward passes multiply by (per member
+    /// for the critics), refreshed every step.
+    c_wt: Vec<Vec<f32>>,
+    p_wt: Vec<Vec<f32>>,
     /// Per actor row and action: tanh output, clamped log-std, noise and whether the clamp passed.
     act: Vec<f32>,
     log_std: Vec<f32>,
@@ -165,7 +164,7 @@ impl Fused {
         critic_flat: &Tensor,
         target_flat: &Tensor,
     ) -> Result<Self> {
-        let (o, a, b) = (shapes.obs, shapes.act, shapes.batch as i64);
+        let (o, a, b) = (shapes.obs, shapes.act, shapes.batch);
         let mut pw = vec![o];
         pw.extend(&shapes.hidden);
         pw.push(2 * a);
@@ -182,74 +181,27 @@ impl Fused {
         Error::check_dim("fused sac critic", 2 * critic.total, critic_flat.numel())?;
         Error::check_dim("fused sac target", 2 * critic.total, target_flat.numel())?;
         let zeros = |shape: &[i64]| Tensor::zeros(shape, (KIND, Device::Cpu));
-        let layers = policy.layers();
-        let r = 2 * b;
-        let out = |l: usize, w: &Layout| w.widths[l + 1] as i64;
-        let inw = |l: usize, w: &Layout| w.widths[l] as i64;
-        let policy_grad = zeros(&[policy.total as i64]);
-        let critic_grad = zeros(&[2, critic.total as i64]);
-        let xp = zeros(&[r, o as i64]);
-        let ph: Vec<Tensor> = (0..layers).map(|l| zeros(&[r, out(l, &policy)])).collect();
-        let xc = zeros(&[r, (o + a) as i64]);
-        let xc2 = xc.f_unsqueeze(0)?.f_expand([2, r, (o + a) as i64], false)?;
-        let ch: Vec<Tensor> = (0..layers).map(|l| zeros(&[2, r, out(l, &critic)])).collect();
-        let xt = zeros(&[b, (o + a) as i64]);
-        let xt2 = xt.f_unsqueeze(0)?.f_expand([2, b, (o + a) as i64], false)?;
-        let th = (0..layers).map(|l| zeros(&[2, b, out(l, &critic)])).collect();
-        let cd: Vec<Tensor> = (0..layers).map(|l| zeros(&[2, r, out(l, &critic)])).collect();
-        let mut cd_top = Vec::new();
-        let mut c_in_top_t = Vec::new();
-        let mut p_in_bottom_t = Vec::new();
-        for l in 0..layers {
-            cd_top.push(cd[l].f_narrow(1, 0, b)?);
-            let c_in = if l == 0 { &xc2 } else { &ch[l - 1] };
-            c_in_top_t.push(c_in.f_narrow(1, 0, b)?.f_transpose(1, 2)?);
-            let p_in = if l == 0 { &xp } else { &ph[l - 1] };
-            p_in_bottom_t.push(p_in.f_narrow(0, b, b)?.f_transpose(0, 1)?);
-        }
-        let cgw = (0..layers).map(|l| zeros(&[2, inw(l, &critic), out(l, &critic)])).collect();
-        let cd0_bottom = cd[0].f_narrow(1, b, b)?;
-        let cdx = zeros(&[2, b, (o + a) as i64]);
-        let pd = (0..layers).map(|l| zeros(&[b, out(l, &policy)])).collect();
-        let transposed = |views: &[Tensor], d0: i64| -> Result<Vec<Tensor>> {
-            Ok(views.iter().map(|w| w.f_transpose(d0, d0 + 1)).collect::<std::result::Result<_, _>>()?)
-        };
-        let p_w = policy.weight_views(policy_flat, &[])?;
-        let c_w = critic.weight_views(critic_flat, &[2])?;
-        let t_w = critic.weight_views(target_flat, &[2])?;
-        let p_gw = policy.weight_views(&policy_grad, &[])?;
-        let n = shapes.batch * a;
+        let n = b * a;
         Ok(Fused {
-            p_wt: transposed(&p_w, 0)?,
-            c_wt: transposed(&c_w, 1)?,
-            p_w,
-            c_w,
-            t_w,
-            p_gw,
-            policy_grad,
-            critic_grad,
-            xp,
-            ph,
-            xc,
-            xc2,
-            ch,
-            xt,
-            xt2,
-            th,
-            cd,
-            cd_top,
-            c_in_top_t,
-            cgw,
-            cd0_bottom,
-            cdx,
-            pd,
-            p_in_bottom_t,
+            policy_grad: zeros(&[policy.total as i64]),
+            critic_grad: zeros(&[2, critic.total as i64]),
+            xp: vec![0.0; 2 * b * o],
+            ph: policy.outputs(2 * b),
+            xc: vec![0.0; 2 * b * (o + a)],
+            ch: critic.outputs(4 * b),
+            xt: vec![0.0; b * (o + a)],
+            th: critic.outputs(2 * b),
+            cd: critic.outputs(4 * b),
+            cdx: vec![0.0; 2 * b * (o + a)],
+            pd: policy.outputs(b),
+            c_wt: critic.transposes(2),
+            p_wt: policy.transposes(1),
             act: vec![0.0; n],
             log_std: vec![0.0; n],
             noise: vec![0.0; n],
             unclamped: vec![false; n],
-            logp: vec![0.0; 2 * shapes.batch],
-            target: vec![0.0; shapes.batch],
+            logp: vec![0.0; 2 * b],
+            target: vec![0.0; b],
             policy_flat: policy_flat.shallow_clone(),
             critic_flat: critic_flat.shallow_clone(),
             target_flat: target_flat.shallow_clone(),
@@ -278,27 +230,26 @@ impl Fused {
         Error::check_dim("fused sac batch", b * width, rows.numel())?;
         Error::check_dim("fused sac noise", b * a, noise_next.numel())?;
         Error::check_dim("fused sac noise", b * a, noise.numel())?;
-        tch::no_grad(|| -> Result<FusedLosses> {
-            self.load_inputs(rows, noise_next, noise);
-            self.policy_forward()?;
-            self.sample();
-            mlp2_forward(&self.xt2, &self.t_w, &self.th, &self.target_flat, &self.critic)?;
-            self.bellman_targets(rows, alpha);
-            mlp2_forward(&self.xc2, &self.c_w, &self.ch, &self.critic_flat, &self.critic)?;
-            let losses = self.critic_head(alpha);
-            self.critic_backward()?;
-            self.policy_head(alpha);
-            self.policy_backward()?;
-            Ok(losses)
-        })
+        let rows = host(rows);
+        self.load_inputs(rows, host(noise_next), host(noise));
+        mlp_forward(&self.policy, host(&self.policy_flat), 1, &self.xp, &mut self.ph)?;
+        self.sample();
+        mlp_forward(&self.critic, host(&self.target_flat), 2, &self.xt, &mut self.th)?;
+        self.bellman_targets(rows, alpha);
+        mlp_forward(&self.critic, host(&self.critic_flat), 2, &self.xc, &mut self.ch)?;
+        let losses = self.critic_head(alpha);
+        self.critic_backward()?;
+        self.policy_head(alpha);
+        self.policy_backward()?;
+        Ok(losses)
     }
 
     /// Policy rows (`s′` then `s`), critic rows (`(s, a)`, then `s` beside the actions to
     /// come), target critic rows (`s′` beside the actions to come), and the noises.
-    fn load_inputs(&mut self, rows: &Tensor, noise_next: &Tensor, noise: &Tensor) {
+    fn load_inputs(&mut self, src: &[f32], noise_next: &[f32], noise: &[f32]) {
         let (o, a, b) = (self.shapes.obs, self.shapes.act, self.shapes.batch);
         let width = 2 * o + a + 2;
-        let (src, xp, xc, xt) = (host(rows), host(&self.xp), host(&self.xc), host(&self.xt));
+        let (xp, xc, xt) = (&mut self.xp, &mut self.xc, &mut self.xt);
         let next = o + a + 1;
         for r in 0..b {
             let row = &src[r * width..(r + 1) * width];
@@ -308,30 +259,16 @@ impl Fused {
             xc[(b + r) * (o + a)..(b + r) * (o + a) + o].copy_from_slice(&row[..o]);
             xt[r * (o + a)..r * (o + a) + o].copy_from_slice(&row[next..next + o]);
         }
-        let noise_next = host(noise_next);
-        self.noise.copy_from_slice(host(noise));
+        self.noise.copy_from_slice(noise);
         // The target rows' noise goes into `act` until `sample` turns it into actions.
         self.act.copy_from_slice(noise_next);
-    }
-
-    fn policy_forward(&self) -> Result<()> {
-        let layers = self.policy.layers();
-        let params = host(&self.policy_flat);
-        for l in 0..layers {
-            let input = if l == 0 { &self.xp } else { &self.ph[l - 1] };
-            let _ = input.f_mm_out(&self.ph[l], &self.p_w[l])?;
-            let bias = &params[self.policy.b_off[l]..self.policy.b_off[l] + self.policy.widths[l + 1]];
-            bias_act(host(&self.ph[l]), bias, l + 1 < layers);
-        }
-        Ok(())
     }
 
     /// Squashed samples and log-probabilities of both halves of the policy rows; writes the
     /// actions into the target and critic inputs and keeps the actor rows' for the backward pass.
     fn sample(&mut self) {
         let (o, a, b) = (self.shapes.obs, self.shapes.act, self.shapes.batch);
-        let out = host(&self.ph[self.policy.layers() - 1]);
-        let (xt, xc) = (host(&self.xt), host(&self.xc));
+        let out = &self.ph[self.policy.layers() - 1];
         for r in 0..2 * b {
             let actor = r >= b;
             let k = if actor { r - b } else { r };
@@ -345,11 +282,11 @@ impl Fused {
                 gauss += n * n * -0.5 - log_std - HALF_LOG_TAU;
                 jac += log_tanh_jacobian(x);
                 if actor {
-                    xc[r * (o + a) + o + j] = act;
+                    self.xc[r * (o + a) + o + j] = act;
                     self.log_std[k * a + j] = log_std;
                     self.unclamped[k * a + j] = (LOG_STD_MIN..=LOG_STD_MAX).contains(&raw);
                 } else {
-                    xt[r * (o + a) + o + j] = act;
+                    self.xt[r * (o + a) + o + j] = act;
                 }
                 self.act[k * a + j] = act;
             }
@@ -358,10 +295,10 @@ impl Fused {
     }
 
     /// `y = r + (1 − done)·γ·(min Q̄(s′, a′) − α·log π(a′|s′))`.
-    fn bellman_targets(&mut self, rows: &Tensor, alpha: f32) {
+    fn bellman_targets(&mut self, src: &[f32], alpha: f32) {
         let (o, a, b) = (self.shapes.obs, self.shapes.act, self.shapes.batch);
         let width = 2 * o + a + 2;
-        let (src, q) = (host(rows), host(&self.th[self.critic.layers() - 1]));
+        let q = &self.th[self.critic.layers() - 1];
         for r in 0..b {
             let soft = q[r].min(q[b + r]) - self.logp[r] * alpha;
             let (reward, done) = (src[r * width + o + a], src[r * width + width - 1]);
@@ -372,9 +309,10 @@ impl Fused {
     /// The Q losses and the actor loss from the critics' outputs, and the gradients of their
     /// sum (Q rows) and of the actor loss (actor rows, through the smaller Q: shared on a tie,
     /// as `amin`'s gradient) with respect to those outputs.
-    fn critic_head(&self, alpha: f32) -> FusedLosses {
+    fn critic_head(&mut self, alpha: f32) -> FusedLosses {
         let b = self.shapes.batch;
-        let (q, d) = (host(&self.ch[self.critic.layers() - 1]), host(&self.cd[self.critic.layers() - 1]));
+        let top = self.critic.layers() - 1;
+        let (q, d) = (&self.ch[top], &mut self.cd[top]);
         let (r2, inv_b, w) = (2 * b, 1.0 / b as f32, self.shapes.q_loss_weight);
         let mut sums = [0.0f64; 2];
         for r in 0..b {
@@ -406,24 +344,36 @@ impl Fused {
 
     /// The critics' weight gradients from the Q rows, and the actor rows' gradient down to the
     /// critics' inputs.
-    fn critic_backward(&self) -> Result<()> {
-        let (b, layers) = (self.shapes.batch, self.critic.layers());
-        let total = self.critic.total;
-        for l in (0..layers).rev() {
-            let _ = self.c_in_top_t[l].f_bmm_out(&self.cgw[l], &self.cd_top[l])?;
-            let (i, o) = (self.critic.widths[l], self.critic.widths[l + 1]);
-            let (grad, scratch, d) = (host(&self.critic_grad), host(&self.cgw[l]), host(&self.cd[l]));
-            for m in 0..2 {
-                let at = m * total + self.critic.w_off[l];
-                grad[at..at + i * o].copy_from_slice(&scratch[m * i * o..(m + 1) * i * o]);
-                let bias = &mut grad[m * total + self.critic.b_off[l]..m * total + self.critic.b_off[l] + o];
-                column_sums(&d[m * 2 * b * o..(m * 2 * b + b) * o], o, bias);
+    fn critic_backward(&mut self) -> Result<()> {
+        let (b, layers, total) = (self.shapes.batch, self.critic.layers(), self.critic.total);
+        let (params, grad) = (host(&self.critic_flat), host(&self.critic_grad));
+        for m in 0..2 {
+            let member = &params[m * total..(m + 1) * total];
+            for l in 0..layers {
+                let (i, o) = self.critic.dims(l);
+                transpose_into(self.critic.layer(member, l).0, i, o, &mut self.c_wt[l][m * i * o..(m + 1) * i * o]);
             }
-            if l > 0 {
-                let _ = self.cd[l].f_bmm_out(&self.cd[l - 1], &self.c_wt[l])?;
-                relu_mask(host(&self.cd[l - 1]), host(&self.ch[l - 1]));
-            } else {
-                let _ = self.cd0_bottom.f_bmm_out(&self.cdx, &self.c_wt[0])?;
+        }
+        for l in (0..layers).rev() {
+            let (i, o) = self.critic.dims(l);
+            let (lower, upper) = self.cd.split_at_mut(l);
+            for m in 0..2 {
+                let d = &upper[0][m * 2 * b * o..(m + 1) * 2 * b * o];
+                // The Q rows (the first half of each member's rows) give the weight gradients.
+                let input = if l == 0 { &self.xc[..] } else { &self.ch[l - 1][m * 2 * b * i..(m + 1) * 2 * b * i] };
+                let at = m * total + self.critic.w_off[l];
+                gemm(Strided::transposed(&input[..b * i], i, b), &d[..b * o], o, &mut grad[at..at + i * o])?;
+                let bias = m * total + self.critic.b_off[l];
+                column_sums(&d[..b * o], o, &mut grad[bias..bias + o]);
+                let wt = &self.c_wt[l][m * i * o..(m + 1) * i * o];
+                if l > 0 {
+                    let below = &mut lower[l - 1][m * 2 * b * i..(m + 1) * 2 * b * i];
+                    gemm(Strided::rows(d, 2 * b, o), wt, i, below)?;
+                    relu_mask(below, &self.ch[l - 1][m * 2 * b * i..(m + 1) * 2 * b * i]);
+                } else {
+                    let dx = &mut self.cdx[m * b * i..(m + 1) * b * i];
+                    gemm(Strided::rows(&d[b * o..], b, o), wt, i, dx)?;
+                }
             }
         }
         Ok(())
@@ -432,9 +382,9 @@ impl Fused {
     /// The gradient of the actor loss with respect to the policy's outputs of the actor rows:
     /// through `ã = tanh(x)`, `x = μ + e^{log σ}·noise` and `log π = Σ(−½noise² − log σ − ½ln 2π)
     /// − Σ log(1 − tanh²x)` (whose `x` derivative is `2·tanh x`), and the log-std clamp.
-    fn policy_head(&self, alpha: f32) {
+    fn policy_head(&mut self, alpha: f32) {
         let (o, a, b) = (self.shapes.obs, self.shapes.act, self.shapes.batch);
-        let (dx_in, d) = (host(&self.cdx), host(&self.pd[self.policy.layers() - 1]));
+        let (dx_in, d) = (&self.cdx, &mut self.pd[self.policy.layers() - 1]);
         let g_logp = alpha / b as f32;
         for r in 0..b {
             for j in 0..a {
@@ -450,37 +400,44 @@ impl Fused {
     }
 
     /// The policy's weight gradients from the actor rows.
-    fn policy_backward(&self) -> Result<()> {
+    fn policy_backward(&mut self) -> Result<()> {
         let (b, layers) = (self.shapes.batch, self.policy.layers());
+        let (params, grad) = (host(&self.policy_flat), host(&self.policy_grad));
         for l in (0..layers).rev() {
-            let _ = self.p_in_bottom_t[l].f_mm_out(&self.p_gw[l], &self.pd[l])?;
-            let o = self.policy.widths[l + 1];
-            let grad = host(&self.policy_grad);
-            column_sums(host(&self.pd[l]), o, &mut grad[self.policy.b_off[l]..self.policy.b_off[l] + o]);
+            let (i, o) = self.policy.dims(l);
+            // The actor rows are the second half of the policy's rows.
+            let input = if l == 0 { &self.xp[b * i..] } else { &self.ph[l - 1][b * i..] };
+            let d = &self.pd[l];
+            let at = self.policy.w_off[l];
+            gemm(Strided::transposed(input, i, b), d, o, &mut grad[at..at + i * o])?;
+            let bias = self.policy.b_off[l];
+            column_sums(d, o, &mut grad[bias..bias + o]);
             if l > 0 {
-                let _ = self.pd[l].f_mm_out(&self.pd[l - 1], &self.p_wt[l])?;
-                let h = host(&self.ph[l - 1]);
-                let w = self.policy.widths[l];
-                relu_mask(host(&self.pd[l - 1]), &h[b * w..2 * b * w]);
+                transpose_into(self.policy.layer(params, l).0, i, o, &mut self.p_wt[l]);
+                let (below, above) = self.pd.split_at_mut(l);
+                gemm(Strided::rows(&above[0], b, o), &self.p_wt[l], i, &mut below[l - 1])?;
+                relu_mask(&mut below[l - 1], &self.ph[l - 1][b * i..]);
             }
         }
         Ok(())
     }
 }
 
-/// Forward pass of the twin critics (weights `[2, in, out]`) on `input [2, R, in]` into `out`.
-fn mlp2_forward(input: &Tensor, w: &[Tensor], out: &[Tensor], flat: &Tensor, layout: &Layout) -> Result<()> {
+/// Forward pass of `members` stacked MLPs (parameters `[members, total]`) on `input`, which
+/// every member reads, into per-layer outputs `[members, R, out]`.
+fn mlp_forward(layout: &Layout, params: &[f32], members: usize, input: &[f32], out: &mut [Vec<f32>]) -> Result<()> {
     let layers = layout.layers();
-    let params = host(flat);
-    for l in 0..layers {
-        let x = if l == 0 { input } else { &out[l - 1] };
-        let _ = x.f_bmm_out(&out[l], &w[l])?;
-        let width = layout.widths[l + 1];
-        let h = host(&out[l]);
-        let per_member = h.len() / 2;
-        for m in 0..2 {
-            let at = m * layout.total + layout.b_off[l];
-            bias_act(&mut h[m * per_member..(m + 1) * per_member], &params[at..at + width], l + 1 < layers);
+    let rows = input.len() / layout.widths[0];
+    for m in 0..members {
+        let member = &params[m * layout.total..(m + 1) * layout.total];
+        for l in 0..layers {
+            let (i, o) = layout.dims(l);
+            let (w, bias) = layout.layer(member, l);
+            let (below, above) = out.split_at_mut(l);
+            let x = if l == 0 { input } else { &below[l - 1][m * rows * i..(m + 1) * rows * i] };
+            let h = &mut above[0][m * rows * o..(m + 1) * rows * o];
+            gemm(Strided::rows(x, rows, i), w, o, h)?;
+            bias_act(h, bias, l + 1 < layers);
         }
     }
     Ok(())
@@ -501,6 +458,15 @@ fn bias_act(h: &mut [f32], bias: &[f32], relu: bool) {
 fn relu_mask(d: &mut [f32], h: &[f32]) {
     for (g, &x) in d.iter_mut().zip(h) {
         *g = if x > 0.0 { *g } else { 0.0 };
+    }
+}
+
+/// `out[j·rows + i] = x[i·cols + j]`.
+fn transpose_into(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
+    for i in 0..rows {
+        for j in 0..cols {
+            out[j * rows + i] = x[i * cols + j];
+        }
     }
 }
 

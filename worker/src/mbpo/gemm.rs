@@ -1,0 +1,435 @@
+//! Small single-precision matrix products for the fused SAC kernel (issue 46; BENCHMARKS.md,
+//! "The fused SAC kernel's own GEMM"). At the study's shapes (256×64 by 64×64) MKL runs its
+//! generic small-matrix path on AMD CPUs; these products are register-blocked instead: an
+//! 8-row by 32-column tile of `C` stays in sixteen AVX-512 registers while the whole inner
+//! dimension streams past, and the 32-column strip of `B` it reads stays in L1 across every
+//! row tile. Products of at most [`NARROW`] columns (the critics' and the policy's output
+//! layers) would leave most of a tile's lanes idle, so they run as dot products along `A`'s
+//! rows, or as the transposed product when `A` is a transpose.
+//!
+//! The summation order is fixed by the shapes alone, never by the CPU: a tile sums each
+//! element `p = 0, 1, ..`, one fused multiply-add a step from zero; a dot product keeps 16
+//! interleaved partial sums (`p mod 16`) and adds them in a fixed tree. So the AVX-512, the
+//! AVX2 and the plain kernels give the same bits, and a run repeats on every CPU kind, which
+//! the study's re-evaluation on other machines relies on.
+
+use super::error::{Error, Result};
+
+/// A read-only matrix with element `(i, p)` at `data[i·row_stride + p·col_stride]`: a row-major
+/// matrix (`col_stride` 1) or the transpose of one (`row_stride` 1).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Strided<'a> {
+    pub data: &'a [f32],
+    pub rows: usize,
+    pub cols: usize,
+    pub row_stride: usize,
+    pub col_stride: usize,
+}
+
+impl<'a> Strided<'a> {
+    /// The row-major `rows × cols` matrix at the start of `data`.
+    pub fn rows(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        Strided { data, rows, cols, row_stride: cols, col_stride: 1 }
+    }
+
+    /// The transpose of the row-major `cols × rows` matrix at the start of `data`.
+    pub fn transposed(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        Strided { data, rows, cols, row_stride: 1, col_stride: rows }
+    }
+
+    fn last_index(&self) -> usize {
+        (self.rows - 1) * self.row_stride + (self.cols - 1) * self.col_stride
+    }
+}
+
+/// Rows of `C` a tile holds; with 32 columns, 16 accumulator registers of AVX-512's 32.
+const TILE_ROWS: usize = 8;
+const LANES: usize = 16;
+
+/// `c[i·n + j] = Σ_p a(i, p)·b[p·n + j]` for `a` `m × k`, `b` row-major `k × n` and `c`
+/// row-major `m × n` (every element written).
+pub(super) fn gemm(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) -> Result<()> {
+    let (m, k) = (a.rows, a.cols);
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        c[..m * n].fill(0.0);
+        return Ok(());
+    }
+    if a.last_index() >= a.data.len() || b.len() < k * n || c.len() < m * n {
+        return Err(Error::invalid(
+            "gemm",
+            format!(
+                "a {m}×{k} (strides {}, {}) in {} values, b {k}×{n} in {}, c {m}×{n} in {}",
+                a.row_stride,
+                a.col_stride,
+                a.data.len(),
+                b.len(),
+                c.len()
+            ),
+        ));
+    }
+    if n <= NARROW && a.col_stride == 1 {
+        let mut bt = vec![0.0; n * k];
+        transpose_into(b, k, n, &mut bt);
+        dots(a, &bt, n, c);
+    } else if n <= NARROW && a.row_stride == 1 && a.col_stride == m {
+        // Cᵀ = Bᵀ·Aᵀ with Aᵀ row-major: the tiles' strips then run along A's rows.
+        let bt = Strided { data: b, rows: n, cols: k, row_stride: 1, col_stride: n };
+        let mut ct = vec![0.0; n * m];
+        tiles(bt, a.data, m, &mut ct);
+        transpose_into(&ct, n, m, c);
+    } else {
+        tiles(a, b, n, c);
+    }
+    Ok(())
+}
+
+/// Products of at most this many columns run as dot products (or transposed).
+const NARROW: usize = 4;
+
+/// `out[j·rows + i] = x[i·cols + j]`.
+fn transpose_into(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
+    for i in 0..rows {
+        for j in 0..cols {
+            out[j * rows + i] = x[i * cols + j];
+        }
+    }
+}
+
+/// The register-blocked product on this CPU's widest kernel.
+fn tiles(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
+    match Isa::detected() {
+        // SAFETY (both): the CPU has the kernel's features, and `gemm` checked that every index
+        // the kernels read or write is inside its slice.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::gemm_avx512(a, b, n, c) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { x86::gemm_avx2(a, b, n, c) },
+        Isa::Plain => gemm_plain(a, b, n, c),
+    }
+}
+
+/// `c[i·n + j] = a(i, ·) · bt[j·k ..]` for `a` with contiguous rows, on this CPU's widest kernel.
+fn dots(a: Strided<'_>, bt: &[f32], n: usize, c: &mut [f32]) {
+    match Isa::detected() {
+        // SAFETY (both): the CPU has the kernel's features; the kernel itself is safe code.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { x86::dots_avx512(a, bt, n, c) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { x86::dots_avx2(a, bt, n, c) },
+        Isa::Plain => dots_plain(a, bt, n, c),
+    }
+}
+
+/// The instruction set the products use, detected once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Isa {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    Plain,
+}
+
+impl Isa {
+    fn detected() -> Self {
+        static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+        *ISA.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::is_x86_feature_detected!("avx512f") {
+                    return Isa::Avx512;
+                }
+                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                    return Isa::Avx2;
+                }
+            }
+            Isa::Plain
+        })
+    }
+}
+
+/// One row of `C` at a time, `C`'s row kept in L1 while `B`'s rows stream past; the compiler
+/// vectorises the column loop (with the features of the caller it is inlined into).
+#[inline(always)]
+fn gemm_plain(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
+    for (i, row) in c[..a.rows * n].chunks_exact_mut(n).enumerate() {
+        row.fill(0.0);
+        for p in 0..a.cols {
+            let s = a.data[i * a.row_stride + p * a.col_stride];
+            for (x, &y) in row.iter_mut().zip(&b[p * n..(p + 1) * n]) {
+                *x = s.mul_add(y, *x);
+            }
+        }
+    }
+}
+
+/// [`dots`]: per row of `a` and row of `bt`, 16 interleaved partial sums, then a fixed tree.
+#[inline(always)]
+fn dots_plain(a: Strided<'_>, bt: &[f32], n: usize, c: &mut [f32]) {
+    let k = a.cols;
+    for i in 0..a.rows {
+        let row = &a.data[i * a.row_stride..i * a.row_stride + k];
+        for j in 0..n {
+            c[i * n + j] = dot(row, &bt[j * k..(j + 1) * k]);
+        }
+    }
+}
+
+#[inline(always)]
+fn dot(x: &[f32], y: &[f32]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let (xs, ys) = (x.chunks_exact(LANES), y.chunks_exact(LANES));
+    let (xr, yr) = (xs.remainder(), ys.remainder());
+    for (u, v) in xs.zip(ys) {
+        for l in 0..LANES {
+            acc[l] = u[l].mul_add(v[l], acc[l]);
+        }
+    }
+    for l in 0..xr.len() {
+        acc[l] = xr[l].mul_add(yr[l], acc[l]);
+    }
+    let mut width = LANES;
+    while width > 1 {
+        width /= 2;
+        for l in 0..width {
+            acc[l] += acc[l + width];
+        }
+    }
+    acc[0]
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    use super::{dots_plain, gemm_plain, Strided, LANES, TILE_ROWS};
+
+    /// [`dots_plain`] with AVX-512F.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn dots_avx512(a: Strided<'_>, bt: &[f32], n: usize, c: &mut [f32]) {
+        dots_plain(a, bt, n, c)
+    }
+
+    /// [`dots_plain`] with AVX2 and FMA.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn dots_avx2(a: Strided<'_>, bt: &[f32], n: usize, c: &mut [f32]) {
+        dots_plain(a, bt, n, c)
+    }
+
+    /// [`gemm_plain`] with AVX2 and FMA (its `mul_add` one instruction, its loop 8 wide).
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn gemm_avx2(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
+        gemm_plain(a, b, n, c)
+    }
+
+    /// Column strips of 32 (the last one narrower, masked), in each strip tiles of 8 rows.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; `a`, `b` and `c` hold the elements [`super::gemm`] checked.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn gemm_avx512(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
+        let (m, k) = (a.rows, a.cols);
+        let (ap, bp, cp) = (a.data.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+        let strip = 2 * LANES;
+        for j in (0..n).step_by(strip) {
+            let width = (n - j).min(strip);
+            let mask = |v: usize| -> __mmask16 {
+                let live = width.saturating_sub(v * LANES).min(LANES);
+                ((1u32 << live) - 1) as __mmask16
+            };
+            let masks = [mask(0), mask(1)];
+            let mut i = 0;
+            while i < m {
+                let rows = (m - i).min(TILE_ROWS);
+                let t = Tile { a: ap.add(i * a.row_stride), rs: a.row_stride, cs: a.col_stride, b: bp.add(j), n, k };
+                let out = cp.add(i * n + j);
+                // One monomorph per tile height: the accumulators must be a fixed set of registers.
+                match (rows, width > LANES) {
+                    (8, true) => t.run::<8, 2>(out, masks),
+                    (8, false) => t.run::<8, 1>(out, [masks[0]]),
+                    (7, true) => t.run::<7, 2>(out, masks),
+                    (7, false) => t.run::<7, 1>(out, [masks[0]]),
+                    (6, true) => t.run::<6, 2>(out, masks),
+                    (6, false) => t.run::<6, 1>(out, [masks[0]]),
+                    (5, true) => t.run::<5, 2>(out, masks),
+                    (5, false) => t.run::<5, 1>(out, [masks[0]]),
+                    (4, true) => t.run::<4, 2>(out, masks),
+                    (4, false) => t.run::<4, 1>(out, [masks[0]]),
+                    (3, true) => t.run::<3, 2>(out, masks),
+                    (3, false) => t.run::<3, 1>(out, [masks[0]]),
+                    (2, true) => t.run::<2, 2>(out, masks),
+                    (2, false) => t.run::<2, 1>(out, [masks[0]]),
+                    (_, true) => t.run::<1, 2>(out, masks),
+                    (_, false) => t.run::<1, 1>(out, [masks[0]]),
+                }
+                i += rows;
+            }
+        }
+    }
+
+    /// One tile's operands: `A`'s first row of the tile, `B`'s first column of the strip.
+    struct Tile {
+        a: *const f32,
+        rs: usize,
+        cs: usize,
+        b: *const f32,
+        n: usize,
+        k: usize,
+    }
+
+    impl Tile {
+        /// `R` rows by `V` vectors of 16 columns (lanes off in `masks` neither read nor written).
+        ///
+        /// # Safety
+        /// AVX-512F; every unmasked element of the tile is inside its slice.
+        #[target_feature(enable = "avx512f")]
+        #[inline]
+        unsafe fn run<const R: usize, const V: usize>(&self, out: *mut f32, masks: [__mmask16; V]) {
+            let mut acc = [[_mm512_setzero_ps(); V]; R];
+            for p in 0..self.k {
+                let mut bv = [_mm512_setzero_ps(); V];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    *x = _mm512_maskz_loadu_ps(masks[v], self.b.add(p * self.n + v * LANES));
+                }
+                for (r, row) in acc.iter_mut().enumerate() {
+                    let s = _mm512_set1_ps(*self.a.add(r * self.rs + p * self.cs));
+                    for (x, &y) in row.iter_mut().zip(&bv) {
+                        *x = _mm512_fmadd_ps(s, y, *x);
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (v, &x) in row.iter().enumerate() {
+                    _mm512_mask_storeu_ps(out.add(r * self.n + v * LANES), masks[v], x);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A deterministic, sign-mixed fill.
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut x = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+        (0..len)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                (x % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The order the module promises, written out: dot products for narrow products with
+    /// contiguous rows, otherwise one fused multiply-add a step.
+    fn reference(a: Strided<'_>, b: &[f32], n: usize) -> Vec<f32> {
+        let mut c = vec![0.0; a.rows * n];
+        for i in 0..a.rows {
+            for j in 0..n {
+                let mut s = 0.0f32;
+                if n <= NARROW && a.col_stride == 1 {
+                    let mut part = [0.0f32; LANES];
+                    for p in 0..a.cols {
+                        part[p % LANES] = a.data[i * a.row_stride + p].mul_add(b[p * n + j], part[p % LANES]);
+                    }
+                    for width in [8, 4, 2, 1] {
+                        for l in 0..width {
+                            part[l] += part[l + width];
+                        }
+                    }
+                    s = part[0];
+                } else {
+                    for p in 0..a.cols {
+                        s = a.data[i * a.row_stride + p * a.col_stride].mul_add(b[p * n + j], s);
+                    }
+                }
+                c[i * n + j] = s;
+            }
+        }
+        c
+    }
+
+    /// Every tile height and strip width, narrow products, both layouts of `A`, against the
+    /// promised order.
+    #[test]
+    fn products_follow_the_promised_order_bit_for_bit() {
+        let shapes = [
+            (1, 1, 1),
+            (3, 4, 1),
+            (9, 3, 2),
+            (512, 64, 1),
+            (64, 256, 2),
+            (17, 64, 17),
+            (64, 256, 64),
+            (256, 64, 33),
+            (13, 5, 48),
+        ];
+        for &(m, k, n) in &shapes {
+            let (ad, b) = (values(m * k, 1), values(k * n, 2));
+            let at = values(m * k, 3);
+            for a in [Strided::rows(&ad, m, k), Strided::transposed(&at, m, k)] {
+                let mut c = vec![f32::NAN; m * n];
+                gemm(a, &b, n, &mut c).unwrap();
+                assert_eq!(c, reference(a, &b, n), "{m}×{k}×{n}, strides {} {}", a.row_stride, a.col_stride);
+            }
+        }
+    }
+
+    #[test]
+    fn every_kernel_gives_the_same_bits() {
+        let (m, k, n) = (37, 29, 45);
+        let (ad, b) = (values(m * k, 4), values(k * n, 5));
+        let a = Strided::rows(&ad, m, k);
+        let bt = values(3 * k, 6);
+        let (mut plain, mut plain_dots) = (vec![0.0; m * n], vec![0.0; m * 3]);
+        gemm_plain(a, &b, n, &mut plain);
+        dots_plain(a, &bt, 3, &mut plain_dots);
+        #[cfg(target_arch = "x86_64")]
+        {
+            let (mut c, mut d) = (vec![0.0; m * n], vec![0.0; m * 3]);
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F; the slices hold every element.
+                unsafe {
+                    x86::gemm_avx512(a, &b, n, &mut c);
+                    x86::dots_avx512(a, &bt, 3, &mut d);
+                }
+                assert_eq!((&c, &d), (&plain, &plain_dots));
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU has AVX2 and FMA; the slices hold every element.
+                unsafe {
+                    x86::gemm_avx2(a, &b, n, &mut c);
+                    x86::dots_avx2(a, &bt, 3, &mut d);
+                }
+                assert_eq!((&c, &d), (&plain, &plain_dots));
+            }
+        }
+    }
+
+    #[test]
+    fn short_operands_are_refused() {
+        let (a, b, mut c) = (vec![0.0; 6], vec![0.0; 6], vec![0.0; 3]);
+        assert!(gemm(Strided::rows(&a, 2, 3), &b, 2, &mut c).is_err());
+        assert!(gemm(Strided::rows(&a, 2, 3), &b[..5], 2, &mut [0.0; 4]).is_err());
+        assert!(gemm(Strided::rows(&a[..5], 2, 3), &b, 2, &mut [0.0; 4]).is_err());
+        let mut ok = vec![f32::NAN; 4];
+        gemm(Strided::rows(&a, 2, 0), &b, 2, &mut ok).unwrap();
+        assert_eq!(ok, [0.0; 4]);
+    }
+}

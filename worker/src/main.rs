@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use autombpo_proto::connect::ZenohArgs;
-use autombpo_worker::mbpo::sac::SacKernel;
+use autombpo_worker::mbpo::compute::Kernels;
 use autombpo_worker::WorkerSettings;
 use clap::Parser;
 
@@ -31,10 +31,11 @@ struct Cli {
     /// of treating them as zero, which is faster and moves the parameters the same.
     #[arg(long)]
     exact_subnormals: bool,
-    /// How SAC updates compute: `autograd` (the default; the committed study results' bits) or
-    /// `fused` (hand-written passes, CPU only; the same updates to 1e-5, faster at small shapes).
-    #[arg(long, default_value = "autograd")]
-    sac_kernel: SacKernel,
+    /// Whose kernels run SAC and the dynamics model's training products: `libtorch` (the
+    /// default; the committed study results' bits) or `own` (the fused SAC update and the
+    /// worker's own GEMM, CPU only; the same updates to 1e-5, 3× faster at the study's shapes).
+    #[arg(long, default_value = "libtorch")]
+    kernels: Kernels,
     /// Timeout of one env-server query, in milliseconds.
     #[arg(long, default_value_t = 5000)]
     env_timeout_ms: u64,
@@ -78,7 +79,7 @@ fn main() -> anyhow::Result<()> {
         device: cli.device,
         threads: cli.threads,
         exact_subnormals: cli.exact_subnormals,
-        sac_kernel: cli.sac_kernel,
+        kernels: cli.kernels,
         env_timeout: Duration::from_millis(cli.env_timeout_ms),
         reconnect_window: Duration::from_secs(cli.reconnect_secs),
         local_env: cli.local_env,

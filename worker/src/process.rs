@@ -19,7 +19,7 @@ use zenoh::Wait;
 
 use crate::env_client::{wait_for_local_servers, EnvClient, RemoteEnv, RemoteEnvSet};
 use crate::hyper::{epoch_record, worker_record, ActClient, ActOutcome, HyperScheduler, MetricsSink, Superseded};
-use crate::mbpo::sac::SacKernel;
+use crate::mbpo::compute::Kernels;
 use crate::mbpo::{self, Agent, Compute, Env, EpochStats, FixedScheduler, Knobs, Scheduler, StepContext, StepDecision};
 use crate::net::{open_local_session, open_session, query, QueryError};
 use crate::pbt::{self, PbtScheduler, SnapshotLink};
@@ -36,8 +36,8 @@ pub struct WorkerSettings {
     pub threads: usize,
     /// Keep IEEE subnormals in Adam's CPU pass instead of treating them as zero.
     pub exact_subnormals: bool,
-    /// How SAC updates compute.
-    pub sac_kernel: SacKernel,
+    /// Whose kernels run SAC and the model's training products.
+    pub kernels: Kernels,
     pub env_timeout: Duration,
     /// How long a lost env waits for an env server to be reachable again.
     pub reconnect_window: Duration,
@@ -480,7 +480,7 @@ fn new_agent(ctx: &Ctx, a: &Assignment, spec: &mbpo::EnvSpec) -> anyhow::Result<
         if ctx.settings.threads == 0 { 0 } else { (ctx.settings.threads / ctx.settings.slots.max(1) as usize).max(1) };
     let compute = Compute::new(&ctx.settings.device, threads)?
         .exact_subnormals(ctx.settings.exact_subnormals)
-        .sac_kernel(ctx.settings.sac_kernel);
+        .kernels(ctx.settings.kernels);
     Ok(Agent::new(&a.config, spec.obs_dim, spec.act_dim, &a.config.env.name, compute, a.seed)?)
 }
 

@@ -2,8 +2,9 @@
 //! step, one model rollout. Each figure warms up, then times `iters` operations and prints one
 //! JSON line `{"figure", "ms_per_op", "ops_per_sec", <shapes>, "threads", "device"}`.
 //! Defaults are the Hopper shapes; `tools/bench/peer/mbrl_peer.py` times mbrl-lib at the
-//! same shapes. The SAC figure times each kernel of `--sac-kernels` in alternating rounds, and
-//! gives each as a share of a 1-thread-per-`--threads` SGEMM ceiling measured in the same run.
+//! same shapes. The SAC and ensemble figures time each choice of `--kernels` (libtorch's, the
+//! worker's own) in alternating rounds, and give each as a share of a 1-thread-per-`--threads`
+//! SGEMM ceiling measured in the same run.
 
 use std::time::Instant;
 
@@ -14,9 +15,10 @@ use serde_json::{json, Value};
 use tch::{Device, Tensor};
 
 use autombpo_worker::mbpo::buffer::{sample_mixed, Layout, ReplayBuffer};
+use autombpo_worker::mbpo::compute::Kernels;
 use autombpo_worker::mbpo::model::TransitionModel;
 use autombpo_worker::mbpo::rng::Rng;
-use autombpo_worker::mbpo::sac::{Sac, SacKernel};
+use autombpo_worker::mbpo::sac::Sac;
 use autombpo_worker::mbpo::termination::Termination;
 use autombpo_worker::mbpo::{model_env, Compute};
 
@@ -98,10 +100,10 @@ pub struct BenchArgs {
     /// Transitions in the real buffer and the model pool the SAC batches are drawn from.
     #[arg(long, default_value_t = 100_000)]
     pub buffer: usize,
-    /// SAC update kernels to time side by side (autograd, fused), comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "autograd")]
-    pub sac_kernels: Vec<SacKernel>,
-    /// Rounds the SAC kernels alternate in (each times `iters / rounds` updates a round).
+    /// Kernels to time side by side in the SAC and ensemble figures (libtorch, own), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "libtorch")]
+    pub kernels: Vec<Kernels>,
+    /// Rounds the kernels alternate in (each times `iters / rounds` operations a round).
     #[arg(long, default_value_t = 4)]
     pub rounds: usize,
 }
@@ -114,7 +116,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     for &figure in &args.figures {
         let timed = match figure {
             Figure::SacUpdate => sac_update(args, compute.device, &mut rng)?,
-            Figure::EnsembleTrain => vec![ensemble_train(args, compute.device, &mut rng)?],
+            Figure::EnsembleTrain => ensemble_train(args, compute.device, &mut rng)?,
             Figure::Rollout => vec![rollout(args, compute.device, &mut rng)?],
         };
         for (secs, ops, shapes) in timed {
@@ -183,7 +185,7 @@ fn random_buffer(
     Ok(buf)
 }
 
-/// One line per kernel of `--sac-kernels`, each with its share of the run's SGEMM ceiling.
+/// One line per choice of `--kernels`, each with its share of the run's SGEMM ceiling.
 fn sac_update(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result<Vec<(f64, usize, Value)>> {
     let config =
         SacConfig { hidden: vec![args.hidden as u32; 2], batch_size: args.batch as u32, ..SacConfig::default() };
@@ -191,41 +193,68 @@ fn sac_update(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result
     let real = random_buffer(args.buffer, layout, true, rng, device)?;
     let pool = random_buffer(args.buffer, layout, false, rng, device)?;
     let mut agents = Vec::new();
-    for &kernel in &args.sac_kernels {
-        // Every kernel starts from the same networks.
+    for &kernels in &args.kernels {
+        // Every choice starts from the same networks.
         let mut sac = Sac::new(&config, args.obs_dim, args.act_dim, &mut Rng::new(1), device)?;
         sac.set_flush_subnormals(!args.exact_subnormals);
-        sac.set_kernel(kernel)?;
+        sac.set_kernel(kernels.sac())?;
         agents.push(sac);
     }
+    let shapes = json!({
+        "obs_dim": args.obs_dim, "act_dim": args.act_dim, "batch": args.batch, "hidden": [args.hidden, args.hidden],
+    });
+    alternate(
+        args,
+        device,
+        &mut agents,
+        sac_update_flop(args),
+        shapes,
+        |sac, rng| {
+            let batch = sample_mixed(&real, &pool, args.batch, 0.05, rng)?;
+            sac.update(&batch, rng)?;
+            Ok(())
+        },
+        rng,
+    )
+}
+
+/// Times `op` on each of `subjects` (one per choice of `--kernels`) in alternating rounds; one
+/// line each, with its rate of `flop` per operation as a share of the run's SGEMM ceiling.
+fn alternate<T>(
+    args: &BenchArgs,
+    device: Device,
+    subjects: &mut [T],
+    flop: f64,
+    shapes: Value,
+    mut op: impl FnMut(&mut T, &mut Rng) -> anyhow::Result<()>,
+    rng: &mut Rng,
+) -> anyhow::Result<Vec<(f64, usize, Value)>> {
     let rounds = args.rounds.max(1);
     let per_round = args.iters.div_ceil(rounds);
-    let mut secs = vec![0.0; agents.len()];
+    let mut secs = vec![0.0; subjects.len()];
     let ceiling_before = sgemm_ceiling(device)?;
     for round in 0..rounds {
-        for (sac, secs) in agents.iter_mut().zip(&mut secs) {
+        for (subject, secs) in subjects.iter_mut().zip(&mut secs) {
             let warmup = if round == 0 { args.warmup } else { 0 };
-            *secs += time(device, warmup, per_round, || {
-                let batch = sample_mixed(&real, &pool, args.batch, 0.05, rng)?;
-                sac.update(&batch, rng)?;
-                Ok(())
-            })?;
+            *secs += time(device, warmup, per_round, || op(subject, rng))?;
         }
     }
     let ceiling = (ceiling_before + sgemm_ceiling(device)?) / 2.0;
-    let flop = sac_update_flop(args);
     let ops = per_round * rounds;
-    Ok(agents
+    Ok(args
+        .kernels
         .iter()
         .zip(secs)
-        .map(|(sac, secs)| {
+        .map(|(kernels, secs)| {
             let rate = flop * ops as f64 / secs;
-            let shapes = json!({
-                "obs_dim": args.obs_dim, "act_dim": args.act_dim, "batch": args.batch, "hidden": [args.hidden, args.hidden],
-                "kernel": sac.kernel().to_string(), "mflop_per_op": flop / 1e6, "gflop_per_sec": rate / 1e9,
-                "sgemm_ceiling_gflop_per_sec": ceiling / 1e9, "share_of_ceiling": rate / ceiling, "rounds": rounds,
-            });
-            (secs, ops, shapes)
+            let mut line = shapes.clone();
+            line["kernels"] = json!(kernels.to_string());
+            line["mflop_per_op"] = json!(flop / 1e6);
+            line["gflop_per_sec"] = json!(rate / 1e9);
+            line["sgemm_ceiling_gflop_per_sec"] = json!(ceiling / 1e9);
+            line["share_of_ceiling"] = json!(rate / ceiling);
+            line["rounds"] = json!(rounds);
+            (secs, ops, line)
         })
         .collect())
 }
@@ -279,27 +308,51 @@ fn model(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result<Tran
     Ok(model)
 }
 
-fn ensemble_train(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result<(f64, usize, Value)> {
-    let mut model = model(args, device, rng)?;
+/// One line per choice of `--kernels`, every ensemble starting from the same weights.
+fn ensemble_train(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result<Vec<(f64, usize, Value)>> {
+    let mut models = Vec::new();
+    for &kernels in &args.kernels {
+        let mut model = model(args, device, &mut Rng::new(2))?;
+        model.ensemble_mut().set_own_products(kernels == Kernels::Own);
+        models.push(model);
+    }
     let (in_dim, out_dim) = (args.obs_dim + args.act_dim, args.obs_dim + 1);
     let n = args.buffer;
     let x = Tensor::from_slice(&rng.normal(n * in_dim)).view([n as i64, in_dim as i64]).to_device(device);
     let y = Tensor::from_slice(&rng.normal(n * out_dim)).view([n as i64, out_dim as i64]).to_device(device);
-    model.fit_normalizer(&x);
+    for model in &mut models {
+        model.fit_normalizer(&x);
+    }
     let e = args.ensemble as i64;
     let b = args.model_batch as i64;
-    let secs = time(device, args.warmup, args.iters, || {
-        let idx = rng.index_tensor(args.ensemble * args.model_batch, n, device);
-        let xb = model.normalize(&x.index_select(0, &idx)).view([e, b, in_dim as i64]);
-        let yb = y.index_select(0, &idx).view([e, b, out_dim as i64]);
-        model.ensemble_mut().train_step(&xb, &yb)?;
-        Ok(())
-    })?;
     let shapes = json!({
         "obs_dim": args.obs_dim, "act_dim": args.act_dim, "ensemble": args.ensemble,
         "hidden_layers": args.model_layers, "hidden": args.model_hidden, "batch": args.model_batch,
     });
-    Ok((secs, args.iters, shapes))
+    alternate(
+        args,
+        device,
+        &mut models,
+        ensemble_step_flop(args),
+        shapes,
+        |model, rng| {
+            let idx = rng.index_tensor(args.ensemble * args.model_batch, n, device);
+            let xb = model.normalize(&x.index_select(0, &idx)).view([e, b, in_dim as i64]);
+            let yb = y.index_select(0, &idx).view([e, b, out_dim as i64]);
+            model.ensemble_mut().train_step(&xb, &yb)?;
+            Ok(())
+        },
+        rng,
+    )
+}
+
+/// The multiply-adds of one ensemble training step (2 FLOP each): per member the forward pass,
+/// the weight gradients and the input gradients of every layer but the first.
+fn ensemble_step_flop(args: &BenchArgs) -> f64 {
+    let (i, o, h) = ((args.obs_dim + args.act_dim) as f64, 2.0 * (args.obs_dim + 1) as f64, args.model_hidden as f64);
+    let hidden = (args.model_layers - 1) as f64 * h * h;
+    let (all, first) = (i * h + hidden + h * o, i * h);
+    2.0 * args.ensemble as f64 * args.model_batch as f64 * (2.0 * all + (all - first))
 }
 
 fn rollout(args: &BenchArgs, device: Device, rng: &mut Rng) -> anyhow::Result<(f64, usize, Value)> {

@@ -11,7 +11,7 @@ use autombpo_proto::config::RunConfig;
 use tch::{Device, Tensor};
 
 use super::buffer::{sample_mixed, Layout, ReplayBuffer};
-use super::compute::Compute;
+use super::compute::{Compute, Kernels};
 use super::error::{Error, Result};
 use super::model::TransitionModel;
 use super::model_env::{self, RolloutStats};
@@ -416,7 +416,8 @@ fn networks(
     let mut sac = Sac::new(&config.sac, obs_dim, act_dim, rng, compute.device)?;
     let mut model = TransitionModel::new(obs_dim, act_dim, &config.model, rng, compute.device)?;
     sac.set_flush_subnormals(compute.flush_subnormals);
-    sac.set_kernel(compute.sac_kernel)?;
+    sac.set_kernel(compute.kernels.sac())?;
     model.ensemble_mut().set_flush_subnormals(compute.flush_subnormals);
+    model.ensemble_mut().set_own_products(compute.kernels == Kernels::Own);
     Ok((sac, model))
 }

@@ -1,4 +1,5 @@
-//! Where the MBPO core computes: the libtorch device and its CPU thread count.
+//! Where the MBPO core computes: the libtorch device, its CPU thread count and whose kernels
+//! run the small networks' arithmetic.
 
 use std::fmt;
 use std::str::FromStr;
@@ -7,6 +8,49 @@ use tch::Device;
 
 use super::error::{Error, Result};
 use super::sac::SacKernel;
+
+/// Whose kernels compute the SAC updates and the ensemble's training products (issue 46).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Kernels {
+    /// SAC through libtorch's ops and autograd, the ensemble's products through libtorch (MKL):
+    /// the bits the committed study results (protocols 1 and 2) hold.
+    #[default]
+    Libtorch,
+    /// The fused SAC update and the ensemble's products on the worker's own GEMM (CPU only):
+    /// the same updates to 1e-5, the same bits on every CPU kind, 3× faster at the study's shapes.
+    Own,
+}
+
+impl Kernels {
+    /// The SAC update kernel these kernels use.
+    pub fn sac(self) -> SacKernel {
+        match self {
+            Kernels::Libtorch => SacKernel::Autograd,
+            Kernels::Own => SacKernel::Fused,
+        }
+    }
+}
+
+impl fmt::Display for Kernels {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Kernels::Libtorch => "libtorch",
+            Kernels::Own => "own",
+        })
+    }
+}
+
+impl FromStr for Kernels {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "libtorch" => Ok(Kernels::Libtorch),
+            "own" => Ok(Kernels::Own),
+            _ => Err(Error::invalid("kernels", format!("{s:?} is neither libtorch nor own"))),
+        }
+    }
+}
 
 /// Compute settings of one MBPO instance (configuration, not part of the run config, since the
 /// same run can go to a CPU worker or a GPU worker).
@@ -20,19 +64,20 @@ pub struct Compute {
     /// Whether the CPU Adam pass treats subnormal numbers as zero (the default; see
     /// `params::Adam`) or keeps IEEE subnormals as `torch.optim.Adam` does.
     pub flush_subnormals: bool,
-    /// How SAC updates compute (the autograd path by default: the committed results' bits).
-    pub sac_kernel: SacKernel,
+    /// Whose kernels run SAC and the ensemble's products (libtorch's by default: the committed
+    /// results' bits).
+    pub kernels: Kernels,
 }
 
 impl Compute {
     /// CPU with `threads` intra-op threads.
     pub fn cpu(threads: usize) -> Self {
-        Compute { device: Device::Cpu, threads, flush_subnormals: true, sac_kernel: SacKernel::Autograd }
+        Compute { device: Device::Cpu, threads, flush_subnormals: true, kernels: Kernels::Libtorch }
     }
 
     /// `device` is `cpu`, `cuda` (GPU 0) or `cuda:N`; a CUDA device must exist.
     pub fn new(device: &str, threads: usize) -> Result<Self> {
-        Ok(Compute { device: parse_device(device)?, threads, flush_subnormals: true, sac_kernel: SacKernel::Autograd })
+        Ok(Compute { device: parse_device(device)?, threads, flush_subnormals: true, kernels: Kernels::Libtorch })
     }
 
     /// The same, keeping IEEE subnormals in Adam's CPU pass when `exact` is set.
@@ -40,9 +85,9 @@ impl Compute {
         Compute { flush_subnormals: !exact, ..self }
     }
 
-    /// The same with SAC updates computed by `kernel`.
-    pub fn sac_kernel(self, kernel: SacKernel) -> Self {
-        Compute { sac_kernel: kernel, ..self }
+    /// The same with `kernels` running SAC and the ensemble's products.
+    pub fn kernels(self, kernels: Kernels) -> Self {
+        Compute { kernels, ..self }
     }
 
     /// Sets libtorch's intra-op thread count (process-wide), if one was given.
@@ -69,8 +114,8 @@ impl fmt::Display for Compute {
         if !self.flush_subnormals {
             write!(f, ", IEEE subnormals")?;
         }
-        if self.sac_kernel != SacKernel::Autograd {
-            write!(f, ", {} SAC kernel", self.sac_kernel)?;
+        if self.kernels != Kernels::Libtorch {
+            write!(f, ", {} kernels", self.kernels)?;
         }
         write!(f, ")")
     }
@@ -116,5 +161,13 @@ mod tests {
         if !tch::Cuda::is_available() {
             assert!(matches!(Compute::new("cuda:0", 1), Err(Error::Device(_))));
         }
+    }
+
+    #[test]
+    fn parses_kernels() {
+        assert_eq!("own".parse::<Kernels>().unwrap(), Kernels::Own);
+        assert_eq!(Kernels::default().to_string(), "libtorch");
+        assert!(matches!("fused".parse::<Kernels>(), Err(Error::Invalid { .. })));
+        assert_eq!(Compute::cpu(1).kernels(Kernels::Own).to_string(), "cpu (1 threads, own kernels)");
     }
 }

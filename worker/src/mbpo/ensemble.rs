@@ -15,6 +15,7 @@
 use tch::{Device, Kind, Tensor};
 
 use super::error::{Error, Result};
+use super::gemm::{gemm, Strided};
 use super::params::{mlp_forward, mlp_layers, Adam, Init, KIND};
 use super::rng::Rng;
 use super::snapshot::AgentState;
@@ -55,6 +56,9 @@ pub struct Ensemble {
     /// Whether training steps run the hidden layers' bias and swish through [`swish`] (where
     /// it is available) rather than libtorch's ops.
     fused_swish: bool,
+    /// Whether those fused steps run their matrix products on [`gemm`] rather than libtorch's
+    /// (`Kernels::Own`; other bits than the committed results').
+    own_products: bool,
 }
 
 /// Scratch of training steps for batches of up to `capacity` rows per member: per linear layer
@@ -110,6 +114,41 @@ impl Workspace {
     }
 }
 
+/// Per member `out[e] = a[e]·b[e]` (`a[e]ᵀ` when `a_transposed`) by [`gemm`], for CPU tensors
+/// `a [E, R, K]` (or `[E, K, R]`) of any strides (an input every member shares is an expanded
+/// view), contiguous `b [E, K, N]` and `out [E, R, N]`.
+fn member_products(a: &Tensor, a_transposed: bool, b: &Tensor, out: &Tensor) -> Result<()> {
+    let (sa, sb, so) = (a.size(), b.size(), out.size());
+    let (e, k, n) = (sb[0] as usize, sb[1] as usize, sb[2] as usize);
+    let r = so[1] as usize;
+    let (a_rows, a_cols) = if a_transposed { (k, r) } else { (r, k) };
+    if !(b.is_contiguous() && out.is_contiguous())
+        || sa[..] != [e as i64, a_rows as i64, a_cols as i64]
+        || so[..] != [e as i64, r as i64, n as i64]
+        || e * r * k * n == 0
+    {
+        return Err(Error::invalid("ensemble product", format!("{sa:?} by {sb:?} into {so:?}")));
+    }
+    let stride: Vec<usize> = a.stride().iter().map(|&x| x as usize).collect();
+    let extent = (e - 1) * stride[0] + (a_rows - 1) * stride[1] + (a_cols - 1) * stride[2] + 1;
+    // SAFETY: CPU f32 tensors (the ensemble's own, checked by their callers) of the checked
+    // shapes, `a` read within its strides' extent; `out` is a buffer of its own, which nothing
+    // else reads or writes while the slices live.
+    let (a, b, out) = unsafe {
+        (
+            std::slice::from_raw_parts(a.data_ptr() as *const f32, extent),
+            std::slice::from_raw_parts(b.data_ptr() as *const f32, e * k * n),
+            std::slice::from_raw_parts_mut(out.data_ptr() as *mut f32, e * r * n),
+        )
+    };
+    let (row_stride, col_stride) = if a_transposed { (stride[2], stride[1]) } else { (stride[1], stride[2]) };
+    for m in 0..e {
+        let am = Strided { data: &a[m * stride[0]..], rows: r, cols: k, row_stride, col_stride };
+        gemm(am, &b[m * k * n..(m + 1) * k * n], n, &mut out[m * r * n..(m + 1) * r * n])?;
+    }
+    Ok(())
+}
+
 fn swish(x: &Tensor) -> Tensor {
     x.silu()
 }
@@ -135,7 +174,12 @@ impl Ensemble {
         let adam = Adam::new(&params, spec.lr, &decay);
         let grads = layers.iter().map(|t| t.zeros_like().detach()).collect();
         let fused_swish = swish::available(device);
-        Ok(Ensemble { spec, layers, logvar_bounds, adam, grads, work: None, fused_swish })
+        Ok(Ensemble { spec, layers, logvar_bounds, adam, grads, work: None, fused_swish, own_products: false })
+    }
+
+    /// Whether the fused training steps' matrix products run on the worker's own [`gemm`].
+    pub fn set_own_products(&mut self, on: bool) {
+        self.own_products = on;
     }
 
     /// Whether the optimiser's CPU pass treats subnormal numbers as zero (see `params::Adam`).
@@ -201,12 +245,17 @@ impl Ensemble {
         let layers = self.layers.len() / 2;
         let StepViews { pre, post, d_post, d_pre } = self.workspace(b, x.device()).views(b);
         let fused = self.runs_fused(x.device());
+        let own = fused && self.own_products;
         let (loss, bounds_grad) = tch::no_grad(|| -> Result<(Tensor, Tensor)> {
             self.forward_into(x, &pre, &post, fused)?;
             let (loss, mut d, bounds_grad) = self.head_gradients(&pre[layers - 1], y)?;
             for l in (0..layers).rev() {
                 let input = if l == 0 { x } else { &post[l - 1] };
-                let _ = input.f_transpose(1, 2)?.f_bmm_out(&self.grads[2 * l], &d)?;
+                if own {
+                    member_products(input, true, &d, &self.grads[2 * l])?;
+                } else {
+                    let _ = input.f_transpose(1, 2)?.f_bmm_out(&self.grads[2 * l], &d)?;
+                }
                 // A hidden layer's bias gradient came out of the fused swish pass below.
                 if !fused || l + 1 == layers {
                     let _ = d.f_sum_intlist_out(&self.grads[2 * l + 1], [1i64].as_slice(), true, KIND)?;
@@ -216,7 +265,11 @@ impl Ensemble {
                     if fused {
                         // In place, so the two buffers take turns: the one `d` is not in.
                         let grad = if l % 2 == 0 { &d_pre } else { &d_post };
-                        let _ = d.f_bmm_out(grad, &w_t)?;
+                        if own {
+                            member_products(&d, false, &w_t.contiguous(), grad)?;
+                        } else {
+                            let _ = d.f_bmm_out(grad, &w_t)?;
+                        }
                         swish::swish_backward(&pre[l - 1], &post[l - 1], grad, &self.grads[2 * l - 1])?;
                         d = grad.shallow_clone();
                     } else {
@@ -255,10 +308,18 @@ impl Ensemble {
         for l in 0..layers {
             let (w, bias) = (&self.layers[2 * l], &self.layers[2 * l + 1]);
             if l + 1 == layers {
-                let _ = bias.f_baddbmm_out(&pre[l], &input, w)?;
+                if fused && self.own_products {
+                    member_products(&input, false, w, &pre[l])?;
+                    let _ = pre[l].shallow_clone().f_add_(bias)?;
+                } else {
+                    let _ = bias.f_baddbmm_out(&pre[l], &input, w)?;
+                }
                 break;
             }
-            if fused {
+            if fused && self.own_products {
+                member_products(&input, false, w, &pre[l])?;
+                swish::bias_swish(&pre[l], bias, &post[l])?;
+            } else if fused {
                 let _ = input.f_bmm_out(&pre[l], w)?;
                 swish::bias_swish(&pre[l], bias, &post[l])?;
             } else {
@@ -473,18 +534,22 @@ mod tests {
         let bounds_grad = grads.pop().unwrap();
         assert_close("params grad", &flatten_members(&grads), &f["params_grad"]);
         assert_close("bounds grad", &bounds_grad, &f["bounds_grad"]);
-        // In chunks smaller and larger than the holdout set, either way of running the layers.
-        for (fused, chunk) in [(true, 7), (true, 100_000), (false, 7), (false, 100_000)] {
-            e.fused_swish = fused;
+        // In chunks smaller and larger than the holdout set, every way of running the layers.
+        for (fused, own, chunk) in [(true, false, 7), (true, true, 7), (true, true, 100_000), (false, false, 7)] {
+            (e.fused_swish, e.own_products) = (fused, own);
             let mse = e.mse(&f["holdout_x"], &f["holdout_y"], chunk).unwrap();
             assert_close("holdout mse", &Tensor::from_slice(&mse), &f["holdout_mse"]);
         }
-        e.fused_swish = swish::available(Device::Cpu);
-        for _ in 0..3 {
-            e.train_step(&f["x"], &f["y"]).unwrap();
+        // Adam's steps with libtorch's products and with the worker's own.
+        for own in [false, true] {
+            let mut e = ensemble(&f);
+            e.set_own_products(own);
+            for _ in 0..3 {
+                e.train_step(&f["x"], &f["y"]).unwrap();
+            }
+            assert_close("params after 3 adam steps", &e.flat_parameters(), &f["params_after3"]);
+            assert_close("bounds after 3 adam steps", e.logvar_bounds(), &f["bounds_after3"]);
         }
-        assert_close("params after 3 adam steps", &e.flat_parameters(), &f["params_after3"]);
-        assert_close("bounds after 3 adam steps", e.logvar_bounds(), &f["bounds_after3"]);
     }
 
     #[test]
@@ -497,9 +562,9 @@ mod tests {
         // A larger batch first, so the smaller one runs in a part of the grown buffers.
         let wide = Tensor::cat(&[&f["x"], &f["x"]], 1);
         let _ = e.loss_and_gradients(&wide, &Tensor::cat(&[&f["y"], &f["y"]], 1)).unwrap();
-        // Both ways of running the hidden layers: the fused passes and libtorch's ops.
-        for fused in [true, false] {
-            e.fused_swish = fused;
+        // Every way of running the layers: the fused passes on either products, libtorch's ops.
+        for (fused, own) in [(true, false), (true, true), (false, false)] {
+            (e.fused_swish, e.own_products) = (fused, own);
             let (manual_loss, bounds) = e.loss_and_gradients(&f["x"], &f["y"]).unwrap();
             assert_close("loss", &manual_loss, &loss);
             assert_close("params grad", &flatten_members(&e.grads), &flatten_members(&expected));

@@ -17,7 +17,7 @@ pub enum Kernels {
     #[default]
     Libtorch,
     /// The fused SAC update and the ensemble's products on the worker's own GEMM (CPU only):
-    /// the same updates to 1e-5, the same bits on every CPU kind, 3× faster at the study's shapes.
+    /// the same updates to 1e-5, 3× faster at the study's shapes (BENCHMARKS.md).
     Own,
 }
 

@@ -10,8 +10,8 @@
 //! The summation order is fixed by the shapes alone, never by the CPU: a tile sums each
 //! element `p = 0, 1, ..`, one fused multiply-add a step from zero; a dot product keeps 16
 //! interleaved partial sums (`p mod 16`) and adds them in a fixed tree. So the AVX-512, the
-//! AVX2 and the plain kernels give the same bits, and a run repeats on every CPU kind, which
-//! the study's re-evaluation on other machines relies on.
+//! AVX2 and the plain kernels give the same bits: the products do not change with the CPU kind
+//! (the rest of an update may: libtorch picks its own kernels by instruction set).
 
 use super::error::{Error, Result};
 

@@ -193,7 +193,8 @@ fn rig(tag: &str, run: &str, env_servers: &[&str]) -> (Rig, Vec<Proc>) {
     (Rig { logs, hub_endpoint, _hub: hub, metrics, _metrics_sub: sub }, servers)
 }
 
-fn spawn_worker(rig: &Rig, run: &str) -> Proc {
+/// A worker whose SAC and model training run on `kernels` (`libtorch` or `own`).
+fn spawn_worker(rig: &Rig, run: &str, kernels: &str) -> Proc {
     // Short, so the absent-learner test's waits are short; stretched on a slow machine.
     let (act_ms, env_ms) = (secs(1).as_millis().to_string(), secs(3).as_millis().to_string());
     let args: Vec<String> = [
@@ -211,6 +212,8 @@ fn spawn_worker(rig: &Rig, run: &str) -> Proc {
         &env_ms,
         "--threads",
         "1",
+        "--kernels",
+        kernels,
     ]
     .iter()
     .map(|s| s.to_string())
@@ -232,7 +235,8 @@ fn worker_runs_a_hyper_episode_and_applies_the_actions() {
     let (rig, _servers) = rig("worker-run", run, &["envA"]);
     let state = Arc::new(Mutex::new(State::default()));
     let standin = StandIn::start(&rig.hub_endpoint, run, state.clone());
-    let mut worker = spawn_worker(&rig, run);
+    // The worker's own kernels here (the other tests run libtorch's): a whole hyper-episode on them.
+    let mut worker = spawn_worker(&rig, run, "own");
     let status = worker.wait(secs(300)).unwrap_or_else(|| panic!("worker hung:\n{}", worker.log_text()));
     assert!(status.success(), "worker failed:\n{}", worker.log_text());
     standin.stop();
@@ -298,7 +302,7 @@ fn worker_survives_an_env_server_killed_mid_run() {
     let (rig, mut servers) = rig("worker-failover", run, &["envA", "envB"]);
     let state = Arc::new(Mutex::new(State::default()));
     let _standin = StandIn::start(&rig.hub_endpoint, run, state.clone());
-    let mut worker = spawn_worker(&rig, run);
+    let mut worker = spawn_worker(&rig, run, "libtorch");
     // Kill the server hosting the training env (the evaluation envs sit on the other one), with
     // the worker held by SIGSTOP where its frozen log shows the training env's server and all
     // of its epochs ahead, so it steps that env again once it goes on.
@@ -339,7 +343,7 @@ fn worker_waits_out_an_absent_learner_and_submits_once() {
     // The stand-in answers hyper-step 0, then goes: every later hyper-step finds no learner.
     let state = Arc::new(Mutex::new(State { leaves_at: Some(1), ..State::default() }));
     let standin = StandIn::start(&rig.hub_endpoint, run, state.clone());
-    let mut worker = spawn_worker(&rig, run);
+    let mut worker = spawn_worker(&rig, run, "libtorch");
     wait_until(secs(120), "the stand-in gone at hyper-step 1", || state.lock().unwrap().away);
     standin.stop();
     // Stay away until the worker has finished the run and is retrying its submission.
@@ -369,7 +373,7 @@ fn sigterm_hands_in_an_incomplete_trajectory_and_exits_cleanly() {
     let n_epochs = 1000;
     let state = Arc::new(Mutex::new(State { n_epochs, ..State::default() }));
     let _standin = StandIn::start(&rig.hub_endpoint, run, state.clone());
-    let mut worker = spawn_worker(&rig, run);
+    let mut worker = spawn_worker(&rig, run, "libtorch");
     wait_until(secs(120), "the first hyper-step", || hyper_step_records(&rig) >= 1);
     let status = worker.terminate(secs(60)).unwrap_or_else(|| panic!("worker hung:\n{}", worker.log_text()));
     assert!(status.success(), "SIGTERM exits 0:\n{}", worker.log_text());

@@ -355,3 +355,27 @@ fn ror_learns_the_schedule_on_the_same_hyper_mdp_and_resumes_with_its_replay() {
     let first_episode = persisted(&run_dir).into_iter().find(|t| t.complete && t.episode == 0).unwrap();
     assert!(first_episode.steps.iter().all(|s| s.answered));
 }
+
+/// Protocols 1 and 2 name their config by the SHA-256 of `config --preset study-pendulum`; a
+/// new config field must leave that text as it was (at its default) or the protocols' runs no
+/// longer resolve to their config.
+#[test]
+fn the_study_preset_resolves_to_the_config_its_protocols_name() {
+    let out = std::process::Command::new(bin("autombpo-learner"))
+        .args(["config", "--preset", "study-pendulum"])
+        .output()
+        .expect("autombpo-learner config runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut sum = std::process::Command::new("sha256sum")
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("sha256sum runs");
+    use std::io::Write;
+    sum.stdin.take().expect("stdin").write_all(&out.stdout).unwrap();
+    let digest = String::from_utf8(sum.wait_with_output().unwrap().stdout).unwrap();
+    for protocol in ["protocol-1", "protocol-2"] {
+        let named = std::fs::read_to_string(root().join("docs/study").join(protocol).join("config.sha256")).unwrap();
+        assert_eq!(digest.split_whitespace().next(), named.split_whitespace().next(), "{protocol}'s config hash");
+    }
+}

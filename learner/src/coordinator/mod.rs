@@ -224,7 +224,7 @@ impl Coordinator {
                     let episode = episode as u64;
                     let spec = Spec {
                         mode: RunMode::Pbt,
-                        seed: self.seed_base + episode,
+                        seed: c.pbt.member_seeds.get(episode as usize).copied().unwrap_or(self.seed_base + episode),
                         n_epochs: c.mbpo.n_epochs,
                         knobs: Some(*knobs),
                     };

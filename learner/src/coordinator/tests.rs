@@ -279,3 +279,14 @@ fn a_pbt_member_that_failed_runs_again_on_the_same_worker_and_stops_there() {
     assert_eq!(fail(&mut c, "w1/0", LOST, &up), (member, FailureVerdict::Retry { alike: 2 }));
     assert!(matches!(fail(&mut c, "w1/0", LOST, &up), (m, FailureVerdict::Stop(_)) if m == member));
 }
+
+#[test]
+fn pbt_members_run_the_given_seeds_or_the_seed_base_plus_their_index() {
+    let knobs = PbtKnobs { real_ratio: 0.05, policy_updates: 10, rollout_length: 1, model_train_every: 250 };
+    let mut config = RunConfig::preset("smoke").unwrap();
+    let c = Coordinator::new("r", config.clone(), Plan::Pbt { initial: vec![knobs; 3] }, vec![], 40, 0);
+    assert_eq!((0..3).map(|m| c.seed_of(m)).collect::<Vec<_>>(), [Some(40), Some(41), Some(42)]);
+    config.pbt.member_seeds = vec![6000, 7000, 7016];
+    let c = Coordinator::new("r", config, Plan::Pbt { initial: vec![knobs; 3] }, vec![], 40, 0);
+    assert_eq!((0..3).map(|m| c.seed_of(m)).collect::<Vec<_>>(), [Some(6000), Some(7000), Some(7016)]);
+}

@@ -18,6 +18,12 @@ pub struct PbtEvent {
     pub member: u64,
     pub action: PbtAction,
     pub knobs: PbtKnobs,
+    /// An exploit whose copied knobs were perturbed (`pbt.perturb_probability`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub perturbed: bool,
+    /// An exploit that took the networks but re-drew the knobs (`pbt.redraw_after_copy`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub redrawn: bool,
 }
 
 /// A member's report of one epoch: its return and the attempt that made it.
@@ -186,24 +192,45 @@ impl Population {
         let top = &ranked[..group];
         let bottom = &ranked[n - group..];
         let mut decisions: Vec<(PbtAction, PbtKnobs)> = self.knobs.iter().map(|k| (PbtAction::Continue, *k)).collect();
+        let mut marks = vec![(false, false); n];
         let checkpoint = config.pbt.checkpoint_every > 0 && (epoch + 1).is_multiple_of(config.pbt.checkpoint_every);
         if checkpoint {
             for d in decisions.iter_mut() {
                 d.0 = PbtAction::Upload;
             }
         }
+        let p = &config.pbt;
         for &b in bottom {
-            if rng.random::<f32>() < config.pbt.resample_probability {
+            let redraw = rng.random::<f32>() < p.resample_probability;
+            if redraw && !p.redraw_after_copy {
                 decisions[b] = (PbtAction::Explore, draw_knobs(&config, &mut rng));
-            } else {
-                let t = top[rng.random_range(0..top.len())];
-                decisions[b] = (PbtAction::Exploit { from: t as u64 }, self.knobs[t]);
-                decisions[t].0 = PbtAction::Upload;
+                continue;
             }
+            let t = top[rng.random_range(0..top.len())];
+            // No draw for a rule that is off, so today's rules consume the same random numbers.
+            let perturb = !redraw && p.perturb_probability > 0.0 && rng.random::<f32>() < p.perturb_probability;
+            let knobs = if redraw {
+                draw_knobs(&config, &mut rng)
+            } else if perturb {
+                perturbed(&config, &self.knobs[t], &mut rng)
+            } else {
+                self.knobs[t]
+            };
+            decisions[b] = (PbtAction::Exploit { from: t as u64 }, knobs);
+            decisions[t].0 = PbtAction::Upload;
+            marks[b] = (perturb, redraw);
         }
         for (m, (action, knobs)) in decisions.iter().enumerate() {
             if *action != PbtAction::Continue {
-                self.events.push(PbtEvent { epoch, member: m as u64, action: *action, knobs: *knobs });
+                let (perturbed, redrawn) = marks[m];
+                self.events.push(PbtEvent {
+                    epoch,
+                    member: m as u64,
+                    action: *action,
+                    knobs: *knobs,
+                    perturbed,
+                    redrawn,
+                });
             }
             self.knobs[m] = *knobs;
         }
@@ -212,17 +239,21 @@ impl Population {
     }
 }
 
-/// Knobs drawn for a member: searched where a controller schedules the knob, else the preset's.
+/// Knobs drawn for a member (at the start, or re-drawn): searched where a controller schedules
+/// the knob, from the `pbt.start_*` set where one is given, else over the knob's whole range;
+/// the preset's where no controller schedules it.
 pub fn draw_knobs(config: &RunConfig, rng: &mut StdRng) -> PbtKnobs {
     let (p, h, fixed) = (&config.pbt, &config.hyper, &config.mbpo.fixed);
     let real_ratio = if h.scheduled(Knob::Ratio) {
-        let [lo, hi] = p.real_ratio_range.map(f32::ln);
-        (lo + (hi - lo) * rng.random::<f32>()).exp().clamp(p.real_ratio_range[0], p.real_ratio_range[1])
+        let range = p.start_real_ratio.unwrap_or(p.real_ratio_range);
+        let [lo, hi] = range.map(f32::ln);
+        (lo + (hi - lo) * rng.random::<f32>()).exp().clamp(range[0], range[1])
     } else {
         fixed.real_ratio
     };
     let policy_updates = if h.scheduled(Knob::Policy) {
-        rng.random_range(p.policy_updates_range[0]..=p.policy_updates_range[1])
+        let [lo, hi] = p.start_policy_updates.unwrap_or(p.policy_updates_range);
+        rng.random_range(lo..=hi)
     } else {
         fixed.policy_updates
     };
@@ -232,11 +263,38 @@ pub fn draw_knobs(config: &RunConfig, rng: &mut StdRng) -> PbtKnobs {
         fixed.rollout_min
     };
     let model_train_every = if h.scheduled(Knob::Model) {
-        p.model_train_every[rng.random_range(0..p.model_train_every.len())]
+        let list = p.start_model_train_every.as_ref().unwrap_or(&p.model_train_every);
+        list[rng.random_range(0..list.len())]
     } else {
         config.mbpo.fixed_model_train_every
     };
     PbtKnobs { real_ratio, policy_updates, rollout_length, model_train_every }
+}
+
+/// A copy of `knobs` perturbed as Jaderberg et al. do (`pbt.perturb_probability`): each knob a
+/// controller schedules moved by a random one of `pbt.perturb_factors` (the model-training
+/// interval one step down or up `pbt.model_train_every`), clamped to its range.
+pub fn perturbed(config: &RunConfig, knobs: &PbtKnobs, rng: &mut StdRng) -> PbtKnobs {
+    let (p, h) = (&config.pbt, &config.hyper);
+    let mut k = *knobs;
+    let factor = |rng: &mut StdRng| p.perturb_factors[rng.random_range(0..2)];
+    if h.scheduled(Knob::Ratio) {
+        k.real_ratio = (k.real_ratio * factor(rng)).clamp(p.real_ratio_range[0], p.real_ratio_range[1]);
+    }
+    let scaled = |x: u32, f: f32, [lo, hi]: [u32; 2]| ((x as f32 * f).round() as u32).clamp(lo, hi);
+    if h.scheduled(Knob::Policy) {
+        k.policy_updates = scaled(k.policy_updates, factor(rng), p.policy_updates_range);
+    }
+    if h.scheduled(Knob::Rollout) {
+        k.rollout_length = scaled(k.rollout_length, factor(rng), p.rollout_range);
+    }
+    if h.scheduled(Knob::Model) {
+        if let Some(at) = p.model_train_every.iter().position(|&n| n == k.model_train_every) {
+            let step = if rng.random::<bool>() { at + 1 } else { at.saturating_sub(1) };
+            k.model_train_every = p.model_train_every[step.min(p.model_train_every.len() - 1)];
+        }
+    }
+    k
 }
 
 /// The config a member is assigned: the run's, with the member's knobs as its fixed schedule
@@ -334,6 +392,97 @@ mod tests {
         assert_eq!(p.report(&bad(3, 0, 1.0)), Err(ReportError::UnknownMember(3)));
         assert!(matches!(p.report(&bad(0, 3, 1.0)), Err(ReportError::BadEpoch { .. })));
         assert!(matches!(p.report(&bad(0, 0, f32::NAN)), Err(ReportError::NonFinite(_))));
+    }
+
+    /// Protocol 3's rules (docs/study/PROTOCOL-3.md, "PBT") on the study preset.
+    fn protocol_three() -> RunConfig {
+        let mut c = RunConfig::preset("study-pendulum").unwrap();
+        let p = &mut c.pbt;
+        (p.population, p.resample_probability, p.perturb_probability, p.redraw_after_copy) = (10, 0.25, 1.0, true);
+        p.start_real_ratio = Some([0.025, 0.1]);
+        p.start_policy_updates = Some([16, 20]);
+        p.start_model_train_every = Some(vec![25, 50, 100]);
+        c.mbpo.n_epochs = 3;
+        c
+    }
+
+    #[test]
+    fn protocol_three_starts_near_the_schedule_and_perturbs_or_redraws_every_copy() {
+        let c = protocol_three();
+        c.validate().unwrap();
+        let near = |k: &PbtKnobs| {
+            (0.025..=0.1).contains(&k.real_ratio)
+                && (16..=20).contains(&k.policy_updates)
+                && [25, 50, 100].contains(&k.model_train_every)
+                && k.rollout_length == 1
+        };
+        let (mut perturbed, mut redrawn) = (0, 0);
+        for seed in 0..40 {
+            let mut p = Population::new(&c, seed);
+            assert!(p.initial_knobs().iter().all(near), "seed {seed}: {:?}", p.initial_knobs());
+            for m in 0..10 {
+                report(&mut p, m, 0, m as f32);
+            }
+            let events = p.events().to_vec();
+            let copies: Vec<&PbtEvent> =
+                events.iter().filter(|e| matches!(e.action, PbtAction::Exploit { .. })).collect();
+            assert_eq!(copies.len(), 2, "the bottom 2 of 10 take a top member's state, re-drawn or not");
+            for e in copies {
+                let PbtAction::Exploit { from } = e.action else { unreachable!() };
+                assert!(from == 8 || from == 9, "copied from the top 2");
+                assert!(e.perturbed != e.redrawn, "each copy is perturbed or re-drawn: {e:?}");
+                let top = p.initial_knobs()[from as usize];
+                if e.redrawn {
+                    redrawn += 1;
+                    assert!(near(&e.knobs));
+                    continue;
+                }
+                perturbed += 1;
+                let ratio = e.knobs.real_ratio / top.real_ratio;
+                assert!((ratio - 0.8).abs() < 1e-5 || (ratio - 1.2).abs() < 1e-5, "β × 0.8 or 1.2: {ratio}");
+                let g = [0.8f32, 1.2].map(|f| ((top.policy_updates as f32 * f).round() as u32).clamp(1, 20));
+                assert!(
+                    g.contains(&e.knobs.policy_updates),
+                    "G {} from {}",
+                    e.knobs.policy_updates,
+                    top.policy_updates
+                );
+                let list = [25, 50, 100, 200];
+                let at = list.iter().position(|&n| n == top.model_train_every).unwrap();
+                let step = list.iter().position(|&n| n == e.knobs.model_train_every).unwrap();
+                assert!(step.abs_diff(at) == 1 || (at == 0 && step == 0), "one step along the intervals");
+                assert_eq!(e.knobs.rollout_length, 1, "k is not searched");
+            }
+        }
+        // 80 copies at 0.25: both kinds happen (the chance of either count being 0 is < 1e-9).
+        assert!(perturbed > 0 && redrawn > 0 && perturbed + redrawn == 80, "{perturbed} perturbed, {redrawn} re-drawn");
+    }
+
+    #[test]
+    fn rules_left_at_their_defaults_stay_out_of_the_resolved_config() {
+        let text = RunConfig::preset("study-pendulum").unwrap().to_toml();
+        assert!(!["perturb", "redraw", "start_", "member_seeds"].iter().any(|f| text.contains(f)), "{text}");
+        let text = protocol_three().to_toml();
+        assert!(["perturb_probability", "redraw_after_copy", "start_model_train_every"]
+            .iter()
+            .all(|f| text.contains(f)));
+        let back = RunConfig::resolve_over(RunConfig::default(), Some(&text), &[]).unwrap();
+        assert_eq!(back.pbt, protocol_three().pbt);
+    }
+
+    #[test]
+    fn bad_protocol_rules_are_refused_by_name() {
+        let refused = |spoil: &dyn Fn(&mut RunConfig)| {
+            let mut c = protocol_three();
+            spoil(&mut c);
+            c.validate().unwrap_err().to_string()
+        };
+        assert!(refused(&|c| c.pbt.perturb_probability = 1.5).contains("pbt.perturb_probability"));
+        assert!(refused(&|c| c.pbt.perturb_factors = [0.0, 1.2]).contains("pbt.perturb_factors"));
+        assert!(refused(&|c| c.pbt.start_real_ratio = Some([0.001, 0.1])).contains("pbt.start_real_ratio"));
+        assert!(refused(&|c| c.pbt.start_policy_updates = Some([16, 30])).contains("pbt.start_policy_updates"));
+        assert!(refused(&|c| c.pbt.start_model_train_every = Some(vec![30])).contains("pbt.start_model_train_every"));
+        assert!(refused(&|c| c.pbt.member_seeds = vec![1, 2]).contains("pbt.member_seeds"));
     }
 
     #[test]

@@ -75,7 +75,8 @@ fn apply_override(root: &mut toml::Value, item: &str) -> Result<()> {
             .as_table_mut()
             .ok_or_else(|| ConfigError::Override(format!("`{path}`: `{part}` is not inside a section")))?;
         if i + 1 == parts.len() {
-            if !table.contains_key(*part) {
+            let omitted = path.strip_prefix("pbt.").is_some_and(|f| super::pbt::OMITTED_AT_DEFAULT.contains(&f));
+            if !table.contains_key(*part) && !omitted {
                 return Err(ConfigError::Invalid { field: path.to_string(), reason: "no such field".into() });
             }
             table.insert(part.to_string(), value);
@@ -92,6 +93,15 @@ fn apply_override(root: &mut toml::Value, item: &str) -> Result<()> {
 mod tests {
     use super::*;
     use crate::config::Knob;
+
+    #[test]
+    fn fields_left_out_at_their_defaults_can_still_be_set() {
+        let sets = ["pbt.perturb_probability=1".into(), "pbt.start_model_train_every=[25, 50]".into()];
+        let c = RunConfig::resolve("study-pendulum", None, &sets).unwrap();
+        assert_eq!((c.pbt.perturb_probability, c.pbt.start_model_train_every), (1.0, Some(vec![25, 50])));
+        let err = RunConfig::resolve("study-pendulum", None, &["pbt.perturbed=1".into()]).unwrap_err();
+        assert!(err.to_string().contains("pbt.perturbed"), "{err}");
+    }
 
     #[test]
     fn overrides_and_toml_apply_in_order() {

@@ -21,8 +21,9 @@ pub enum DecodeError {
 /// A configuration that cannot be used.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ConfigError {
-    #[error("unknown preset `{0}` (known: {known})", known = crate::config::PRESETS.join(", "))]
-    UnknownPreset(String),
+    /// `known` lists the presets there are, as `config::PRESETS` names them.
+    #[error("unknown preset `{name}` (known: {known})")]
+    UnknownPreset { name: String, known: String },
     #[error("invalid config field `{field}`: {reason}")]
     Invalid { field: String, reason: String },
     #[error("config override: {0}")]

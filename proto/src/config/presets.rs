@@ -71,7 +71,7 @@ impl RunConfig {
             }
             "smoke" => smoke(&mut c),
             "study-pendulum" => study_pendulum(&mut c),
-            other => return Err(ConfigError::UnknownPreset(other.to_string())),
+            other => return Err(ConfigError::UnknownPreset { name: other.to_string(), known: PRESETS.join(", ") }),
         }
         // Every preset: PBT searches exactly the ranges the hyper-controller can reach.
         c.pbt.rollout_range = [1, c.hyper.rollout_max];

@@ -1,31 +1,8 @@
-//! The checks on a resolved config that span sections, and the helpers every section's
-//! `check` uses; each section's own ranges are checked beside its fields (`env.rs`, `mbpo.rs`, ...).
+//! The range helpers every section's `check` uses. A leaf: it knows no section, so the
+//! sections (`env.rs`, `mbpo.rs`, ...) and `RunConfig`'s checks across them (`run.rs`) all
+//! build on it.
 
-use super::RunConfig;
 use crate::error::{ConfigError, Result};
-
-impl RunConfig {
-    /// Rejects out-of-range values, naming the field.
-    pub fn validate(&self) -> Result<()> {
-        self.env.check()?;
-        self.mbpo.check()?;
-        self.sac.check()?;
-        self.model.check()?;
-        self.hyper.check()?;
-        require(
-            self.mbpo.epoch_length.is_multiple_of(self.hyper.hyper_step),
-            "hyper.hyper_step",
-            "must divide mbpo.epoch_length",
-        )?;
-        self.learner.check()?;
-        require(
-            (self.learner.frozen_controllers as usize) < self.hyper.controllers.len(),
-            "learner.frozen_controllers",
-            "must leave at least one controller to train",
-        )?;
-        self.pbt.check()
-    }
-}
 
 pub(super) fn require(ok: bool, field: &str, reason: &str) -> Result<()> {
     if ok {
@@ -41,57 +18,4 @@ pub(super) fn in_ratio(x: f32) -> bool {
 
 pub(super) fn positive(x: f64) -> bool {
     x > 0.0 && x.is_finite()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::config::TerminationRule;
-
-    #[test]
-    fn invalid_values_name_the_field() {
-        for (item, field) in [
-            ("hyper.initial_real_ratio=1.5", "hyper.initial_real_ratio"),
-            ("mbpo.fixed.real_ratio=0.0", "mbpo.fixed.real_ratio"),
-            ("model.elites=9", "model.elites"),
-            ("sac.nonexistent=1", "sac.nonexistent"),
-            ("hyper.hyper_step=7", "hyper.hyper_step"),
-            ("env.name=CartPole-v1", "env.termination"),
-            ("env.termination.rule=bounds", "env.termination.bounds"),
-        ] {
-            match RunConfig::resolve("paper-hopper", None, &[item.to_string()]) {
-                Err(ConfigError::Invalid { field: f, .. }) => assert_eq!(f, field, "{item}"),
-                other => panic!("{item}: expected an Invalid error, got {other:?}"),
-            }
-        }
-        assert!(matches!(
-            RunConfig::resolve("paper-hopper", None, &["sac.batch_size=-3".into()]),
-            Err(ConfigError::Toml(_))
-        ));
-        assert!(matches!(RunConfig::preset("paper-cartpole"), Err(ConfigError::UnknownPreset(_))));
-    }
-
-    #[test]
-    fn any_env_runs_once_its_termination_is_declared() {
-        let refused = RunConfig::resolve("smoke", None, &["env.name=Swimmer-v5".into()]).unwrap_err().to_string();
-        assert!(refused.contains("Swimmer-v5") && refused.contains("[env.termination]"), "{refused}");
-        assert!(refused.contains("env.termination.rule=never"), "the error says how to declare one: {refused}");
-        let never =
-            RunConfig::resolve("smoke", None, &["env.name=Swimmer-v5".into(), "env.termination.rule=never".into()]);
-        assert_eq!(never.unwrap().env.termination.rule, TerminationRule::Never);
-        let toml_text = "[env]\nname = \"point\"\n[env.termination]\nrule = \"bounds\"\n\
-                         bounds = [{ index = 0, min = -2.0, max = 2.0 }, { index = 1, max = 2.0 }]\n";
-        let bounded = RunConfig::resolve("smoke", Some(toml_text), &[]).unwrap();
-        let b = &bounded.env.termination.bounds;
-        assert_eq!((b.len(), b[1].min, b[1].max), (2, f32::NEG_INFINITY, 2.0));
-        let back = RunConfig::resolve("smoke", Some(&bounded.to_toml()), &[]).unwrap();
-        assert_eq!(back, bounded, "a declared rule survives the resolved config's TOML");
-        let reversed = "[env]\nname = \"point\"\n[env.termination]\nrule = \"bounds\"\nbounds = [{ index = 0, min = 1.0, max = 0.0 }]\n";
-        assert!(matches!(
-            RunConfig::resolve("smoke", Some(reversed), &[]),
-            Err(ConfigError::Invalid { field, .. }) if field == "env.termination.bounds"
-        ));
-        let stray = ["env.termination.bounds=[{ index = 0, max = 1.0 }]".to_string()];
-        assert!(RunConfig::resolve("paper-hopper", None, &stray).is_err(), "bounds without rule = bounds");
-    }
 }

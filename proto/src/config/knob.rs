@@ -1,0 +1,27 @@
+//! The hyperparameters the hyper-controller schedules, one discrete head each.
+
+use serde::{Deserialize, Serialize};
+
+/// Hyperparameters the hyper-controller can schedule (docs/ARCHITECTURE.md §1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Knob {
+    /// Train the dynamics model now or skip (2 actions).
+    Model,
+    /// Real ratio β: ÷1.2, keep, ×1.2 (3 actions).
+    Ratio,
+    /// SAC updates per real step G: −1, keep, +1 (3 actions).
+    Policy,
+    /// Rollout length k: −1, keep, +1, applied once per epoch (3 actions).
+    Rollout,
+}
+
+impl Knob {
+    /// Number of discrete actions of this knob's head.
+    pub fn n_actions(self) -> usize {
+        match self {
+            Knob::Model => 2,
+            Knob::Ratio | Knob::Policy | Knob::Rollout => 3,
+        }
+    }
+}

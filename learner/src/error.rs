@@ -35,7 +35,7 @@ pub enum Error {
     #[error("could not serialise {what}: {message}")]
     Serialize { what: &'static str, message: String },
     #[error("the run stopped: {0}")]
-    RunFailed(crate::store::RunFailure),
+    RunFailed(crate::failure::RunFailure),
     #[error("{0}")]
     Usage(String),
 }

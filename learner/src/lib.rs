@@ -7,6 +7,7 @@ pub mod calibrate;
 pub mod controller;
 pub mod coordinator;
 pub mod error;
+pub mod failure;
 pub mod monitor;
 pub mod pbt;
 pub mod record;

@@ -18,6 +18,7 @@ use autombpo_proto::{codec, SubmitRequest, Trajectory};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+pub use crate::failure::RunFailure;
 
 /// Writes `bytes` to `path` atomically.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -67,35 +68,6 @@ pub struct RunState {
     /// Why the run stopped short: an episode that cannot run (absent while the run is sound).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub failed: Option<RunFailure>,
-}
-
-/// An episode that stopped the run: refused as final once, or failed alike on
-/// [`crate::coordinator::FAILURES_TO_STOP`] attempts (docs/ARCHITECTURE.md §2, "Failed episodes").
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RunFailure {
-    pub stage: u32,
-    pub episode: u64,
-    /// The error as the worker reported it, the env server's message included.
-    pub message: String,
-    /// An env server refused to make the run's env: no attempt can succeed.
-    pub fatal: bool,
-    /// Attempts of the episode that failed with this message.
-    pub failures: u32,
-    /// The worker slots (`<worker>/<slot>`) they failed on.
-    pub workers: Vec<String>,
-    pub time_ms: u64,
-}
-
-impl std::fmt::Display for RunFailure {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let (episode, stage, message) = (self.episode, self.stage, &self.message);
-        if self.fatal {
-            write!(f, "episode {episode} of stage {stage} cannot run (another attempt gets the same answer): {message}")
-        } else {
-            let (n, on) = (self.failures, self.workers.join(", "));
-            write!(f, "episode {episode} of stage {stage} failed {n} times alike (on {on}): {message}")
-        }
-    }
 }
 
 /// One line of `stages.jsonl`.

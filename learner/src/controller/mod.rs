@@ -9,13 +9,16 @@
 //! normalisation are options, off by default.
 //!
 //! This module holds the controller and its acting; `net.rs` the per-head networks, `ppo.rs`
-//! the PPO update, `checkpoint.rs` saving, loading and parameter snapshots.
+//! the PPO update, `objective.rs` its advantage and clipped surrogate, `replay.rs` RoR's replay
+//! memory and target network, `checkpoint.rs` saving, loading and parameter snapshots.
 
 mod checkpoint;
 mod net;
+mod objective;
 mod ppo;
+pub(crate) mod replay;
 
-pub use ppo::returns_to_go;
+pub use objective::{clipped_surrogate, returns_to_go};
 
 use autombpo_proto::config::{Algorithm, HyperConfig, LearnerConfig};
 use autombpo_proto::ControllerAction;
@@ -25,9 +28,9 @@ use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 use crate::error::{Error, Result};
+use replay::RorState;
 
-pub(crate) use net::build_nets;
-pub use ppo::clipped_surrogate;
+pub(crate) use net::{build_nets, ControllerNet};
 
 /// One training sample of one controller: a state, the action taken there, each head's
 /// log-prob of it when taken, and the return-to-go that followed.
@@ -61,12 +64,6 @@ pub enum Acting {
     Argmax,
 }
 
-pub(crate) struct ControllerNet {
-    pub(crate) heads: Vec<nn::Sequential>,
-    pub(crate) n_actions: Vec<i64>,
-    value: Option<nn::Sequential>,
-}
-
 /// All controllers of a run, their optimiser and a policy version.
 pub struct HyperController {
     pub(crate) vs: nn::VarStore,
@@ -84,7 +81,7 @@ pub struct HyperController {
     /// The seed of every action's draws (with each request's [`DrawKey`]).
     draw_seed: u64,
     /// RoR's value learner state; `None` for PPO, whose heads are policies.
-    pub(crate) ror: Option<crate::ror::RorState>,
+    pub(crate) ror: Option<RorState>,
     /// How PPO's heads pick their actions (RoR always acts greedily).
     acting: Acting,
 }
@@ -103,7 +100,7 @@ impl HyperController {
             let opt = nn::Adam::default().build(&vs, learner.lr)?;
             let ror = match learner.algorithm {
                 Algorithm::Ppo => None,
-                Algorithm::Ror => Some(crate::ror::RorState::new(&vs, hyper, learner)?),
+                Algorithm::Ror => Some(RorState::new(&vs, hyper, learner)?),
             };
             (vs, nets, opt, ror)
         };

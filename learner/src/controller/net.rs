@@ -4,7 +4,12 @@ use autombpo_proto::config::{Algorithm, ControllerInit, HyperConfig, LearnerConf
 use autombpo_proto::Knob;
 use tch::nn;
 
-use super::ControllerNet;
+/// One controller's heads (and optional value baseline), one network per knob.
+pub(crate) struct ControllerNet {
+    pub(crate) heads: Vec<nn::Sequential>,
+    pub(crate) n_actions: Vec<i64>,
+    pub(crate) value: Option<nn::Sequential>,
+}
 
 /// One network per head of every controller (their outputs are logits for PPO, action
 /// values for RoR).

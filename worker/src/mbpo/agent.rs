@@ -15,10 +15,10 @@ use super::compute::Compute;
 use super::error::{Error, Result};
 use super::model::TransitionModel;
 use super::model_env::{self, RolloutStats};
-use super::params::to_host;
 use super::rng::Rng;
 use super::sac::{Sac, SacStats};
 use super::snapshot::{to_usize, AgentState};
+use super::tensor::to_host;
 use super::termination::Termination;
 use super::trainer::{TrainStats, Trainer, TrainingData};
 

@@ -8,9 +8,9 @@
 use tch::{Device, Tensor};
 
 use super::error::{Error, Result};
-use super::params::KIND;
 use super::rng::Rng;
 use super::snapshot::{to_usize, AgentState};
+use super::tensor::KIND;
 
 /// Column layout of a transition row.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

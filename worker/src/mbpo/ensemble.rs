@@ -15,10 +15,11 @@
 use tch::{Device, Kind, Tensor};
 
 use super::error::{Error, Result};
-use super::params::{mlp_forward, mlp_layers, Adam, Init, KIND};
+use super::params::{mlp_forward, mlp_layers, Adam, Init};
 use super::rng::Rng;
 use super::snapshot::AgentState;
 use super::swish;
+use super::tensor::KIND;
 
 /// Coefficient of the log-variance bound regulariser (MBPO).
 const LOGVAR_BOUND_COEF: f64 = 0.01;

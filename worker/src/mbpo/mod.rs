@@ -23,6 +23,7 @@ pub mod sac;
 mod sac_fused;
 pub mod snapshot;
 mod swish;
+mod tensor;
 pub mod termination;
 #[cfg(test)]
 mod testutil;

@@ -6,9 +6,9 @@ use tch::{Device, Tensor};
 
 use super::ensemble::{Ensemble, EnsembleSpec};
 use super::error::{Error, Result};
-use super::params::KIND;
 use super::rng::Rng;
 use super::snapshot::{to_usize, AgentState};
+use super::tensor::KIND;
 
 /// Ensemble + input normaliser + elite set.
 #[derive(Debug)]

@@ -14,9 +14,9 @@ use tch::{Device, Tensor};
 use super::buffer::ReplayBuffer;
 use super::error::{Error, Result};
 use super::model::TransitionModel;
-use super::params::to_host;
 use super::rng::Rng;
 use super::sac::Sac;
+use super::tensor::to_host;
 use super::termination::Termination;
 
 /// Rows per policy/model forward pass: a chunk's hidden activations (2048 × 200 floats,

@@ -6,14 +6,12 @@
 //! layer ([`mlp_layers`]): there the per-layer tensors stay cache-resident through Adam's passes
 //! and the gradients need no concatenation.
 
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 use super::error::{Error, Result};
 use super::rng::Rng;
 use super::snapshot::AgentState;
-
-/// Element kind of every tensor of the core.
-pub(crate) const KIND: Kind = Kind::Float;
+use super::tensor::KIND;
 
 /// How a dense layer's weights are drawn.
 #[derive(Debug, Clone, Copy)]
@@ -126,11 +124,6 @@ pub(crate) fn mlp_layers(members: usize, widths: &[i64], init: Init, rng: &mut R
         out.push(Tensor::zeros([e, 1, pair[1]], (KIND, device)).set_requires_grad(true));
     }
     out
-}
-
-/// The values of `t` (any shape, any device) as a flat `f32` vector on the host.
-pub(crate) fn to_host(t: &Tensor) -> Result<Vec<f32>, tch::TchError> {
-    Vec::<f32>::try_from(t.f_reshape([-1])?.f_to_kind(KIND)?)
 }
 
 /// One linear layer per (weight, bias) pair of `views`, `activation` between layers.

@@ -26,10 +26,11 @@ use std::str::FromStr;
 
 use super::buffer::Batch;
 use super::error::{Error, Result};
-use super::params::{mlp_forward, Adam, FlatParams, Init, KIND};
+use super::params::{mlp_forward, Adam, FlatParams, Init};
 use super::rng::Rng;
 use super::sac_fused::{Fused, Shapes};
 use super::snapshot::AgentState;
+use super::tensor::KIND;
 
 const LOG_STD_MIN: f64 = -20.0;
 const LOG_STD_MAX: f64 = 2.0;

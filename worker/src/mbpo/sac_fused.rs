@@ -13,7 +13,7 @@
 use tch::{Device, Tensor};
 
 use super::error::{Error, Result};
-use super::params::KIND;
+use super::tensor::KIND;
 
 const LOG_STD_MIN: f32 = -20.0;
 const LOG_STD_MAX: f32 = 2.0;

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
 use super::error::{Error, Result};
-use super::params::{to_host, KIND};
+use super::tensor::{to_host, KIND};
 
 /// Layout version of [`AgentState`]; a snapshot of another version is refused.
 pub const STATE_FORMAT: u32 = 1;

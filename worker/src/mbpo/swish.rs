@@ -15,7 +15,7 @@
 use tch::{Device, Tensor};
 
 use super::error::{Error, Result};
-use super::params::KIND;
+use super::tensor::KIND;
 
 /// Whether the fused passes run for tensors on `device`.
 pub(crate) fn available(device: Device) -> bool {

@@ -34,52 +34,12 @@ use crate::mbpo::agent::Agent;
 use crate::mbpo::env::{Env, EnvSet};
 use crate::mbpo::error::{Error, Result};
 use eval::evaluate;
+pub use real::MAX_PATH_LENGTH;
 use real::{Episode, Real};
 
 pub use schedule::{FixedScheduler, Knobs, Scheduler, StepContext, StepDecision};
+use stats::Tally;
 pub use stats::{EpochStats, EpochTime, RunSummary};
-
-/// Longest training path: it ends (stored, truncated) and the env is reset, as the sampler's
-/// `max_path_length` in the MBPO and AutoMBPO code (every served env also truncates there).
-pub const MAX_PATH_LENGTH: usize = 1000;
-
-/// Per-epoch accumulators.
-#[derive(Default)]
-struct Tally {
-    q_loss: f64,
-    policy_loss: f64,
-    alpha: f64,
-    updates: u64,
-    update_secs: f64,
-    model_trainings: u32,
-    model_epochs: u32,
-    rollout_transitions: u64,
-    episodes: u32,
-    episode_returns: f64,
-    failovers: u32,
-    time: EpochTime,
-}
-
-impl Tally {
-    /// The epoch's statistics that come from the tally alone; the caller fills in the rest.
-    fn epoch_stats(&self) -> EpochStats {
-        let per_update = |x: f64| x / self.updates.max(1) as f64;
-        EpochStats {
-            model_trainings: self.model_trainings,
-            model_epochs: self.model_epochs,
-            q_loss: per_update(self.q_loss),
-            policy_loss: per_update(self.policy_loss),
-            alpha: per_update(self.alpha),
-            sac_updates_per_sec: self.updates as f64 / self.update_secs.max(1e-9),
-            rollout_transitions: self.rollout_transitions,
-            episodes: self.episodes,
-            train_return: (self.episodes > 0).then(|| self.episode_returns / self.episodes as f64),
-            failovers: self.failovers,
-            time: self.time,
-            ..EpochStats::default()
-        }
-    }
-}
 
 impl RunSummary {
     /// The summary as the run stops (or ends), with the real steps and failovers so far.

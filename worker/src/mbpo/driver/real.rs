@@ -1,9 +1,13 @@
 //! The real-env side of a run: the running path, stepping and resets that survive a lost env.
 
-use super::{Tally, MAX_PATH_LENGTH};
+use super::stats::Tally;
 use crate::mbpo::agent::Agent;
 use crate::mbpo::env::{Env, EnvSpec};
 use crate::mbpo::error::{Error, Result};
+
+/// Longest training path: it ends (stored, truncated) and the env is reset, as the sampler's
+/// `max_path_length` in the MBPO and AutoMBPO code (every served env also truncates there).
+pub const MAX_PATH_LENGTH: usize = 1000;
 
 /// Resets tried in a row while the env keeps getting lost.
 const RESET_TRIES: u32 = 3;

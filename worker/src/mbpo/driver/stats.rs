@@ -62,3 +62,41 @@ pub struct RunSummary {
     pub env_steps: u64,
     pub failovers: u32,
 }
+
+/// Per-epoch accumulators.
+#[derive(Default)]
+pub(super) struct Tally {
+    pub(super) q_loss: f64,
+    pub(super) policy_loss: f64,
+    pub(super) alpha: f64,
+    pub(super) updates: u64,
+    pub(super) update_secs: f64,
+    pub(super) model_trainings: u32,
+    pub(super) model_epochs: u32,
+    pub(super) rollout_transitions: u64,
+    pub(super) episodes: u32,
+    pub(super) episode_returns: f64,
+    pub(super) failovers: u32,
+    pub(super) time: EpochTime,
+}
+
+impl Tally {
+    /// The epoch's statistics that come from the tally alone; the caller fills in the rest.
+    pub(super) fn epoch_stats(&self) -> EpochStats {
+        let per_update = |x: f64| x / self.updates.max(1) as f64;
+        EpochStats {
+            model_trainings: self.model_trainings,
+            model_epochs: self.model_epochs,
+            q_loss: per_update(self.q_loss),
+            policy_loss: per_update(self.policy_loss),
+            alpha: per_update(self.alpha),
+            sac_updates_per_sec: self.updates as f64 / self.update_secs.max(1e-9),
+            rollout_transitions: self.rollout_transitions,
+            episodes: self.episodes,
+            train_return: (self.episodes > 0).then(|| self.episode_returns / self.episodes as f64),
+            failovers: self.failovers,
+            time: self.time,
+            ..EpochStats::default()
+        }
+    }
+}

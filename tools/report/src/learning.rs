@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use autombpo_proto::RunMode;
 use plotters::prelude::*;
 
+use super::curves::Curves;
 use super::plot::{both, draw_curves, plot_err, register_font};
-use super::Curves;
 use crate::error::{Error, Result};
 use autombpo_learner::store::{read_baseline, RunDir};
 

@@ -11,10 +11,11 @@
 //! `--compare LABEL=DIR`.
 //!
 //! A tool beside the product: the learner and worker binaries carry none of it. This file holds
-//! the curves, the schedules and [`render`]; `load.rs` reads the run dirs' JSON and curves,
+//! the schedules and [`render`]; `curves.rs` the curves and their bands over runs, `load.rs` reads the run dirs' JSON and curves,
 //! `markdown.rs` writes the stage tables, `learning.rs` the plain-MBPO learning report against
 //! the published curves.
 
+mod curves;
 mod error;
 mod learning;
 mod load;
@@ -28,6 +29,7 @@ use autombpo_proto::config::Algorithm;
 use autombpo_proto::{RunConfig, RunMode, Trajectory};
 use plotters::prelude::*;
 
+pub use curves::Curves;
 pub use learning::{learning_report, reference_curve};
 pub use load::comparison_curves;
 use load::{curves_of, pbt_curves, read_json, training_dir};
@@ -44,37 +46,6 @@ pub struct Report {
     pub summary: PathBuf,
     pub summary_json: PathBuf,
     pub plots: Vec<PathBuf>,
-}
-
-/// A named set of per-epoch curves (one per run).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Curves {
-    pub label: String,
-    pub runs: Vec<Vec<f32>>,
-}
-
-impl Curves {
-    /// Per epoch: mean, band and n over the runs that reached it.
-    pub(crate) fn per_epoch(&self) -> Vec<plot::BandPoint> {
-        let series: Vec<Vec<(f64, f64)>> =
-            self.runs.iter().map(|r| r.iter().enumerate().map(|(e, x)| (e as f64, *x as f64)).collect()).collect();
-        plot::band(&series)
-    }
-
-    /// Per epoch: mean and standard deviation over the runs that reached it.
-    pub(crate) fn mean_std(&self) -> Vec<(f64, f64)> {
-        let epochs = self.runs.iter().map(Vec::len).max().unwrap_or(0);
-        (0..epochs)
-            .filter_map(|e| {
-                let xs: Vec<f64> = self.runs.iter().filter_map(|r| r.get(e)).map(|x| *x as f64).collect();
-                mean_var(&xs).map(|(m, v)| (m, v.sqrt()))
-            })
-            .collect()
-    }
-
-    fn finals(&self) -> Vec<f64> {
-        self.runs.iter().filter_map(|r| r.last().map(|x| *x as f64)).collect()
-    }
 }
 
 /// The training hyper-episodes (complete, in episode order) in five consecutive parts of
@@ -525,7 +496,7 @@ mod tests {
         let config = RunConfig::preset("study-pendulum").unwrap();
         let (a, b) = (trajectory(0, RunMode::Eval, vec![0.0; 3], 0.1), trajectory(1, RunMode::Eval, vec![0.0; 2], 0.3));
         let knobs = knobs(&[&a, &b], Some(&config));
-        let beta = plot::band(&knobs[0].runs);
+        let beta = curves::band(&knobs[0].runs);
         assert!((beta[0].mean - 0.2).abs() < 1e-6 && beta[0].n == 2, "{beta:?}");
         assert_eq!(beta.last().map(|s| s.n), Some(1), "the longer run goes on alone");
         // Two runs at 0.1 and 0.3: the t band (±1.27) is cut to what they span.

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use autombpo_proto::RunMode;
 
-use super::Curves;
+use super::curves::Curves;
 use crate::error::{Error, Result};
 use autombpo_learner::store::RunDir;
 

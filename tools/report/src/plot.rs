@@ -5,8 +5,7 @@ use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::stats::mean_ci95;
-use super::Curves;
+use super::curves::{band, BandPoint, Curves};
 use crate::error::{Error, Result};
 
 pub const COLORS: [RGBColor; 7] = [
@@ -64,38 +63,6 @@ fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
 /// Up to this many runs a set is drawn run by run: a t band over so few spans far more than the
 /// runs do (n = 2: ±12.7 standard errors) and says less than the runs themselves.
 pub const FEW_RUNS: usize = 3;
-
-/// One x of a set of runs: their mean, the 95 % t-interval clipped to the values observed
-/// there (it never reaches past the runs), and how many runs reach it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BandPoint {
-    pub x: f64,
-    pub mean: f64,
-    pub low: f64,
-    pub high: f64,
-    pub n: usize,
-}
-
-/// Per x, a [`BandPoint`] over the series that reach it (`series[i][j]` is the j-th point of
-/// series i; shorter series drop out where they end).
-pub fn band(series: &[Vec<(f64, f64)>]) -> Vec<BandPoint> {
-    let len = series.iter().map(Vec::len).max().unwrap_or(0);
-    (0..len)
-        .filter_map(|j| {
-            let points: Vec<(f64, f64)> = series.iter().filter_map(|s| s.get(j).copied()).collect();
-            let ys: Vec<f64> = points.iter().map(|p| p.1).filter(|y| y.is_finite()).collect();
-            let x = points.iter().map(|p| p.0).sum::<f64>() / points.len() as f64;
-            let (lo, hi) = ys.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), y| (l.min(*y), h.max(*y)));
-            mean_ci95(&ys).map(|(mean, h)| BandPoint {
-                x,
-                mean,
-                low: (mean - h).max(lo),
-                high: (mean + h).min(hi),
-                n: ys.len(),
-            })
-        })
-        .collect()
-}
 
 /// The legend of a set of runs: n, and where it falls when some runs are shorter.
 fn legend(label: &str, stats: &[BandPoint], unit: &str) -> String {

@@ -17,9 +17,12 @@ demo: setup
 test: setup lint
 	@scripts/test.sh
 
+# The import check (no circles between source files, no crate using one filed above it) takes
+# about a second.
 lint:
 	cargo fmt --all -- --check
 	cargo clippy --workspace --all-targets --quiet -- -D warnings
+	python3 scripts/check_imports.py
 
 test-rust:
 	cargo test --workspace --no-fail-fast

@@ -12,6 +12,7 @@ use autombpo_learner::store::RunDir;
 use autombpo_learner::LearnerSettings;
 use autombpo_proto::codec::DEFAULT_MAX_PAYLOAD;
 use autombpo_proto::connect::ZenohArgs;
+use autombpo_proto::logs::{self, LogTo};
 use autombpo_proto::RunConfig;
 use clap::{Args, Parser, Subcommand};
 use tokio_util::sync::CancellationToken;
@@ -255,14 +256,7 @@ fn resume_settings(run: &RunArgs, dir: PathBuf) -> anyhow::Result<LearnerSetting
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        // The logs go to stdout, the subscriber's default writer.
-        .with_ansi(autombpo_proto::logs::ansi(&std::io::stdout()))
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn,zenoh_transport=warn".into()),
-        )
-        .init();
+    logs::init(LogTo::Stdout, logs::PROCESS_FILTER);
     let cli = Cli::parse();
     let settings = match cli.command {
         Command::Train { run, resume, baseline, controller, pretrained } => {

@@ -1,9 +1,14 @@
 //! Zenoh connection arguments shared by every binary (flattened into each CLI).
 //!
 //! Kept free of the Zenoh runtime: [`ZenohArgs::config_entries`] yields the
-//! `(key, json5)` pairs that each binary inserts into its `zenoh::Config`.
+//! `(key, json5)` pairs of a `zenoh::Config`; with the `zenoh` feature (the worker's, the
+//! learner's and the tests'), `ZenohArgs::zenoh_config` builds that config, so each process
+//! only opens it, blocking or async as it runs.
 
 use clap::{Args, ValueEnum};
+
+#[cfg(feature = "zenoh")]
+use crate::error::ConfigError;
 
 /// How this process joins Zenoh.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -77,6 +82,24 @@ impl ZenohArgs {
             entries.push(("listen/endpoints", list(&self.listen)));
         }
         entries
+    }
+}
+
+#[cfg(feature = "zenoh")]
+impl ZenohArgs {
+    /// The config these flags make: the config file's (else Zenoh's default) with
+    /// [`config_entries`](Self::config_entries) inserted over it.
+    pub fn zenoh_config(&self) -> Result<zenoh::Config, ConfigError> {
+        let mut config = match &self.config_file {
+            Some(path) => {
+                zenoh::Config::from_file(path).map_err(|e| ConfigError::Zenoh(format!("{}: {e}", path.display())))?
+            }
+            None => zenoh::Config::default(),
+        };
+        for (key, value) in self.config_entries() {
+            config.insert_json5(key, &value).map_err(|e| ConfigError::Zenoh(format!("{key}: {e}")))?;
+        }
+        Ok(config)
     }
 }
 

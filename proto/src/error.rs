@@ -30,6 +30,9 @@ pub enum ConfigError {
     Override(String),
     #[error("config TOML: {0}")]
     Toml(String),
+    /// A Zenoh config file or flag that Zenoh refuses.
+    #[error("zenoh config {0}")]
+    Zenoh(String),
 }
 
 /// Result of config operations.

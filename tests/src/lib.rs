@@ -264,12 +264,7 @@ pub fn spawn_env_server(id: &str, connect: &str, log_dir: &Path) -> Proc {
 
 /// The config of a Zenoh session of the given mode on loopback, scouting off.
 pub fn loopback_config(mode: ZenohMode, connect: &[String], listen: &[String]) -> zenoh::Config {
-    let args = ZenohArgs::loopback(mode, connect, listen);
-    let mut config = zenoh::Config::default();
-    for (key, value) in args.config_entries() {
-        config.insert_json5(key, &value).expect("zenoh config");
-    }
-    config
+    ZenohArgs::loopback(mode, connect, listen).zenoh_config().expect("zenoh config")
 }
 
 /// A Zenoh session of the given mode on loopback, scouting off.

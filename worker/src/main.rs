@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use autombpo_proto::connect::ZenohArgs;
+use autombpo_proto::logs::{self, LogTo};
 use autombpo_worker::mbpo::sac::SacKernel;
 use autombpo_worker::WorkerSettings;
 use clap::Parser;
@@ -60,14 +61,7 @@ struct Cli {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        // The logs go to stdout, the subscriber's default writer.
-        .with_ansi(autombpo_proto::logs::ansi(&std::io::stdout()))
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn,zenoh_transport=warn".into()),
-        )
-        .init();
+    logs::init(LogTo::Stdout, logs::PROCESS_FILTER);
     let cli = Cli::parse();
     let id = cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
     let settings = WorkerSettings {

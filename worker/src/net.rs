@@ -123,13 +123,7 @@ pub fn query<Q: Message, R: Message>(
 /// Opens a session from the shared connection arguments.
 pub fn open_session(args: &ZenohArgs) -> Result<zenoh::Session, QueryError> {
     let fail = |message: String| QueryError::Zenoh { key: "session".into(), message };
-    let mut config = match &args.config_file {
-        Some(path) => zenoh::Config::from_file(path).map_err(|e| fail(e.to_string()))?,
-        None => zenoh::Config::default(),
-    };
-    for (key, value) in args.config_entries() {
-        config.insert_json5(key, &value).map_err(|e| fail(format!("{key}: {e}")))?;
-    }
+    let config = args.zenoh_config().map_err(|e| fail(e.to_string()))?;
     zenoh::open(config).wait().map_err(|e| fail(e.to_string()))
 }
 

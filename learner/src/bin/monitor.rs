@@ -2,6 +2,7 @@
 
 use autombpo_learner::monitor::{probe, run, MonitorSettings, ProbeTarget};
 use autombpo_proto::connect::ZenohArgs;
+use autombpo_proto::logs::{self, LogTo};
 use clap::Parser;
 use tokio_util::sync::CancellationToken;
 
@@ -36,11 +37,7 @@ struct Cli {
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_ansi(autombpo_proto::logs::ansi(&std::io::stderr()))
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .init();
+    logs::init(LogTo::Stderr, "warn");
     let cli = Cli::parse();
     if let Some(target) = &cli.probe {
         let target: ProbeTarget = target.parse()?;

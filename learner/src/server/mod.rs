@@ -422,14 +422,7 @@ fn check_baseline(baseline: &Baseline, config: &RunConfig) -> Result<()> {
 }
 
 pub async fn open_session(args: &ZenohArgs) -> Result<zenoh::Session> {
-    let mut config = match &args.config_file {
-        Some(path) => zenoh::Config::from_file(path).map_err(Error::zenoh)?,
-        None => zenoh::Config::default(),
-    };
-    for (key, value) in args.config_entries() {
-        config.insert_json5(key, &value).map_err(|e| Error::Zenoh(format!("zenoh config {key}: {e}")))?;
-    }
-    zenoh::open(config).await.map_err(Error::zenoh)
+    zenoh::open(args.zenoh_config()?).await.map_err(Error::zenoh)
 }
 
 fn lock(ctx: &Ctx) -> std::sync::MutexGuard<'_, Shared> {

@@ -2,6 +2,7 @@
 
 use std::time::Duration;
 
+use autombpo_proto::logs::{self, LogTo};
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -38,14 +39,7 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        // The logs go to stdout, the subscriber's default writer.
-        .with_ansi(autombpo_proto::logs::ansi(&std::io::stdout()))
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn,zenoh=warn,zenoh_transport=warn".into()),
-        )
-        .init();
+    logs::init(LogTo::Stdout, "warn");
     match Cli::parse().command {
         Command::Mbpo(args) => autombpo_bench::mbpo::run(&args),
         Command::Env(args) => autombpo_bench::env::run(&args),

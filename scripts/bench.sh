@@ -15,15 +15,8 @@ mkdir -p bench-results
 machine="$(nproc) cores, $(awk '/MemTotal/ {printf "%.0f GiB", $2 / 1048576}' /proc/meminfo), load $(cut -d' ' -f1 /proc/loadavg) at start"
 started=$(date +%s)
 
-# The mbrl-lib peer lives in its own venv, made here when missing.
-# mujoco 2.3.3: the newest that loads gymnasium 0.26.3's Hopper-v4 XML (the epoch peer's env).
-if [ ! -x .bench-venv/bin/python ] || ! .bench-venv/bin/python -c "import mbrl, mujoco" 2>/dev/null; then
-    [ -x .bench-venv/bin/python ] || python3 -m venv .bench-venv
-    .bench-venv/bin/pip install --quiet torch==2.13.0 numpy
-    .bench-venv/bin/pip install --quiet --no-deps mbrl==0.2.0
-    .bench-venv/bin/pip install --quiet hydra-core==1.3.2 omegaconf==2.3.0 termcolor tqdm imageio gymnasium==0.26.3
-    .bench-venv/bin/pip install --quiet mujoco==2.3.3
-fi
+# The mbrl-lib peer lives in its own venv, made when missing.
+scripts/bench_peer_venv.sh
 echo "bench: MBPO hot loops against mbrl-lib"
 python3 tools/bench/peer/compare.py --threads "$THREADS" --rounds 3 | tee -a "$out"
 

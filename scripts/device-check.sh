@@ -172,13 +172,7 @@ bench_env() {  # as bench.sh's sharded run, the server on SERVER_CPUS and the wo
 
 peer() {  # compare.py as bench.sh runs it (both sides on the CPU: see the top), its venv made as there
     set -euxo pipefail
-    if [ ! -x .bench-venv/bin/python ] || ! .bench-venv/bin/python -c "import mbrl, mujoco" 2>/dev/null; then
-        [ -x .bench-venv/bin/python ] || python3 -m venv .bench-venv
-        .bench-venv/bin/pip install --quiet torch==2.13.0 numpy
-        .bench-venv/bin/pip install --quiet --no-deps mbrl==0.2.0
-        .bench-venv/bin/pip install --quiet hydra-core==1.3.2 omegaconf==2.3.0 termcolor tqdm imageio gymnasium==0.26.3
-        .bench-venv/bin/pip install --quiet mujoco==2.3.3
-    fi
+    scripts/bench_peer_venv.sh
     python3 tools/bench/peer/compare.py --threads "$THREADS" --rounds 3 --rust-binary "$BIN/autombpo-bench"
 }
 export -f setup epoch bench_env peer

@@ -22,20 +22,15 @@ from .codec import (
     EnvStepManyRequest,
     EnvStepReply,
     EnvStepRequest,
-    ErrorCode,
     ErrorReply,
     Message,
+    WireError,
     decode,
 )
 
 
-class ServerError(Exception):
+class ServerError(WireError):
     """The server answered with an ErrorReply."""
-
-    def __init__(self, reply: ErrorReply):
-        super().__init__(f"{reply.code.name}: {reply.message}")
-        self.code: ErrorCode = reply.code
-        self.message: str = reply.message
 
 
 class NoReply(Exception):
@@ -71,7 +66,7 @@ class EnvClient:
     def call(self, op: str, request: Message, reply_cls: type[Message]) -> Message:
         reply = decode(self.call_raw(op, request.encode()), (reply_cls, ErrorReply))
         if isinstance(reply, ErrorReply):
-            raise ServerError(reply)
+            raise ServerError(reply.code, reply.message)
         return reply
 
     def make(self, env: str, seed: int | None = None, client: str = "py-client") -> EnvMakeReply:

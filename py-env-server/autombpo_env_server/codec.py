@@ -79,13 +79,19 @@ class Kind(IntEnum):
     SnapshotReply = 43
 
 
-class DecodeError(Exception):
-    """Bytes that are not a valid frame.  ``code`` is what a server puts in its ErrorReply."""
+class WireError(Exception):
+    """An error that is an ErrorReply's two fields, ``code`` and ``message``: raised as one of
+    its kinds, by where it arose (bytes here, a refused request on a server, a reply at a
+    client), so a handler catches the kind it answers."""
 
     def __init__(self, code: ErrorCode, message: str):
         super().__init__(f"{code.name}: {message}")
         self.code = code
         self.message = message
+
+
+class DecodeError(WireError):
+    """Bytes that are not a valid frame.  ``code`` is what a server puts in its ErrorReply."""
 
 
 class EncodeError(ValueError):

@@ -39,6 +39,7 @@ from .codec import (
     ErrorCode,
     ErrorReply,
     Message,
+    WireError,
     decode,
 )
 from . import envs
@@ -57,13 +58,8 @@ LINK_LOCAL = "local"
 LINKS = (LINK_NETWORK, LINK_LOCAL)
 
 
-class RequestError(Exception):
+class RequestError(WireError):
     """A request that gets an ErrorReply instead of its normal reply."""
-
-    def __init__(self, code: ErrorCode, message: str):
-        super().__init__(f"{code.name}: {message}")
-        self.code = code
-        self.message = message
 
     @classmethod
     def of(cls, e: EnvError) -> RequestError:

@@ -9,8 +9,10 @@ Two checks over the Cargo workspace whose root is given (default: this repositor
   path through a re-export (`pub use x::Y`, also a glob `pub use x::*`) is followed to the file
   that defines the item, so a facade such as `lib.rs` is no hub; the re-export itself is an edge
   of the file that writes it. Test-only code (`#[cfg(test)]` items, test modules) is left out:
-  a unit test's `use super::*` is how Rust tests reach their module. Every strongly connected
-  set of more than one file is reported, with the lines that close it.
+  a unit test's `use super::*` is how Rust tests reach their module. A method call names no
+  path, so an `impl` of a parent's type in a child file (`ppo.rs`'s `impl HyperController`)
+  counts as the child using the parent only. Every strongly connected set of more than one file
+  is reported, with the lines that close it.
 - **Crates.** `[workspace.metadata.layers]` in the root Cargo.toml files every member into a
   layer, bottom up; a dependency of any kind (normal, dev, build) on a workspace crate must point
   to a lower layer. An unfiled member is an error too.

@@ -17,10 +17,10 @@
 //! Knobs that no controller schedules follow plain MBPO's schedule: β and G stay at its values,
 //! k follows its ramp, and the model is trained every `fixed_model_train_every` steps.
 
-use autombpo_proto::config::{HyperConfig, MbpoConfig};
+use autombpo_proto::config::HyperConfig;
 use autombpo_proto::{ControllerAction, Knob};
 
-use crate::mbpo::{Error, Knobs, Result, StepContext};
+use crate::mbpo::{Error, FixedScheduler, Knobs, Result, StepContext};
 
 /// The measured quantities behind a hyper-state.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -74,23 +74,16 @@ pub fn is_hyper_step(hyper: &HyperConfig, ctx: &StepContext) -> bool {
     ctx.step_in_epoch.is_multiple_of(hyper.hyper_step)
 }
 
-/// Plain MBPO's model-training cadence: every `fixed_model_train_every` real steps of the run.
-pub fn fixed_train(mbpo: &MbpoConfig, ctx: &StepContext) -> bool {
-    let step = ctx.epoch as u64 * ctx.epoch_length as u64 + ctx.step_in_epoch as u64;
-    step.is_multiple_of(mbpo.fixed_model_train_every.max(1) as u64)
-}
-
 /// The knobs at a run's start: a scheduled knob starts at the hyper-MDP's initial value,
-/// the others at plain MBPO's.
-pub fn initial_knobs(hyper: &HyperConfig, mbpo: &MbpoConfig) -> Knobs {
-    let fixed = &mbpo.fixed;
-    let scheduled = |knob| hyper.scheduled(knob);
-    Knobs {
-        real_ratio: if scheduled(Knob::Ratio) { hyper.initial_real_ratio } else { fixed.real_ratio },
-        // The authors start G at 10 only when a controller schedules it (`mbpo.py`).
-        policy_updates: if scheduled(Knob::Policy) { hyper.initial_policy_updates } else { fixed.policy_updates },
-        rollout_length: if scheduled(Knob::Rollout) { hyper.initial_rollout_length } else { fixed.rollout_length(0) },
-    }
+/// the others at plain MBPO's (`fixed`).
+pub fn initial_knobs(hyper: &HyperConfig, fixed: &FixedScheduler) -> Knobs {
+    // The authors start G at 10 only when a controller schedules it (`mbpo.py`).
+    let initial = Knobs {
+        real_ratio: hyper.initial_real_ratio,
+        policy_updates: hyper.initial_policy_updates,
+        rollout_length: hyper.initial_rollout_length,
+    };
+    fixed.start(initial, |knob| hyper.scheduled(knob))
 }
 
 /// Applies one head's action to the knobs; returns whether the model is to be trained.
@@ -258,21 +251,22 @@ mod tests {
         let tau = config.hyper.hyper_step;
         assert!(is_hyper_step(&config.hyper, &at(2, 0)) && is_hyper_step(&config.hyper, &at(2, tau)));
         assert!(!is_hyper_step(&config.hyper, &at(2, tau - 1)));
-        let every = config.mbpo.fixed_model_train_every;
-        assert!(fixed_train(&config.mbpo, &at(1, 0)) && fixed_train(&config.mbpo, &at(0, every)));
-        assert!(!fixed_train(&config.mbpo, &at(0, every + 1)));
+        let (every, fixed) = (config.mbpo.fixed_model_train_every, FixedScheduler::new(&config.mbpo));
+        assert!(fixed.trains(&at(1, 0)) && fixed.trains(&at(0, every)));
+        assert!(!fixed.trains(&at(0, every + 1)));
     }
 
     #[test]
     fn scheduled_knobs_start_at_the_hyper_mdps_values() {
         let config = RunConfig::preset("paper-hopperbullet").unwrap();
-        let start = initial_knobs(&config.hyper, &config.mbpo);
+        let fixed = FixedScheduler::new(&config.mbpo);
+        let start = initial_knobs(&config.hyper, &fixed);
         assert_eq!(start.real_ratio, config.hyper.initial_real_ratio);
         assert_eq!(start.policy_updates, config.hyper.initial_policy_updates);
         assert_eq!(start.rollout_length, config.mbpo.fixed.rollout_length(0), "k is not scheduled there");
         let mut plain = config.hyper.clone();
         plain.controllers = vec![vec![Knob::Model]];
-        let start = initial_knobs(&plain, &config.mbpo);
+        let start = initial_knobs(&plain, &fixed);
         assert_eq!(
             (start.real_ratio, start.policy_updates),
             (config.mbpo.fixed.real_ratio, config.mbpo.fixed.policy_updates)

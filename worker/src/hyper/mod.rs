@@ -10,11 +10,11 @@
 
 pub mod mdp;
 
-use autombpo_proto::config::{HyperConfig, MbpoConfig};
+use autombpo_proto::config::HyperConfig;
 use autombpo_proto::keys::Role;
-use autombpo_proto::{ActReply, ActRequest, ControllerAction, F32s, HyperStep, Knob, MetricsRecord, RunConfig};
+use autombpo_proto::{ActReply, ActRequest, ControllerAction, F32s, HyperStep, MetricsRecord, RunConfig};
 
-use crate::mbpo::{Agent, EpochStats, Knobs, Scheduler, StepContext, StepDecision};
+use crate::mbpo::{Agent, EpochStats, FixedScheduler, Knobs, Scheduler, StepContext, StepDecision};
 use mdp::Measurements;
 
 /// What asking the learner for a hyper-action gave.
@@ -43,7 +43,8 @@ pub struct Superseded(pub String);
 /// AutoMBPO's scheduler: the hyper-controller drives the knobs.
 pub struct HyperScheduler {
     hyper: HyperConfig,
-    mbpo: MbpoConfig,
+    /// Plain MBPO's schedule, which the knobs no controller schedules follow.
+    fixed: FixedScheduler,
     episode: u64,
     attempt: u64,
     baseline: Vec<f32>,
@@ -68,7 +69,7 @@ impl HyperScheduler {
     ) -> Self {
         Self {
             hyper: config.hyper.clone(),
-            mbpo: config.mbpo.clone(),
+            fixed: FixedScheduler::new(&config.mbpo),
             episode,
             attempt,
             baseline,
@@ -194,7 +195,7 @@ struct Decision {
 
 impl Scheduler for HyperScheduler {
     fn initial_knobs(&self) -> Knobs {
-        mdp::initial_knobs(&self.hyper, &self.mbpo)
+        mdp::initial_knobs(&self.hyper, &self.fixed)
     }
 
     fn before_step(
@@ -204,11 +205,8 @@ impl Scheduler for HyperScheduler {
         knobs: &mut Knobs,
     ) -> crate::mbpo::Result<StepDecision> {
         let epoch_start = ctx.step_in_epoch == 0;
-        if epoch_start && !self.hyper.scheduled(Knob::Rollout) {
-            knobs.rollout_length = self.mbpo.fixed.rollout_length(ctx.epoch);
-        }
-        let fixed_train = mdp::fixed_train(&self.mbpo, ctx);
-        let unscheduled_train = !self.hyper.scheduled(Knob::Model) && fixed_train;
+        let unscheduled_train = self.fixed.follow(ctx, knobs, |knob| self.hyper.scheduled(knob));
+        let fixed_train = self.fixed.trains(ctx);
         if !mdp::is_hyper_step(&self.hyper, ctx) {
             return Ok(StepDecision { train_model: unscheduled_train });
         }

@@ -1,7 +1,6 @@
 //! The controllers' networks: one tanh MLP per head, initialised as the authors' `controller.py`.
 
 use autombpo_proto::config::{Algorithm, ControllerInit, HyperConfig, LearnerConfig};
-use autombpo_proto::Knob;
 use tch::nn;
 
 /// One controller's heads (and optional value baseline), one network per knob.
@@ -24,7 +23,7 @@ pub(crate) fn build_nets(vs: &nn::VarStore, hyper: &HyperConfig, learner: &Learn
             ControllerNet {
                 heads: knobs
                     .iter()
-                    .map(|knob| mlp(&root / knob_name(*knob), state_dim, knob.n_actions() as i64, learner))
+                    .map(|knob| mlp(&root / knob.name(), state_dim, knob.n_actions() as i64, learner))
                     .collect(),
                 n_actions: knobs.iter().map(|k| k.n_actions() as i64).collect(),
                 value: (learner.value_baseline && learner.algorithm == Algorithm::Ppo)
@@ -54,15 +53,6 @@ fn linear(path: nn::Path, input: i64, output: i64, learner: &LearnerConfig) -> n
         }
     };
     nn::linear(path, input, output, nn::LinearConfig { ws_init, bs_init: Some(nn::Init::Const(0.0)), bias: true })
-}
-
-fn knob_name(knob: Knob) -> &'static str {
-    match knob {
-        Knob::Model => "model",
-        Knob::Ratio => "ratio",
-        Knob::Policy => "policy",
-        Knob::Rollout => "rollout",
-    }
 }
 
 #[cfg(test)]

@@ -17,11 +17,34 @@ pub enum Knob {
 }
 
 impl Knob {
+    /// The knob's name as the config writes it (its serde name), which also names its head's
+    /// parameters in a controller checkpoint.
+    pub fn name(self) -> &'static str {
+        match self {
+            Knob::Model => "model",
+            Knob::Ratio => "ratio",
+            Knob::Policy => "policy",
+            Knob::Rollout => "rollout",
+        }
+    }
+
     /// Number of discrete actions of this knob's head.
     pub fn n_actions(self) -> usize {
         match self {
             Knob::Model => 2,
             Knob::Ratio | Knob::Policy | Knob::Rollout => 3,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_knobs_name_is_its_serde_name() {
+        for knob in [Knob::Model, Knob::Ratio, Knob::Policy, Knob::Rollout] {
+            assert_eq!(serde_json::to_string(&knob).unwrap(), format!("\"{}\"", knob.name()));
         }
     }
 }

@@ -21,14 +21,18 @@ pub enum DecodeError {
 /// A configuration that cannot be used.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ConfigError {
-    #[error("unknown preset `{0}` (known: {known})", known = crate::config::PRESETS.join(", "))]
-    UnknownPreset(String),
+    /// `known` lists the presets there are, as `config::PRESETS` names them.
+    #[error("unknown preset `{name}` (known: {known})")]
+    UnknownPreset { name: String, known: String },
     #[error("invalid config field `{field}`: {reason}")]
     Invalid { field: String, reason: String },
     #[error("config override: {0}")]
     Override(String),
     #[error("config TOML: {0}")]
     Toml(String),
+    /// A Zenoh config file or flag that Zenoh refuses.
+    #[error("zenoh config {0}")]
+    Zenoh(String),
 }
 
 /// Result of config operations.

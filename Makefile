@@ -38,18 +38,29 @@ bench: setup
 bench-learning: setup
 	@scripts/bench_learning.sh
 
+# The study (docs/study/README.md) is a Snakemake workflow (workflow/Snakefile): what is committed
+# is skipped, what is missing runs, an interrupted unit resumes. STUDY_CORES: the cores its
+# units share (default: the machine's); STUDY_ARGS: more of snakemake's options.
+STUDY_CORES ?= $(shell nproc)
+SNAKEMAKE = $(VENV)/bin/snakemake -s workflow/Snakefile --cores $(STUDY_CORES) $(STUDY_ARGS)
+
 # Hours, resumable: does the trained controller beat MBPO's schedule on the study problem?
 # (docs/study/PROTOCOL.md)
 study: setup
-	@scripts/study.sh
+	cargo build --release --quiet -p autombpo-learner -p autombpo-worker
+	$(SNAKEMAKE)
 
 # The shipped controllers (docs/study/protocol-1/) on the protocol's seeds again, checked bit for
 # bit against the committed results; no training.
 study-eval: setup
-	@STUDY_PHASES=reeval scripts/study.sh
+	cargo build --release --quiet -p autombpo-learner -p autombpo-worker
+	$(SNAKEMAKE) --forcerun reeval_chunk -- reeval
 
-# Every phase of the study script at smoke scale, into target/study-check (30 minutes
-# here): run it after changing scripts/study.sh or py-study/. Not the protocol.
+# The whole workflow at smoke scale into target/study-check (workflow/check.yaml), then its
+# chunks evaluated again, bit for bit: run it after changing workflow/ or py-study/. Not the
+# protocol.
 study-check: setup
-	@rm -rf target/study-check
-	@STUDY_CHECK="$(CURDIR)/target/study-check" STUDY_PHASES="baseline train arms ror long pbt p2 report reeval" scripts/study.sh
+	cargo build --release --quiet -p autombpo-learner -p autombpo-worker
+	rm -rf target/study-check
+	$(SNAKEMAKE) --configfile workflow/check.yaml
+	$(SNAKEMAKE) --configfile workflow/check.yaml -- reeval

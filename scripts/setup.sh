@@ -34,7 +34,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     fi
     "$VENV/bin/python" -m pip install --quiet -r "$ROOT/requirements.txt" -r "$ROOT/requirements-test.txt"
     "$VENV/bin/python" -m pip install --quiet -e "$ROOT/py-env-server[test]"
-    # The study's statistics, tables and plots (scripts/study_protocol*.py call it).
+    # The study: its workflow (workflow/Snakefile: snakemake comes with it), statistics, tables and plots.
     "$VENV/bin/python" -m pip install --quiet -e "$ROOT/py-study"
     echo "$want" > "$stamp"
 fi

@@ -18,8 +18,9 @@
 #   two_jobs  two jobs at once, same run name, heads on the same node: neither sees the other
 #   scancel   with every env server gone, scancel ends every process within KillWait; a
 #             resubmission resumes and completes
-#   study     the study's units as job arrays (deploy/slurm/study-submit.sh, smoke scale): three
-#             waves, each after the one it needs, every unit on a node, the results shared
+#   study     the study's workflow units as job arrays (deploy/slurm/study-submit.sh, smoke
+#             scale): three waves, each after the one it needs, every unit on a node, the results
+#             and the units' records shared
 #
 # TEST_CLUSTER_NODES=1 TEST_CLUSTER_TESTS=smoke is the one-node case (everything beside the
 # learner on amn1; 55 s here). The daemons, namespaces and /etc/hosts lines are removed on exit,
@@ -623,24 +624,24 @@ wait_array() {
 }
 
 test_study() {
-    # The study's units as job arrays (deploy/slurm/study-submit.sh), at smoke scale
+    # The study's workflow as job arrays (deploy/slurm/study-submit.sh), at smoke scale
     # (STUDY_CHECK): the reward baseline, then a training run beside MBPO's first chunk of 8
     # seeds, then the trained controller's first chunk; each wave after the one it needs, each
-    # unit on a node of the cluster, their results in the shared dir.
+    # unit snakemake's target on a node of the cluster, their results and records in the shared dir.
     local check="$WORK/study" out jobs unit
+    local units="baseline protocol-1/train-s1 protocol-1/mbpo/c0 protocol-1/autombpo-s1/c0"
     rm -rf "$check"
     mkdir -p "$check"
     chown "$USER_NAME" "$check"
-    out="$(as_user env HOME="$WORK/home" STUDY_CHECK="$check" STUDY_BIN="$ROOT/target/debug" STUDY_PHASES="baseline train arms" \
-        STUDY_ONLY="baseline train-s1 mbpo/c0 autombpo-s1/c0" \
+    out="$(as_user env HOME="$WORK/home" STUDY_CHECK="$check" STUDY_BIN="$ROOT/target/debug" STUDY_ONLY="$units" \
         deploy/slurm/study-submit.sh --cpus-per-task="$cpus" --output="$WORK/jobs/study-%A_%a.log" 2>&1)" ||
         fail "study-submit failed: $out"
     echo "$out"
     mapfile -t jobs < <(echo "$out" | sed -n 's/^study-submit: job \([0-9]*\): .*/\1/p')
     [ "${#jobs[@]}" = 3 ] || fail "three waves expected (baseline; train-s1 and mbpo/c0; autombpo-s1/c0): $out"
     for job in "${jobs[@]}"; do wait_array "$job" "$TIMEOUT"; done
-    for unit in baseline train-s1 mbpo/c0 autombpo-s1/c0; do
-        cat "$WORK"/jobs/study-*.log | hasline -E "^study\[[0-9]+\]: $unit \([a-z]+\) on amn[0-9]+$" ||
+    for unit in $units; do
+        cat "$WORK"/jobs/study-*.log | hasline -E "^study\[[0-9]+\]: $unit on amn[0-9]+$" ||
             fail "no task ran $unit on a cluster node: $(cat "$WORK"/jobs/study-*.log | grep '^study\[')"
     done
     python3 - "$check/study/protocol-1" <<'PY' || fail "the study's units left no results in $check"
@@ -654,13 +655,15 @@ for arm, key in (("mbpo", "runs"), ("autombpo-s1", "controller_runs")):
     returns = runs if key == "runs" else [r["returns"] for r in runs]
     assert sorted(seeds) == list(range(3000, 3008)), f"{arm}: seeds {seeds}"
     assert all(r and all(math.isfinite(x) for x in r) for r in returns), f"{arm}: returns {returns}"
-# Each unit that ran names the machine that ran it, and that machine is described.
-tags = dict(line.split("\t") for line in (docs / "machines.tsv").read_text().splitlines())
-assert set(tags) == {"train-s1", "mbpo/c0", "autombpo-s1/c0"}, f"machines.tsv: {tags}"
-for ident in tags.values():
-    assert json.loads((docs.parent / "machines" / f"{ident}.json").read_text())["cpu"], ident
+# Each unit that ran has its own record, naming the machine that ran it, and that machine is described.
+records = sorted(str(p.relative_to(docs / "units")) for p in (docs / "units").rglob("*.json"))
+assert records == ["autombpo-s1/c0.json", "mbpo/c0.json", "train-s1.json"], f"records: {records}"
+for name in records:
+    record = json.loads((docs / "units" / name).read_text())
+    assert len(record["machines"]) == 1 and len(record["seconds"]) == 1, f"{name}: {record}"
+    assert json.loads((docs.parent / "machines" / f"{record['machines'][0]}.json").read_text())["cpu"], name
 PY
-    say "study: 3 waves, 4 units on the cluster's nodes, their results and machines in the shared dir"
+    say "study: 3 waves, 4 units on the cluster's nodes, their results and records in the shared dir"
 }
 
 # The nodes whose slurmd has gone or that slurmctld finds not responding (its state ends in

@@ -1,8 +1,8 @@
 """Study protocol 1 (docs/study/PROTOCOL.md): its summary, table and plots from the per-run results
 that `make study` commits into docs/study/protocol-1/results/ARM/cK.json.
 
-    python3 scripts/study_protocol.py docs/study/protocol-1 [--durations study-results/durations.tsv]
-    python3 scripts/study_protocol.py --episodes RUN_DIR KIT/episodes.jsonl  # a training kit's returns
+    python -m autombpo_study.protocol1 docs/study/protocol-1 [--durations docs/study/protocol-1/durations.tsv]
+    python -m autombpo_study.protocol1 --episodes RUN_DIR KIT/episodes.jsonl  # a training kit's returns
 
 Writes protocol-1/summary.json, table.md and the plots (finals, curves, improvement, profiles,
 schedules; .svg and .png), and the headline numbers under `protocol_1` of docs/study/summary.json;
@@ -363,3 +363,7 @@ def main() -> None:
     summary = report(args.docs, args.durations, draw=True)
     print(table(summary))
     print(json.dumps(summary["decision"]))
+
+
+if __name__ == "__main__":
+    main()

@@ -2,7 +2,7 @@
 protocol 1's trained controllers reach? Its summary, table and plots from the per-run results that
 `make study` commits into docs/study/protocol-2/results/ARM/cK.json.
 
-    python3 scripts/study_protocol2.py docs/study/protocol-2 [--durations FILE]
+    python -m autombpo_study.protocol2 docs/study/protocol-2 [--durations FILE]
 
 Writes protocol-2/summary.json, table.md and the plots (paired, finals, curves, improvement,
 profiles, schedules; .svg and .png), and the headline numbers under `protocol_2` of
@@ -217,3 +217,7 @@ def main() -> None:
     summary = report(args.docs, args.durations, draw=True)
     print(table(summary))
     print(json.dumps(summary["decision"]))
+
+
+if __name__ == "__main__":
+    main()

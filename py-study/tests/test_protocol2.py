@@ -214,9 +214,10 @@ def test_the_command_writes_the_summary_and_the_table(tmp_path: Path, monkeypatc
     docs = write_protocol(tmp_path, 50.0)
     durations = tmp_path / "durations.tsv"
     durations.write_text("p2\t3600\np2\t1800\nreport\t36\n")
-    # The script study.sh calls, run in this process so that it bootstraps as few times as the rest.
-    monkeypatch.setattr(sys, "argv", ["study_protocol2.py", str(docs), "--durations", str(durations)])
-    runpy.run_path(str(ROOT / "scripts" / "study_protocol2.py"), run_name="__main__")
+    # The command (python -m autombpo_study.protocol2), run in this process so that it bootstraps
+    # as few times as the rest.
+    monkeypatch.setattr(sys, "argv", ["protocol2", str(docs), "--durations", str(durations)])
+    runpy.run_module("autombpo_study.protocol2", run_name="__main__", alter_sys=True)
     out = capsys.readouterr().out
     assert json.loads(out.splitlines()[-1]) == {"complete": True, "argmax_differs": True, "direction": "higher"}
     summary = strict_json(docs / "summary.json")

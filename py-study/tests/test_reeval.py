@@ -1,12 +1,12 @@
-"""make study-eval's checks (scripts/study_reeval.py): the machine id, the bit-for-bit check and
-the comparison of committed with re-evaluated returns, on small made-up results."""
+"""make study-eval's checks (autombpo_study.machine, autombpo_study.reeval): the machine id, the
+bit-for-bit check and the comparison of committed with re-evaluated returns, on small made-up
+results."""
 
 import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import study_reeval as sr  # noqa: E402
+from autombpo_study import machine as sm
+from autombpo_study import reeval as sr
 
 CPUINFO = """processor\t: 0
 vendor_id\t: GenuineIntel
@@ -26,32 +26,35 @@ def eval_result(returns: dict[int, list[float]]) -> dict:
 
 
 def test_cpuinfo_reads_the_first_processor_and_only_dispatch_flags() -> None:
-    cpu = sr.cpuinfo(CPUINFO)
+    cpu = sm.cpuinfo(CPUINFO)
     assert cpu["vendor"] == "GenuineIntel" and cpu["family"] == "6" and cpu["model"] == "106"
     assert cpu["isa"] == ["sse4_1", "sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni"]
 
 
 def test_the_machine_id_follows_the_description_and_is_recorded_once(tmp_path: Path) -> None:
-    a = {"cpu": sr.cpuinfo(CPUINFO), "packages": {"torch": "2.13.0"}}
-    b = {"cpu": {**sr.cpuinfo(CPUINFO), "isa": ["avx2", "fma"]}, "packages": {"torch": "2.13.0"}}
-    ia, ib = sr.machine(tmp_path, a), sr.machine(tmp_path, b)
-    assert ia != ib and sr.machine(tmp_path, json.loads(json.dumps(a))) == ia
+    a = {"cpu": sm.cpuinfo(CPUINFO), "packages": {"torch": "2.13.0"}}
+    b = {"cpu": {**sm.cpuinfo(CPUINFO), "isa": ["avx2", "fma"]}, "packages": {"torch": "2.13.0"}}
+    ia, ib = sm.machine(tmp_path, a), sm.machine(tmp_path, b)
+    assert ia != ib and sm.machine(tmp_path, json.loads(json.dumps(a))) == ia
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([f"{ia}.json", f"{ib}.json"])
     assert json.loads((tmp_path / f"{ia}.json").read_text()) == a
 
 
 def test_the_described_machine_has_an_id(tmp_path: Path) -> None:
-    description = sr.describe_machine()
+    description = sm.describe_machine()
     assert description["packages"]["numpy"]
-    assert len(sr.machine(tmp_path, description)) == 12
+    assert len(sm.machine(tmp_path, description)) == 12
 
 
-def test_made_on_takes_the_units_last_line(tmp_path: Path) -> None:
-    assert sr.made_on(tmp_path, "mbpo/c0") is None
-    (tmp_path / "machines.tsv").write_text("mbpo/c0\taaa\nmbpo/c1\tbbb\nmbpo/c0\tccc\n")
-    assert sr.made_on(tmp_path, "mbpo/c0") == "ccc"
-    assert sr.made_on(tmp_path, "mbpo/c1") == "bbb"
-    assert sr.made_on(tmp_path, "mbpo/c") is None
+def test_made_on_takes_the_units_last_machine(tmp_path: Path) -> None:
+    assert sm.made_on(tmp_path, "mbpo/c0") is None
+    (tmp_path / "units" / "mbpo").mkdir(parents=True)
+    (tmp_path / "units" / "mbpo" / "c0.json").write_text('{"machines": ["aaa", "ccc"], "seconds": [1]}')
+    (tmp_path / "units" / "mbpo" / "c1.json").write_text('{"machines": ["bbb"], "seconds": [1]}')
+    (tmp_path / "units" / "train-s1.json").write_text('{"machines": [], "seconds": [1]}')
+    assert sm.made_on(tmp_path, "mbpo/c0") == "ccc"
+    assert sm.made_on(tmp_path, "mbpo/c1") == "bbb"
+    assert sm.made_on(tmp_path, "train-s1") is None
 
 
 def test_same_refuses_returns_that_differ_in_one_bit(tmp_path: Path) -> None:

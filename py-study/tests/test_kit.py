@@ -1,23 +1,16 @@
-"""scripts/study.sh's training kit: which trajectories a fresh machine needs to resume a run.
+"""A training run's kit (autombpo_study.unit): which trajectories a fresh machine needs to
+resume a run, on a run dir of empty files, and a kit that restores into an empty run dir."""
 
-The shell function runs as it is in the script (extracted by name), on a run dir of empty files.
-"""
-
-import subprocess
+import json
 from pathlib import Path
 
 import pytest
 
-STUDY = Path(__file__).resolve().parents[1] / "study.sh"
+from autombpo_study import unit
 
 
 def kit_trajectories(run: Path, kit: Path) -> set[str]:
-    script = f"""
-set -euo pipefail
-eval "$(sed -n '/^kit_trajectories() {{/,/^}}/p' '{STUDY}')"
-kit_trajectories '{run}' '{kit}'
-"""
-    subprocess.run(["bash", "-c", script], check=True)
+    unit.kit_trajectories(run, kit)
     folder = kit / "trajectories"
     return {p.name for p in folder.iterdir()} if folder.is_dir() else set()
 
@@ -43,3 +36,24 @@ def test_a_ppo_kit_keeps_only_the_finished_episodes_of_the_stage_in_progress(tmp
 def test_a_ror_kit_keeps_every_earlier_stage_for_its_replay_memory(tmp_path: Path, stage: int) -> None:
     run, kit = run_dir(tmp_path, "ror", stage=stage), tmp_path / "kit"
     assert kit_trajectories(run, kit) == {"ep000003-00000000000000aa.bin", "ep000021-00000000000000bb.bin"}
+
+
+def test_a_kit_without_trajectories_keeps_no_folder_for_them(tmp_path: Path) -> None:
+    run, kit = run_dir(tmp_path, "ppo", stage=2), tmp_path / "kit"
+    assert kit_trajectories(run, kit) == set() and not (kit / "trajectories").exists()
+
+
+def test_a_kit_restores_into_an_empty_run_dir_but_never_over_one(tmp_path: Path) -> None:
+    run, kit, baseline = tmp_path / "run", tmp_path / "kit", tmp_path / "baseline.json"
+    (kit / "checkpoints").mkdir(parents=True)
+    (kit / "state.json").write_text(json.dumps({"stage": 1, "finished": False}))
+    (kit / "config.toml").write_text("[learner]\n")
+    (kit / "checkpoints" / "best.ot").write_bytes(b"b")
+    (kit / "episodes.jsonl").write_text("")
+    baseline.write_text("{}")
+    unit.kit_restore(run, kit, baseline)
+    assert sorted(p.name for p in run.iterdir()) == ["baseline.json", "checkpoints", "config.toml", "state.json"]
+    (run / "state.json").write_text(json.dumps({"stage": 3, "finished": False}))
+    unit.kit_restore(run, kit, baseline)
+    assert json.loads((run / "state.json").read_text())["stage"] == 3
+    assert not unit.finished(run)

@@ -51,10 +51,10 @@ study: setup
 	$(SNAKEMAKE)
 
 # The shipped controllers (docs/study/protocol-1/) on the protocol's seeds again, checked bit for
-# bit against the committed results; no training.
+# bit against the committed results; no training. STUDY_TARGETS: some chunks' verdict files only.
 study-eval: setup
 	cargo build --release --quiet -p autombpo-learner -p autombpo-worker
-	$(SNAKEMAKE) --forcerun reeval_chunk -- reeval
+	$(SNAKEMAKE) --forcerun reeval_chunk -- $(or $(STUDY_TARGETS),reeval)
 
 # The whole workflow at smoke scale into target/study-check (workflow/check.yaml), then its
 # chunks evaluated again, bit for bit: run it after changing workflow/ or py-study/. Not the

@@ -170,6 +170,9 @@ if ! runuser -u "$USER_NAME" -- test -x "$python_real"; then
     esac
 fi
 start_slurmd() { ip netns exec "$P-n$1" unshare --uts --mount sh -c "${node_view}hostname amn$1 && exec slurmd"; }
+# The user's command on the controller's host with the nodes' view, for what runs the venv's
+# Python there (a cluster's login node sees its shared software as the nodes do).
+as_user_viewing() { ip netns exec "$P-ctl" unshare --mount sh -c "${node_view}exec runuser -u $USER_NAME -- \"\$@\"" - "$@"; }
 ip netns exec "$P-ctl" unshare --uts sh -c "hostname amctl && exec slurmctld"
 for i in $(seq 1 "$NODES"); do start_slurmd "$i"; done
 
@@ -633,7 +636,7 @@ test_study() {
     rm -rf "$check"
     mkdir -p "$check"
     chown "$USER_NAME" "$check"
-    out="$(as_user env HOME="$WORK/home" STUDY_CHECK="$check" STUDY_BIN="$ROOT/target/debug" STUDY_ONLY="$units" \
+    out="$(as_user_viewing env HOME="$WORK/home" STUDY_CHECK="$check" STUDY_BIN="$ROOT/target/debug" STUDY_ONLY="$units" \
         deploy/slurm/study-submit.sh --cpus-per-task="$cpus" --output="$WORK/jobs/study-%A_%a.log" 2>&1)" ||
         fail "study-submit failed: $out"
     echo "$out"

@@ -20,13 +20,15 @@ if [ -n "${STUDY_CHECK:-}" ]; then
 fi
 [ -z "${STUDY_BIN:-}" ] || set+=("bin=$STUDY_BIN")
 read -ra only <<<"${STUDY_ONLY:-*}"
+listing="$(cd "$ROOT" && .venv/bin/python -m autombpo_study.workflow "${args[@]}" --config "${set[@]}")"
 waves=("" "" "")
 while read -r wave unit target; do
+    [ -n "$unit" ] || continue
     for pattern in "${only[@]}"; do
         # shellcheck disable=SC2053
         if [[ "$unit" == $pattern ]]; then waves[$wave]+=" $unit=$target"; break; fi
     done
-done < <(cd "$ROOT" && .venv/bin/python -m autombpo_study.workflow "${args[@]}" --config "${set[@]}")
+done <<<"$listing"
 after=() submitted=0
 for wave in 0 1 2; do
     read -ra list <<<"${waves[$wave]}"

@@ -18,9 +18,9 @@
 #   two_jobs  two jobs at once, same run name, heads on the same node: neither sees the other
 #   scancel   with every env server gone, scancel ends every process within KillWait; a
 #             resubmission resumes and completes
-#   study     the study's workflow units as job arrays (deploy/slurm/study-submit.sh, smoke
-#             scale): three waves, each after the one it needs, every unit on a node, the results
-#             and the units' records shared
+#   study     the study's workflow (workflow/Snakefile) through Snakemake's Slurm executor at
+#             smoke scale: a unit whose learner is killed is retried and lands, one held past its
+#             time limit is killed twice without stalling the rest, and a second run resumes it
 #
 # TEST_CLUSTER_NODES=1 TEST_CLUSTER_TESTS=smoke is the one-node case (everything beside the
 # learner on amn1; 55 s here). The daemons, namespaces and /etc/hosts lines are removed on exit,
@@ -169,7 +169,10 @@ if ! runuser -u "$USER_NAME" -- test -x "$python_real"; then
         *) fail "$USER_NAME cannot run $python_real, the venv's Python: make it readable to every user" ;;
     esac
 fi
-start_slurmd() { ip netns exec "$P-n$1" unshare --uts --mount sh -c "${node_view}hostname amn$1 && exec slurmd"; }
+# Each node also sees the cluster's config where srun looks for it without SLURM_CONF: the
+# study's Slurm executor starts its job steps without the SLURM_ variables the allocation does
+# not need (snakemake-executor-plugin-slurm-jobstep), SLURM_CONF among them.
+start_slurmd() { ip netns exec "$P-n$1" unshare --uts --mount sh -c "${node_view}mount --bind $WORK/slurm /etc/slurm && hostname amn$1 && exec slurmd"; }
 # The user's command on the controller's host with the nodes' view, for what runs the venv's
 # Python there (a cluster's login node sees its shared software as the nodes do).
 as_user_viewing() { ip netns exec "$P-ctl" unshare --mount sh -c "${node_view}exec runuser -u $USER_NAME -- \"\$@\"" - "$@"; }
@@ -626,28 +629,66 @@ wait_array() {
     [ "$states" = "COMPLETED " ] || { tail -n 20 "$WORK"/jobs/study-"$1"_*.log; fail "job array $1 ended ${states}"; }
 }
 
+# study_head RUN [SNAKEMAKE_ARG...]: the study's workflow at smoke scale on the cluster, its
+# snakemake (the Slurm executor) as the user on the controller's host, in the background; its
+# output in $WORK/study-head-RUN.log, its pid in $head.
+study_head() {
+    local run="$1"
+    shift
+    as_user_viewing env HOME="$WORK/home" "$ROOT/.venv/bin/snakemake" -s "$ROOT/workflow/Snakefile" \
+        --profile "$ROOT/workflow/profiles/slurm" --configfile "$ROOT/workflow/check.yaml" --directory "$WORK/study" \
+        --config study="$WORK/study/study" out="$WORK/study/study-results" bin="$ROOT/target/debug" slots="$cpus" \
+        "$@" >"$WORK/study-head-$run.log" 2>&1 &
+    head=$!
+}
+# wait_head SECONDS: until the head's snakemake exits; its exit status in $head_rc.
+wait_head() {
+    local deadline=$(( $(date +%s) + $1 ))
+    while kill -0 "$head" 2>/dev/null; do
+        [ "$(date +%s)" -lt "$deadline" ] || { kill "$head"; fail "the study's snakemake still running after $1 s"; }
+        sleep 1
+    done
+    head_rc=0
+    wait "$head" || head_rc=$?
+}
+# unit_pids PATTERN: the user's processes whose command line matches PATTERN.
+unit_pids() { pgrep -u "$USER_NAME" -f "$1" | tr '\n' ' '; }
+
 test_study() {
-    # The study's workflow as job arrays (deploy/slurm/study-submit.sh), at smoke scale
-    # (STUDY_CHECK): the reward baseline, then a training run beside MBPO's first chunk of 8
-    # seeds, then the trained controller's first chunk; each wave after the one it needs, each
-    # unit snakemake's target on a node of the cluster, their results and records in the shared dir.
-    local check="$WORK/study" out jobs unit
-    local units="baseline protocol-1/train-s1 protocol-1/mbpo/c0 protocol-1/autombpo-s1/c0"
+    # The study's workflow through Snakemake's Slurm executor at smoke scale: first the reward
+    # baseline, MBPO's first chunk and a training run, the chunk's learner killed once (its unit
+    # fails and is retried) and the training run held until its 1-minute time limit kills it,
+    # twice: the chunk lands all the same. Then the workflow again: the training run resumes and
+    # the trained controller's chunk follows it.
+    local check="$WORK/study" docs="$WORK/study/study/protocol-1" rc pids killed="" held="" deadline
     rm -rf "$check"
     mkdir -p "$check"
     chown "$USER_NAME" "$check"
-    out="$(as_user_viewing env HOME="$WORK/home" STUDY_CHECK="$check" STUDY_BIN="$ROOT/target/debug" STUDY_ONLY="$units" \
-        deploy/slurm/study-submit.sh --cpus-per-task="$cpus" --output="$WORK/jobs/study-%A_%a.log" 2>&1)" ||
-        fail "study-submit failed: $out"
-    echo "$out"
-    mapfile -t jobs < <(echo "$out" | sed -n 's/^study-submit: job \([0-9]*\): .*/\1/p')
-    [ "${#jobs[@]}" = 3 ] || fail "three waves expected (baseline; train-s1 and mbpo/c0; autombpo-s1/c0): $out"
-    for job in "${jobs[@]}"; do wait_array "$job" "$TIMEOUT"; done
-    for unit in $units; do
-        cat "$WORK"/jobs/study-*.log | hasline -E "^study\[[0-9]+\]: $unit on amn[0-9]+$" ||
-            fail "no task ran $unit on a cluster node: $(cat "$WORK"/jobs/study-*.log | grep '^study\[')"
+    study_head first --set-resources train:runtime=1 -- study/protocol-1/results/mbpo/c0.json study/protocol-1/units/train-s1.json
+    deadline=$(( $(date +%s) + TIMEOUT ))
+    while kill -0 "$head" 2>/dev/null; do
+        [ "$(date +%s)" -lt "$deadline" ] || { kill "$head"; fail "the study's first snakemake still running after $TIMEOUT s"; }
+        if [ -z "$killed" ] && pids="$(unit_pids "autombpo-learner baseline .*study-protocol-1-mbpo-c0")" && [ -n "$pids" ]; then
+            # shellcheck disable=SC2086
+            kill -KILL $pids && killed=1
+        fi
+        # Every attempt's worker of the training run stopped: only the time limit ends it.
+        pids="$(unit_pids "autombpo-worker --run study-protocol-1-train-s1 ")"
+        # shellcheck disable=SC2086
+        [ -z "$pids" ] || { kill -STOP $pids; held=1; }
+        sleep 0.5
     done
-    python3 - "$check/study/protocol-1" <<'PY' || fail "the study's units left no results in $check"
+    wait "$head" && rc=0 || rc=$?
+    [ -n "$killed" ] && [ -n "$held" ] || fail "the test neither killed mbpo/c0's learner nor held train-s1 ($WORK/study-head-first.log)"
+    [ "$rc" != 0 ] || fail "the first snakemake succeeded with train-s1 over its time limit"
+    hasline "Trying to restart job" "$WORK/study-head-first.log" || fail "no unit was retried: $(tail -n 30 "$WORK/study-head-first.log")"
+    [ -f "$docs/results/mbpo/c0.json" ] || fail "mbpo/c0 did not land beside the timed-out training run"
+    [ ! -f "$docs/units/train-s1.json" ] || fail "train-s1 landed through its time limit"
+    say "study: mbpo/c0 retried after its learner was killed and landed; train-s1 timed out twice, the rest went on"
+    study_head second -- study/protocol-1/results/autombpo-s1/c0.json
+    wait_head "$TIMEOUT"
+    [ "$head_rc" = 0 ] || fail "the second snakemake failed ($head_rc): $(tail -n 30 "$WORK/study-head-second.log")"
+    python3 - "$docs" <<'PY' || fail "the study's units left no results in $check"
 import json, math, pathlib, sys
 docs = pathlib.Path(sys.argv[1])
 assert '"finished": true' in (docs / "train-s1/state.json").read_text(), "train-s1 not finished"
@@ -658,15 +699,18 @@ for arm, key in (("mbpo", "runs"), ("autombpo-s1", "controller_runs")):
     returns = runs if key == "runs" else [r["returns"] for r in runs]
     assert sorted(seeds) == list(range(3000, 3008)), f"{arm}: seeds {seeds}"
     assert all(r and all(math.isfinite(x) for x in r) for r in returns), f"{arm}: returns {returns}"
-# Each unit that ran has its own record, naming the machine that ran it, and that machine is described.
+# Each unit that landed has its own record, naming the machine that ran it, described; the
+# training run's names each attempt's (the two timed out, the one that finished).
 records = sorted(str(p.relative_to(docs / "units")) for p in (docs / "units").rglob("*.json"))
 assert records == ["autombpo-s1/c0.json", "mbpo/c0.json", "train-s1.json"], f"records: {records}"
+attempts = json.loads((docs / "units" / "train-s1.json").read_text())["machines"]
+assert len(attempts) == 3, f"train-s1's attempts: {attempts}"
 for name in records:
     record = json.loads((docs / "units" / name).read_text())
-    assert len(record["machines"]) == 1 and len(record["seconds"]) == 1, f"{name}: {record}"
-    assert json.loads((docs.parent / "machines" / f"{record['machines'][0]}.json").read_text())["cpu"], name
+    for ident in record["machines"]:
+        assert json.loads((docs.parent / "machines" / f"{ident}.json").read_text())["cpu"], name
 PY
-    say "study: 3 waves, 4 units on the cluster's nodes, their results and records in the shared dir"
+    say "study: the workflow on the Slurm executor: a retried unit, a timed-out one that stalled nothing, then resumed"
 }
 
 # The nodes whose slurmd has gone or that slurmctld finds not responding (its state ends in

@@ -13,8 +13,6 @@ tag rule) and `report` (the module of autombpo_study that writes its tables and 
 
 from __future__ import annotations
 
-import argparse
-import os
 
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -155,41 +153,3 @@ class Study:
         """The chunks make study-eval evaluates again: the named arms' committed ones."""
         return [c for p in self.protocols.values() for c in self.chunks(p.name)
                 if c.arm in p.reeval and self.result(c).exists()]
-
-    def waves(self) -> list[list[tuple[str, Path]]]:
-        """The units not landed as (name, target file), in three waves that each need only the
-        ones before: the reward baseline; the training runs and the chunks that need only the
-        baseline; the controllers' chunks (deploy/slurm/study-submit.sh submits them)."""
-        out: list[list[tuple[str, Path]]] = [[], [], []]
-        baseline = self.study / "record" / "baseline.json"
-        if not baseline.exists():
-            out[0].append(("baseline", baseline))
-        for p, protocol in self.protocols.items():
-            out[1] += [(f"{p}/{run}", self.record(p, run)) for run in protocol.training
-                       if not self.record(p, run).exists()]
-        for c in self.chunks():
-            if not self.result(c).exists():
-                out[2 if c.kind == "controller" else 1].append((f"{c.protocol}/{c.unit}", self.result(c)))
-        return out
-
-
-def main() -> None:
-    """Prints the units not landed, one `WAVE UNIT TARGET` a line (the target relative to
-    snakemake's --directory), under the study config and its overlays, as snakemake merges them."""
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--configfile", nargs="*", default=[])
-    parser.add_argument("--config", nargs="*", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--directory", type=Path)
-    args = parser.parse_args()
-    root = Path(__file__).resolve().parents[2]
-    config: dict = {}
-    for f in ["workflow/study.yaml", *args.configfile]:
-        config.update(yaml.safe_load((root / f).read_text()))
-    config.update(kv.split("=", 1) for kv in args.config)
-    for wave, units in enumerate(Study(config, root).waves()):
-        for name, target in units:
-            print(wave, name, os.path.relpath(target, args.directory or root))
-
-
-if __name__ == "__main__":
-    main()

@@ -108,13 +108,12 @@ def test_the_smoke_check_runs_one_chunk_of_every_arm() -> None:
     assert not s.grid and s.study == ROOT / "target" / "study-check" / "study"
 
 
-def test_the_slurm_waves_hold_each_unit_after_what_it_needs(tmp_path: Path) -> None:
-    assert study().waves() == [[], [], []]
-    first, second, third = study(study=str(tmp_path / "study")).waves()
-    assert [name for name, _ in first] == ["baseline"]
-    names = {name for name, _ in second}
-    assert {"protocol-1/train-s1", "protocol-1/train-ror", "protocol-1/mbpo/c0", "protocol-1/pbt/c3",
-            "protocol-2/best-fixed/c1"} <= names and not any("autombpo" in n or "argmax" in n for n in names)
-    controllers = {f"{c.protocol}/{c.unit}" for c in study().chunks() if "controller" in c.spec}
-    assert {name for name, _ in third} == controllers and len(controllers) == 46
-    assert len(second) == 4 + 66 - 46
+def test_the_slurm_profile_runs_the_same_workflow(copy: Path) -> None:
+    """make test-cluster runs it on a cluster; here, its units' time limits and whole nodes."""
+    assert dry_run("--profile", "workflow/profiles/slurm", "--config", f"study={copy}") == {}
+    (copy / "protocol-1" / "results" / "pbt" / "c2.json").unlink()
+    out = subprocess.run([sys.executable, "-m", "snakemake", "-s", "workflow/Snakefile", "--profile",
+                          "workflow/profiles/slurm", "--dry-run", "--config", f"study={copy}"],
+                         cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    chunk = out[out.index("rule chunk:"):].split("\n\n")[0]
+    assert "runtime=180" in chunk and "slurm_extra=--exclusive" in chunk

@@ -47,19 +47,21 @@ def main():
     p.add_argument("--python", default=str(ROOT / ".bench-venv" / "bin" / "python"))
     p.add_argument("--rust-binary", help="the autombpo-bench binary (default: target/release, else the test harness)")
     p.add_argument("--test-harness", action="store_true", help="time through the bench test harness")
+    p.add_argument("--kernels", default="libtorch", help="the Rust side's kernels: libtorch or own (autombpo-bench --kernels)")
     args = p.parse_args()
     best = {}
     for _ in range(args.rounds):
         for fig in args.figures.split(","):
             extra = ["--threads", str(args.threads), "--figures", fig, "--iters", str(args.iters)]
-            cmd, env = rust_cmd(args, extra)
+            cmd, env = rust_cmd(args, extra + ["--kernels", args.kernels])
             for side, result in (("rust", lines(cmd, env)), ("mbrl", lines([args.python, str(PEER)] + extra))):
                 for r in result:
                     key = (r["figure"], side)
                     best[key] = min(best.get(key, float("inf")), r["ms_per_op"])
     for fig in args.figures.split(","):
         rust, mbrl = best[(fig, "rust")], best[(fig, "mbrl")]
-        print(json.dumps({"figure": fig, "threads": args.threads, "rounds": args.rounds, "rust_ms": round(rust, 3),
+        print(json.dumps({"figure": fig, "threads": args.threads, "rounds": args.rounds, "kernels": args.kernels,
+                          "rust_ms": round(rust, 3),
                           "mbrl_ms": round(mbrl, 3), "rust_speedup": round(mbrl / rust, 3)}))
     sys.stdout.flush()
 

@@ -13,8 +13,12 @@
 #             their CPUs; the warning about idle slots; a resubmission leaves the finished run alone
 #   node_lost a worker node killed outright mid-training and set DOWN: the job goes on, the
 #             node's episode is run on another, every episode exactly once
-#   requeue   `scontrol requeue` mid-training, then the time-limit path (--signal USR1): the job
-#             requeues itself; it resumes from the run dir, nothing lost or run twice
+#   requeue   the time-limit path (--signal USR1) mid-stage: the learner drains (the episodes in
+#             flight finish, no more are handed out), the job requeues itself and resumes from
+#             the run dir; then the learner SIGKILLed mid-stage comes back and the run completes;
+#             every episode exactly once, none finished run twice
+#   join      a worker-only job (deploy/slurm/worker.sbatch) joins a running job's run and takes
+#             an episode, then leaves when the run is over
 #   two_jobs  two jobs at once, same run name, heads on the same node: neither sees the other
 #   scancel   with every env server gone, scancel ends every process within KillWait; a
 #             resubmission resumes and completes
@@ -30,7 +34,7 @@ cd "$ROOT"
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
 WORK="$ROOT/target/test-cluster"
 NODES="${TEST_CLUSTER_NODES:-3}"
-TESTS="${TEST_CLUSTER_TESTS:-smoke node_lost requeue two_jobs scancel study}"
+TESTS="${TEST_CLUSTER_TESTS:-smoke node_lost requeue join two_jobs scancel study}"
 TIMEOUT="${TEST_CLUSTER_TIMEOUT:-900}"   # per job
 # TEST_CLUSTER_SET="key=value ...": config overrides (`--set`) for every job of the tests, e.g.
 # "mbpo.init_exploration_steps=100" to make the work short (tests/README.md, issue 45).
@@ -492,42 +496,10 @@ hold_run() {
     kill -CONT $workers
 }
 
-test_requeue() {
-    local run_dir="$WORK/runs/requeue" job restarts assigned
-    with_baseline "$run_dir"
-    job="$(submit "$run_dir")"
-    up_times() { [ "$(cat "$WORK/jobs/job-$job.log" 2>/dev/null | grep -c 'the learner is up')" -ge "$1" ]; }
-    wait_for 300 "job $job's learner up" up_times 1
-    training() { plain "$run_dir"/logs/worker-*.log 2>/dev/null | grep 'assignment' | hasline 'mode=Train'; }
-    wait_for 300 "a training episode in job $job" training
-    # Slurm's timer sends the signal up to 30 s (60 s, its manual says) late: the run is held open
-    # until then (hold_run), however fast the machine.
-    hold_run "$run_dir"
-    # The time-limit path: Slurm sends the batch shell USR1 when less than the recipe's --signal
-    # time is left; shortening the limit makes that now (within Slurm's 30 s timer). The job
-    # requeues itself.
-    ctl scontrol update JobId="$job" TimeLimit=$(( $(job_field "$job" RunTime | awk -F: '{print ($(NF-2)+0)*60 + $(NF-1)}') + 3 ))
-    self_requeued() { hasline "the time limit is near: requeueing" "$WORK/jobs/job-$job.log"; }
-    wait_for 180 "job $job to requeue itself on USR1 near its time limit" self_requeued
-    say "requeue: job $job requeued itself near its time limit, after $(wc -l 2>/dev/null <"$run_dir/stages.jsonl" || echo 0) of 2 stages"
-    ctl scontrol update JobId="$job" TimeLimit=60
-    release_requeued "$job"
-    # Then by hand, once the resumed run has handed out an episode again, held open likewise.
-    wait_for 300 "job $job's learner up again after its requeue" up_times 2
-    assigned="$(plain "$run_dir/logs/learner.log" | grep -c 'assigned episode=' || true)"
-    handed_out() { [ "$(plain "$run_dir/logs/learner.log" | grep -c 'assigned episode=' || true)" -gt "$assigned" ]; }
-    wait_for 300 "job $job's resumed learner handing out an episode" handed_out
-    hold_run "$run_dir"
-    ctl scontrol requeue "$job" || fail "scontrol requeue $job was refused"
-    say "requeue: requeued job $job by hand after $(wc -l 2>/dev/null <"$run_dir/stages.jsonl" || echo 0) of 2 stages"
-    release_requeued "$job"
-    expect_completed "$job" "$run_dir"
-    check_run "$run_dir"
-    restarts="$(job_field "$job" Restarts)"
-    [ "$restarts" -ge 2 ] || fail "job $job restarted $restarts times, not 2"
-    [ "$(plain "$run_dir/logs/learner.log" | grep -c 'resumed run')" -ge 2 ] || fail "the requeued learner did not resume the run twice"
-    say "requeue: passed (job $job requeued by its time limit and by scontrol, resumed twice, all 4 episodes once)"
-}
+# test_requeue (the learner drained at the time limit and killed mid-stage) and test_join (a
+# worker-only job joins a running run): scripts/test_cluster_supervised.sh.
+# shellcheck source=scripts/test_cluster_supervised.sh
+source "$ROOT/scripts/test_cluster_supervised.sh"
 
 test_two_jobs() {
     local a="$WORK/runs/two-a" b="$WORK/runs/two-b" ja jb
@@ -717,7 +689,7 @@ reboot() {
 started=$(date +%s)
 failed=()
 for t in $TESTS; do
-    declare -F "test_$t" >/dev/null || fail "no test $t (tests: smoke node_lost requeue two_jobs scancel study)"
+    declare -F "test_$t" >/dev/null || fail "no test $t (tests: smoke node_lost requeue join two_jobs scancel study)"
 done
 # settle LABEL: the test user's jobs cancelled and their processes gone, lost slurmds restarted,
 # every node idle; whether that worked.

@@ -17,9 +17,13 @@
 # kept from each other (deploy/README.md, "Slurm").
 #
 # Faults: a lost worker node leaves the job running (--no-kill); the learner hands its episodes
-# to the other slots. Env servers and workers that exit with an error are restarted
-# (deploy/slurm/respawn.sh). Near the time limit Slurm sends USR1 (--signal) and the job requeues
-# itself (--requeue); the next start resumes from RUN_DIR.
+# to the other slots. Env servers and workers that exit with an error are restarted, and a
+# learner that crashes (killed, a panic) comes back on the same node and port and resumes from
+# RUN_DIR (deploy/slurm/respawn.sh). Near the time limit Slurm sends USR1 (--signal): the learner
+# drains (hands out no more episodes; those in flight finish, within the time left less
+# DRAIN_MARGIN), then the job requeues itself (--requeue) and the next start resumes from RUN_DIR.
+# More workers join a running job's run from what it publishes in RUN_DIR/zenoh
+# (deploy/slurm/worker.sbatch).
 #SBATCH --job-name=autombpo
 #SBATCH --nodes=3
 #SBATCH --ntasks-per-node=1
@@ -49,6 +53,7 @@ LEARNER_CPUS="${LEARNER_CPUS:-$(( CPUS_PER_NODE < 2 ? CPUS_PER_NODE : 2 ))}"
 PROBE_TIMEOUT="${PROBE_TIMEOUT:-300}"                     # seconds until the learner must be up
 SOCKET_DIR="${SOCKET_DIR:-/tmp/autombpo-$(id -un)-$SLURM_JOB_ID}"   # node-local, owner-only
 LEARNER_ARGS="${LEARNER_ARGS:-}"                         # more `launch` flags, e.g. "--set learner.total_episodes=40"
+DRAIN_MARGIN="${DRAIN_MARGIN:-60}"                       # seconds of the time limit kept for the requeue itself
 
 BIN="${AUTOMBPO_BIN:-$AUTOMBPO_HOME/target/release}"     # the binaries (default: release, else debug)
 [ -x "$BIN/autombpo-learner" ] || BIN="$AUTOMBPO_HOME/target/debug"
@@ -62,13 +67,35 @@ mkdir -p "$RUN_DIR/logs"
 say() { echo "autombpo[$SLURM_JOB_ID.${SLURM_RESTART_COUNT:-0}]: $*"; }
 say "head $head, workers ${workers[*]}: $SLOTS_PER_NODE slots x $THREADS_PER_SLOT threads and $ENV_SERVERS_PER_NODE env servers per node"
 
-# Near the time limit (--signal): requeue. Slurm then stops every step (the learner saves its state) and
-# starts this script again, which resumes from RUN_DIR.
-requeue() {
-    say "the time limit is near: requeueing (the next start resumes from $RUN_DIR)"
-    scontrol requeue "$SLURM_JOB_ID"
+# Near the time limit (--signal): drain, then requeue (the main loop below). The learner sees the
+# drain file, hands out no more episodes and exits once those in flight are in; Slurm then stops
+# every step and starts this script again, which resumes from RUN_DIR. The drain waits until the
+# time left is DRAIN_MARGIN, then requeues with what is still in flight (it runs again).
+draining=0
+drain_deadline=0
+# Seconds left before the time limit, from squeue's [D-]H:M:S (or M:S); 0 when unknown.
+time_left() {
+    local left days=0 h=0 m=0 sec=0
+    left="$(squeue -h -j "$SLURM_JOB_ID" -o %L 2>/dev/null || true)"
+    [[ "$left" == *-* ]] && { days="${left%%-*}"; left="${left#*-}"; }
+    IFS=: read -ra parts <<<"$left"
+    case "${#parts[@]}" in
+        3) h="${parts[0]}" m="${parts[1]}" sec="${parts[2]}" ;;
+        2) m="${parts[0]}" sec="${parts[1]}" ;;
+        *) echo 0; return ;;
+    esac
+    [[ "$days$h$m$sec" =~ ^[0-9]+$ ]] || { echo 0; return; }
+    echo $(( ((10#$days * 24 + 10#$h) * 60 + 10#$m) * 60 + 10#$sec ))
 }
-trap requeue USR1
+drain() {
+    [ "$draining" = 0 ] || return 0
+    draining=1
+    drain_deadline=$(( $(date +%s) + $(time_left) - DRAIN_MARGIN ))
+    touch "$RUN_DIR/drain"
+    say "the time limit is near: draining (no more episodes handed out; those in flight finish by $(date -u -d "@$drain_deadline" +%H:%M:%S) UTC), then requeueing"
+}
+trap drain USR1
+rm -f "$RUN_DIR/drain"
 
 # One job per run dir: two learners resuming the same dir would both write it. A requeued job
 # keeps its id and passes.
@@ -117,7 +144,8 @@ fi
 start_learner() {
     "$AUTOMBPO_HOME/deploy/zenohd/make-bundles.sh" "$SECRETS" "quic/$head:$PORT" "$zenoh" >/dev/null
     # shellcheck disable=SC2086
-    srun --nodes=1 --ntasks=1 -c "$LEARNER_CPUS" --overlap -w "$head" "$BIN/autombpo-learner" launch --preset "$PRESET" \
+    srun --nodes=1 --ntasks=1 -c "$LEARNER_CPUS" --overlap -w "$head" "$AUTOMBPO_HOME/deploy/slurm/respawn.sh" --crashes-only \
+        "$BIN/autombpo-learner" launch --preset "$PRESET" \
         --run "$RUN" --run-dir "$RUN_DIR" --zenoh-config "$zenoh/router/router.json5" $LEARNER_ARGS \
         >>"$RUN_DIR/logs/learner.log" 2>&1 &
     learner=$!
@@ -152,6 +180,10 @@ for try in $(seq 0 $(( port_tries - 1 ))); do
 done
 kill -0 "$learner" 2>/dev/null || { say "no free port for the router on $head after $port_tries tries"; exit 1; }
 say "the learner is up at quic/$head:$PORT (run $RUN in $RUN_DIR)"
+# What a worker-only job needs to join this run (deploy/slurm/worker.sbatch), beside the bundles.
+published="$zenoh/join"
+printf 'run=%s\nendpoint=quic/%s:%s\njob=%s\n' "$RUN" "$head" "$PORT" "$SLURM_JOB_ID" >"$published.tmp"
+mv "$published.tmp" "$published"
 
 # Each env server also serves on a unix socket in the node's private socket dir, and the worker
 # beside it links to those directly (--local-env): its env steps never cross the router.
@@ -172,9 +204,31 @@ done
 
 # The job ends with the learner (Slurm then stops the env servers and workers) and with its
 # exit status; a trapped signal wakes `wait` early, so wait until the learner is really gone.
+# Draining, the learner's exit (or the drain's deadline) requeues the job, unless the run
+# finished meanwhile.
 while :; do
+    if [ "$draining" = 1 ] && kill -0 "$learner" 2>/dev/null && [ "$(date +%s)" -lt "$drain_deadline" ]; then
+        sleep 1 &
+        wait $! || true
+        continue
+    fi
+    [ "$draining" = 0 ] || break
     wait "$learner" && status=0 || status=$?
     kill -0 "$learner" 2>/dev/null || break
 done
+rm -f "$published"
+if [ "$draining" = 1 ] && ! grep -q '"finished": true' "$RUN_DIR/state.json" 2>/dev/null; then
+    if kill -0 "$learner" 2>/dev/null; then
+        say "the drain did not end by its deadline: requeueing with episodes in flight (they run again)"
+    else
+        say "drained: requeueing (the next start resumes from $RUN_DIR)"
+    fi
+    scontrol requeue "$SLURM_JOB_ID" || { say "scontrol requeue $SLURM_JOB_ID was refused"; exit 1; }
+    # Slurm stops this script with the job's steps.
+    while :; do sleep 5 & wait $! || true; done
+fi
+if [ "$draining" = 1 ]; then
+    wait "$learner" && status=0 || status=$?
+fi
 say "the learner exited ($status)"
 exit "$status"

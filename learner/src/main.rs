@@ -218,6 +218,7 @@ impl RunArgs {
             threads: self.threads,
             record: !self.no_record,
             next_phase: false,
+            drain_file: None,
         })
     }
 }
@@ -344,7 +345,12 @@ fn train_settings(
     Ok(settings)
 }
 
-/// `launch`: the baseline (unless done), then training, each resumed where it stopped.
+/// The file in a launched run's dir that asks its learner to drain and stop (the Slurm recipe's
+/// time-limit path, deploy/README.md).
+const DRAIN_FILE: &str = "drain";
+
+/// `launch`: the baseline (unless done), then training, each resumed where it stopped; either
+/// drains and stops when `<run-dir>/drain` appears.
 async fn launch(run: &RunArgs, baseline_runs: Option<u32>) -> anyhow::Result<()> {
     if run.force {
         bail!("launch never starts over: remove the run dir, or use train/baseline with --force");
@@ -356,7 +362,11 @@ async fn launch(run: &RunArgs, baseline_runs: Option<u32>) -> anyhow::Result<()>
         let started = dir.join("baseline/state.json").exists();
         phases.push(baseline_settings(run, baseline_runs, started)?);
     }
+    let drain = dir.join(DRAIN_FILE);
     phases.push(if dir.join("state.json").exists() { resume_settings(run, dir)? } else { train });
+    for phase in &mut phases {
+        phase.drain_file = Some(drain.clone());
+    }
     autombpo_learner::server::run_phases(phases, shutdown_on_signal()).await?;
     Ok(())
 }

@@ -31,6 +31,7 @@ fn settings(dir: &Path, plan: Plan) -> LearnerSettings {
         threads: 1,
         record: false,
         next_phase: false,
+        drain_file: None,
     }
 }
 

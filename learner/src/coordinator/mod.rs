@@ -471,6 +471,11 @@ impl Coordinator {
         counts
     }
 
+    /// The stage's episodes a worker holds now.
+    pub fn running(&self) -> Vec<u64> {
+        self.slots.iter().filter(|(_, s)| matches!(s, Slot::Running { .. })).map(|(e, _)| *e).collect()
+    }
+
     pub fn stage_complete(&self) -> bool {
         !self.finished && !self.slots.is_empty() && self.slots.values().all(|s| matches!(s, Slot::Done { .. }))
     }

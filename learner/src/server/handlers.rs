@@ -35,9 +35,15 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
             return reply_error(&query, ErrorCode::Closed, message);
         }
         let released = shared.coordinator.release_slot(&slot);
-        let reply = match shared.coordinator.assign(&slot, &shared.workers) {
-            AssignReply::Finished if ctx.settings.next_phase => AssignReply::Wait { retry_after_ms: 1000 },
-            reply => reply,
+        // Draining: the worker waits (and is stopped with the job) rather than start an episode
+        // the requeue would cut short.
+        let reply = if shared.draining && !shared.coordinator.is_finished() {
+            AssignReply::Wait { retry_after_ms: 1000 }
+        } else {
+            match shared.coordinator.assign(&slot, &shared.workers) {
+                AssignReply::Finished if ctx.settings.next_phase => AssignReply::Wait { retry_after_ms: 1000 },
+                reply => reply,
+            }
         };
         (released, reply)
     };

@@ -8,6 +8,7 @@
 //! This module holds start-up, resume and the select loop; `handlers.rs` the queries,
 //! `stage.rs` the stage ends, `policy.rs` the policy thread, `wire.rs` the reply helpers.
 
+mod drain;
 mod handlers;
 mod policy;
 mod stage;
@@ -32,6 +33,7 @@ use crate::ror::transitions_of;
 use crate::store::{read_baseline, write_atomic, Baseline, RunDir, RunState};
 use autombpo_proto::config::Algorithm;
 
+use drain::{check_drain, maybe_drained};
 use handlers::{
     handle_act, handle_assign, handle_failure, handle_liveliness, handle_pbt, handle_snapshot, handle_submit,
     pbt_state_path, requeue_ghosts,
@@ -74,6 +76,9 @@ pub struct LearnerSettings {
     /// Another phase follows in this process ([`run_phases`]): once this plan is done, workers
     /// are told to wait rather than that the run is over, so they stay for the next phase.
     pub next_phase: bool,
+    /// A file whose appearance asks the learner to drain and stop (`drain.rs`): the Slurm
+    /// recipe writes it on the time-limit signal.
+    pub drain_file: Option<PathBuf>,
 }
 
 /// An earlier run whose controllers, from one of its checkpoints, lead a new run's.
@@ -95,6 +100,10 @@ struct Shared {
     stage_running: bool,
     /// Submitted trajectories refused for a value no sane worker sends.
     refused_submissions: u64,
+    /// The drain file was seen: no more episodes are handed out.
+    draining: bool,
+    /// Drained: the serve loop ended with episodes of the run still to run.
+    drained: bool,
 }
 
 struct Ctx {
@@ -151,8 +160,11 @@ pub async fn run_phases(phases: Vec<LearnerSettings>, shutdown: CancellationToke
     let mut outcome = Ok(());
     for (i, mut settings) in phases.into_iter().enumerate() {
         settings.next_phase = i + 1 < count;
-        outcome = serve(settings, &session, &shutdown).await;
-        if outcome.is_err() || shutdown.is_cancelled() {
+        let served = serve(settings, &session, &shutdown).await;
+        let drained = matches!(served, Ok(Served::Drained));
+        outcome = served.map(|_| ());
+        // A drained phase leaves its episodes to the resumed run; the next phase waits for it.
+        if outcome.is_err() || shutdown.is_cancelled() || drained {
             break;
         }
     }
@@ -161,7 +173,15 @@ pub async fn run_phases(phases: Vec<LearnerSettings>, shutdown: CancellationToke
     outcome
 }
 
-async fn serve(settings: LearnerSettings, session: &zenoh::Session, shutdown: &CancellationToken) -> Result<()> {
+/// How a phase's serving ended.
+enum Served {
+    /// Done, or stopped by a signal.
+    Ended,
+    /// Drained (`drain.rs`): the run is unfinished, and resumes from its run dir.
+    Drained,
+}
+
+async fn serve(settings: LearnerSettings, session: &zenoh::Session, shutdown: &CancellationToken) -> Result<Served> {
     let keys = RunKeys::new(&settings.run)?;
     let dir = RunDir::open(&settings.run_dir)?;
     let config = settings.config.clone();
@@ -199,6 +219,8 @@ async fn serve(settings: LearnerSettings, session: &zenoh::Session, shutdown: &C
             workers: BTreeSet::new(),
             stage_running: false,
             refused_submissions: 0,
+            draining: false,
+            drained: false,
         }),
         snapshots: Mutex::new(snapshots),
         policy: policy_tx,
@@ -213,7 +235,10 @@ async fn serve(settings: LearnerSettings, session: &zenoh::Session, shutdown: &C
     });
     let outcome = answer_queries(&ctx, session, &keys, shutdown).await;
     publish_status(&ctx).await;
-    let failure = lock(&ctx).coordinator.failure().cloned();
+    let (failure, drained) = {
+        let shared = lock(&ctx);
+        (shared.coordinator.failure().cloned(), shared.drained)
+    };
     recording.cancel();
     if let Some(recorder) = recorder {
         match recorder.await {
@@ -227,7 +252,8 @@ async fn serve(settings: LearnerSettings, session: &zenoh::Session, shutdown: &C
     drop(ctx);
     match (outcome, failure) {
         (Ok(()), Some(failure)) => Err(Error::RunFailed(failure)),
-        (outcome, _) => outcome,
+        (Ok(()), None) if drained => Ok(Served::Drained),
+        (outcome, _) => outcome.map(|()| Served::Ended),
     }
 }
 
@@ -402,6 +428,8 @@ async fn answer_queries(
             },
             _ = status.tick() => {
                 requeue_ghosts(ctx);
+                check_drain(ctx);
+                maybe_drained(ctx);
                 publish_status(ctx).await;
             }
         }

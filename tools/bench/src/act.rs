@@ -182,6 +182,7 @@ fn learner_settings(config: &RunConfig, run_dir: &std::path::Path, endpoint: &st
         threads: 1,
         record: false,
         next_phase: false,
+        drain_file: None,
     })
 }
 

@@ -1,0 +1,43 @@
+//! Draining before a requeue: once the drain file appears (the Slurm recipe writes it on the
+//! time-limit signal), no episode is handed out, the ones workers hold run to their end, and
+//! the learner stops once none is left and no stage end is under way. What was handed in stays
+//! in the run dir, so the resumed run goes on from it and runs no finished episode again.
+
+use std::sync::Arc;
+
+use tracing::info;
+
+use super::{lock, Ctx};
+
+/// Whether the drain file is there; said once, with the episodes still to come in.
+pub(super) fn check_drain(ctx: &Arc<Ctx>) {
+    let Some(file) = &ctx.settings.drain_file else { return };
+    let mut shared = lock(ctx);
+    if shared.draining || !file.exists() {
+        return;
+    }
+    shared.draining = true;
+    info!(
+        file = %file.display(),
+        stage = shared.coordinator.stage(),
+        in_flight = ?shared.coordinator.running(),
+        "draining: no more episodes handed out; stopping once those in flight are handed in"
+    );
+}
+
+/// Ends the serve loop once a drain has nothing left to wait for. A finished run ends as
+/// usual (its linger), not as a drained one.
+pub(super) fn maybe_drained(ctx: &Arc<Ctx>) {
+    let mut shared = lock(ctx);
+    if !shared.draining || shared.drained || shared.coordinator.is_finished() {
+        return;
+    }
+    if shared.stage_running || shared.coordinator.stage_complete() || !shared.coordinator.running().is_empty() {
+        return;
+    }
+    shared.drained = true;
+    let (pending, _, done) = shared.coordinator.counts();
+    info!(stage = shared.coordinator.stage(), pending, done, "drained: nothing in flight; stopping for the requeue");
+    drop(shared);
+    ctx.done.cancel();
+}

@@ -649,11 +649,12 @@ lost_slurmds() {
 }
 # run_test T: test T in a subshell (its `fail` ends only the subshell), errexit on inside.
 run_test() {
-    local rc
+    local rc t0=$(date +%s)
     set +e
     ( set -e; "test_$1" )
     rc=$?
     set -e
+    say "test $1: $(( $(date +%s) - t0 ))s"
     return "$rc"
 }
 

@@ -59,7 +59,10 @@ test_requeue() {
     local killed
     killed="$(pgrep -u "$USER_NAME" -x autombpo-learne)" || { release_envs; fail "no learner of job $job to kill"; }
     kill -KILL "$killed"
-    back() { after "$log" "$offset" | hasline "respawn: autombpo-learner exited 137" && [ "$(after "$log" "$offset" | grep -c 'resumed run')" -ge 2 ]; }
+    back() {
+        [ "$(job_state "$job")" = RUNNING ] || { show_logs "$job" "$run_dir"; fail "job $job is $(job_state "$job") after its learner was killed"; }
+        after "$log" "$offset" | hasline "respawn: autombpo-learner exited 137" && [ "$(after "$log" "$offset" | grep -c 'resumed run')" -ge 2 ]
+    }
     wait_for 180 "job $job's learner back after SIGKILL (respawned, resumed)" back
     release_envs
     say "requeue: the learner (pid $killed) SIGKILLed in stage 1 came back: $(after "$log" "$offset" | grep -m1 'respawn: ')"
@@ -84,9 +87,12 @@ test_join() {
     # Held, that slot keeps its episode until the worker-only job has taken the other.
     hold_run "$run_dir"
     wjob="$(as_user sbatch --parsable --output="$WORK/jobs/job-%j.log" --nodes=1 --cpus-per-task="$cpus" -w amn3 \
-        --export="ALL,HOME=$WORK/home,AUTOMBPO_HOME=$ROOT,AUTOMBPO_BIN=$ROOT/target/debug,RUN_DIR=$run_dir,THREADS_PER_SLOT=1,SLOTS_PER_NODE=1,ENV_SERVERS_PER_NODE=1" \
+        --export="ALL,HOME=$WORK/home,AUTOMBPO_HOME=$ROOT,AUTOMBPO_BIN=$ROOT/target/debug,RUN_DIR=$run_dir,JOIN_TIMEOUT=120,THREADS_PER_SLOT=1,SLOTS_PER_NODE=1,ENV_SERVERS_PER_NODE=1" \
         deploy/slurm/worker.sbatch)"
-    joined() { plain "$run_dir/logs/learner.log" | hasline "assigned episode=[0-9]* worker=worker-$wjob-amn3"; }
+    joined() {
+        [[ "$(job_state "$wjob")" =~ ^(PENDING|CONFIGURING|RUNNING)$ ]] || { tail -n 5 "$WORK/jobs/job-$wjob.log"; fail "worker-only job $wjob is $(job_state "$wjob") before it took an episode"; }
+        plain "$run_dir/logs/learner.log" | hasline "assigned episode=[0-9]* worker=worker-$wjob-amn3"
+    }
     wait_for 300 "worker-only job $wjob taking an episode of job $job" joined
     release_envs
     expect_completed "$job" "$run_dir"

@@ -152,3 +152,47 @@ fn launch_runs_baseline_then_training_resumes_and_leaves_a_finished_run_alone() 
     assert!(third.log_text().contains("the run is finished"), "{}", third.log_text());
     assert_eq!(hashes(&run_dir), before, "a finished run launched again is left byte for byte");
 }
+
+/// `launch` drains on `<run-dir>/drain` (the Slurm recipe's time-limit path): the episode the
+/// worker holds is handed in, no other is handed out, the learner exits 0 with the run
+/// unfinished; launched again (the drain file gone) it finishes the run, nothing run twice.
+#[test]
+fn a_launched_learner_drains_on_its_drain_file_and_a_relaunch_finishes_the_run() {
+    let rig = Rig::new("drain", "envD");
+    let (logs, hub) = (&rig.logs, &rig.hub);
+    let run_dir = smoke_run_dir(&logs.path().join("run"));
+    let dir = run_dir.to_string_lossy().into_owned();
+    let launch = ["launch", "--preset", "smoke", "--run-dir", &dir];
+
+    let mut first = learner(logs.path(), "drain1", &launch, hub, "p4");
+    let mut w = worker(logs.path(), "w-drain", hub, "p4", 1);
+    // Held with an episode in hand, the worker cannot hand it in before the drain is seen.
+    freeze_when(secs(300), "the worker holding a training episode", &[&w], || {
+        episode_in_hand(&w.log_text()).is_some_and(|(_, since)| since.contains("mode=Train"))
+    });
+    let (held, _) = episode_in_hand(&w.log_text()).expect("the frozen worker holds an episode");
+    std::fs::write(run_dir.join("drain"), b"").expect("drain file");
+    wait_until(secs(30), "the learner draining", || plain(&first.log_text()).contains("draining: "));
+    w.thaw();
+    finish(&mut first, secs(300));
+    let drained = plain(&first.log_text());
+    assert!(drained.contains("drained: nothing in flight"), "{drained}");
+    let after_drain = &drained[drained.find("draining: ").unwrap_or(0)..];
+    assert!(!after_drain.contains("assigned episode="), "an episode handed out while draining:\n{after_drain}");
+    assert!(
+        after_drain.contains(&format!("submission episode={held} status=Accepted")),
+        "episode {held}, in flight at the drain, was not handed in:\n{after_drain}"
+    );
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("state.json")).unwrap()).unwrap();
+    assert_eq!(state["finished"].as_bool(), Some(false), "a drained run is unfinished");
+
+    std::fs::remove_file(run_dir.join("drain")).expect("drain file removed");
+    let mut second = learner(logs.path(), "drain2", &launch, hub, "p4");
+    finish(&mut w, secs(600));
+    finish(&mut second, secs(60));
+    let resumed = plain(&second.log_text());
+    assert!(resumed.contains("resumed run"), "{resumed}");
+    assert!(!resumed.contains(&format!("assigned episode={held} ")), "episode {held} ran again:\n{resumed}");
+    assert_counted_once(&run_dir);
+}

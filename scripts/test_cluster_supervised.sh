@@ -56,8 +56,10 @@ test_requeue() {
     stage1() { after "$log" "$offset" | hasline 'assigned episode='; }
     wait_for 300 "job $job's resumed learner handing out an episode" stage1
     hold_run "$run_dir"
-    local killed
+    local killed held_at_kill kill_offset
+    held_at_kill="$(after "$log" "$offset" | grep 'assigned episode=' | grep -o 'episode=[0-9]*' | cut -d= -f2 | sort -un | tr '\n' ' ')"
     killed="$(pgrep -u "$USER_NAME" -x autombpo-learne)" || { release_envs; fail "no learner of job $job to kill"; }
+    kill_offset="$(wc -c <"$log")"
     kill -KILL "$killed"
     back() {
         [ "$(job_state "$job")" = RUNNING ] || { show_logs "$job" "$run_dir"; fail "job $job is $(job_state "$job") after its learner was killed"; }
@@ -72,6 +74,10 @@ test_requeue() {
     # No episode handed in before the requeue was handed out after it.
     for e in $(head -c "$offset" "$log" | plain | grep 'status=Accepted' | grep -o 'submission episode=[0-9]*' | cut -d= -f2); do
         ! after "$log" "$offset" | hasline "assigned episode=$e " || fail "episode $e, finished before the requeue, ran again after it"
+    done
+    # The respawned learner left the episodes its workers still ran to them.
+    for e in $held_at_kill; do
+        ! after "$log" "$kill_offset" | hasline "assigned episode=$e " || fail "episode $e, which its worker still ran, was handed out again after the learner came back"
     done
     [ "$(job_field "$job" Restarts)" = 1 ] || fail "job $job restarted $(job_field "$job" Restarts) times, not once"
     say "requeue: passed (job $job drained at its time limit, requeued and resumed; its learner killed and respawned; all 4 episodes once)"

@@ -69,6 +69,15 @@ pub struct RunState {
     pub failed: Option<RunFailure>,
 }
 
+/// An attempt handed out, as `assignments.jsonl` keeps it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Issued {
+    pub episode: u64,
+    pub attempt: u64,
+    /// The worker slot (`<process>/<slot>`) it went to.
+    pub slot: Option<String>,
+}
+
 /// An episode that stopped the run: refused as final once, or failed alike on
 /// [`crate::coordinator::FAILURES_TO_STOP`] attempts (docs/ARCHITECTURE.md §2, "Failed episodes").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -248,16 +257,17 @@ impl RunDir {
     }
 
     /// Records a handed-out attempt, so a resumed learner still accepts its submission.
-    pub fn append_assignment(&self, episode: u64, attempt: u64) -> Result<()> {
+    pub fn append_assignment(&self, episode: u64, attempt: u64, slot: &str) -> Result<()> {
         let path = self.root.join("assignments.jsonl");
-        let line = format!("{{\"episode\":{episode},\"attempt\":{attempt}}}\n");
+        let line = format!("{}\n", serde_json::json!({"episode": episode, "attempt": attempt, "worker": slot}));
         let mut file =
             std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| Error::io(&path, e))?;
         file.write_all(line.as_bytes()).and_then(|_| file.sync_data()).map_err(|e| Error::io(&path, e))
     }
 
-    /// Every `(episode, attempt)` handed out so far.
-    pub fn read_assignments(&self) -> Result<Vec<(u64, u64)>> {
+    /// Every attempt handed out so far, with its worker slot where the log names one (older
+    /// run dirs do not).
+    pub fn read_assignments(&self) -> Result<Vec<Issued>> {
         let path = self.root.join("assignments.jsonl");
         let text = match std::fs::read_to_string(&path) {
             Ok(text) => text,
@@ -268,7 +278,13 @@ impl RunDir {
         Ok(text
             .lines()
             .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter_map(|v| Some((v["episode"].as_u64()?, v["attempt"].as_u64()?)))
+            .filter_map(|v| {
+                Some(Issued {
+                    episode: v["episode"].as_u64()?,
+                    attempt: v["attempt"].as_u64()?,
+                    slot: v["worker"].as_str().map(str::to_string),
+                })
+            })
             .collect())
     }
 

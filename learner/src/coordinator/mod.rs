@@ -14,7 +14,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use crate::controller::Acting;
-use crate::store::RunFailure;
+use crate::store::{Issued, RunFailure};
 
 /// What a run consists of.
 #[derive(Debug, Clone, PartialEq)]
@@ -104,6 +104,10 @@ pub struct Coordinator {
     failure: Option<RunFailure>,
     finished: bool,
     rng: StdRng,
+    /// Until then, the episodes of `resumed` wait even for workers not seen alive (`resume.rs`).
+    resume_settle: Option<Instant>,
+    /// The stage's episodes handed out before a resume, not yet running again, by their slot.
+    resumed: BTreeMap<u64, String>,
 }
 
 impl Coordinator {
@@ -124,6 +128,8 @@ impl Coordinator {
             failure: None,
             finished: false,
             rng: StdRng::from_os_rng(),
+            resume_settle: None,
+            resumed: BTreeMap::new(),
         };
         c.begin_stage(stage);
         c
@@ -249,7 +255,9 @@ impl Coordinator {
         let Some(episode) = self
             .slots
             .iter()
-            .filter(|(e, s)| **s == Slot::Pending && self.may_run(**e, process, alive))
+            .filter(|(e, s)| {
+                **s == Slot::Pending && self.may_run(**e, process, alive) && !self.held_for_resume(**e, alive)
+            })
             .map(|(e, _)| *e)
             .next()
         else {
@@ -416,14 +424,23 @@ impl Coordinator {
         restored
     }
 
-    /// Re-learns attempts handed out before a restart: their submissions still count,
-    /// while the episodes themselves stay pending (their workers are unknown now).
-    pub fn restore_issued(&mut self, issued: &[(u64, u64)]) {
-        for (episode, attempt) in issued {
-            if self.specs.contains_key(episode) && !self.was_issued(*episode, *attempt) {
+    /// Re-learns attempts handed out before a restart: their submissions still count, and the
+    /// episodes, pending (their workers are unknown now), wait a while for their workers to
+    /// show themselves (`resume.rs`).
+    pub fn restore_issued(&mut self, issued: &[Issued]) {
+        let mut holders = Vec::new();
+        for Issued { episode, attempt, slot } in issued {
+            if !self.specs.contains_key(episode) {
+                continue;
+            }
+            if !self.was_issued(*episode, *attempt) {
                 self.issued.entry(*episode).or_default().push(*attempt);
             }
+            if let Some(slot) = slot {
+                holders.push((*episode, slot.clone()));
+            }
         }
+        self.hold_for_resume(holders);
     }
 
     /// Re-queues what the worker slot `worker` (`<process>/<slot>`) still holds. A slot runs one
@@ -431,6 +448,7 @@ impl Coordinator {
     /// episode failed on the worker, or the reply to its last assign query never reached it);
     /// without this the episode would wait for the worker to leave, and its stage with it.
     pub fn release_slot(&mut self, worker: &str) -> Vec<u64> {
+        self.slot_gave_up(worker);
         self.requeue_running(|w, _| w == worker)
     }
 
@@ -491,5 +509,8 @@ pub fn worker_process(worker: &str) -> &str {
     worker.split('/').next().unwrap_or(worker)
 }
 
+mod resume;
 #[cfg(test)]
 mod tests;
+
+pub use resume::RESUME_SETTLE;

@@ -143,7 +143,7 @@ fn attempts_from_before_a_restart_still_count() {
     let mut before = coordinator();
     let a = take(&mut before, "w1/0");
     let mut after = coordinator();
-    after.restore_issued(&[(a.episode, a.attempt)]);
+    after.restore_issued(&[Issued { episode: a.episode, attempt: a.attempt, slot: None }]);
     assert!(after.is_live(a.episode, a.attempt));
     assert_eq!(after.verdict(&finished(&a, true)), Verdict::Count);
 }
@@ -278,4 +278,38 @@ fn a_pbt_member_that_failed_runs_again_on_the_same_worker_and_stops_there() {
     let (member, _) = fail(&mut c, "w1/0", LOST, &up);
     assert_eq!(fail(&mut c, "w1/0", LOST, &up), (member, FailureVerdict::Retry { alike: 2 }));
     assert!(matches!(fail(&mut c, "w1/0", LOST, &up), (m, FailureVerdict::Stop(_)) if m == member));
+}
+
+#[test]
+fn an_episode_handed_out_before_a_resume_waits_for_its_slot_and_its_act_takes_it_back() {
+    let mut before = coordinator();
+    let a = take(&mut before, "w1/0");
+    let alive: BTreeSet<String> = ["w1".to_string(), "w2".to_string()].into();
+    let mut after = coordinator();
+    after.restore_issued(&[Issued { episode: a.episode, attempt: a.attempt, slot: Some("w1/0".into()) }]);
+    // Other slots get the stage's other episode, not the one w1/0 still runs.
+    let b = take_among(&mut after, "w2/0", &alive);
+    assert_ne!(b.episode, a.episode);
+    assert!(matches!(after.assign("w2/1", &alive), AssignReply::Wait { .. }));
+    assert!(!after.adopt(a.episode, a.attempt ^ 1), "an attempt never handed out takes nothing back");
+    assert!(after.adopt(a.episode, a.attempt));
+    assert!(!after.adopt(a.episode, a.attempt), "taken back once");
+    let mut running = vec![a.episode, b.episode];
+    running.sort();
+    assert_eq!(after.running(), running);
+    assert_eq!(after.worker_lost("w1"), vec![a.episode], "running on its slot again, it goes with its worker");
+    assert_eq!(after.verdict(&finished(&a, true)), Verdict::Count);
+}
+
+#[test]
+fn an_episode_from_before_a_resume_goes_to_others_once_its_slot_asks_again() {
+    let mut before = coordinator();
+    let a = take(&mut before, "w1/0");
+    let alive: BTreeSet<String> = ["w1".to_string()].into();
+    let mut after = coordinator();
+    after.restore_issued(&[Issued { episode: a.episode, attempt: a.attempt, slot: Some("w1/0".into()) }]);
+    let other = take_among(&mut after, "w1/1", &alive);
+    assert_ne!(other.episode, a.episode, "w1/0 may still run it");
+    after.release_slot("w1/0");
+    assert_eq!(take_among(&mut after, "w1/0", &alive).episode, a.episode, "a slot that asks has given it up");
 }

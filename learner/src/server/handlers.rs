@@ -51,7 +51,7 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
         warn!(worker = %slot, episodes = ?released, "a worker slot asked again without submitting; its episodes run again");
     }
     if let AssignReply::Assigned(a) = &reply {
-        if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt) {
+        if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt, &slot) {
             warn!(error = %e, "could not record the assignment; a resumed learner would not know it");
         }
         info!(episode = a.episode, worker = %request.worker, mode = ?a.mode, seed = a.seed, "assigned");
@@ -62,12 +62,18 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
 pub(super) async fn handle_act(ctx: &Arc<Ctx>, query: Query) {
     let Some(request) = decode_query::<ActRequest>(ctx, &query) else { return };
     let (epsilon, draw) = {
-        let shared = lock(ctx);
+        let mut shared = lock(ctx);
         let live = shared.coordinator.is_live(request.episode, request.attempt);
         let Some(run_seed) = shared.coordinator.seed_of(request.episode).filter(|_| live) else {
             drop(shared);
             return not_running(&query, request.episode, request.attempt);
         };
+        if shared.coordinator.adopt(request.episode, request.attempt) {
+            info!(
+                episode = request.episode,
+                "a worker still runs this episode, handed out before the resume: it runs there again"
+            );
+        }
         let draw = DrawKey { run_seed, hyper_step: request.hyper_step };
         (shared.coordinator.epsilon_of(request.episode), draw)
     };

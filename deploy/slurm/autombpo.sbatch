@@ -95,7 +95,6 @@ drain() {
     say "the time limit is near: draining (no more episodes handed out; those in flight finish by $(date -u -d "@$drain_deadline" +%H:%M:%S) UTC), then requeueing"
 }
 trap drain USR1
-rm -f "$RUN_DIR/drain"
 
 # One job per run dir: two learners resuming the same dir would both write it. A requeued job
 # keeps its id and passes.
@@ -106,6 +105,8 @@ if [ -f "$owner" ] && [ "$(cat "$owner")" != "$SLURM_JOB_ID" ] \
     exit 1
 fi
 echo "$SLURM_JOB_ID" >"$owner"
+# The drain asked of this job's last start is over: this start trains.
+rm -f "$RUN_DIR/drain"
 
 # Before anything starts: the secrets, on this node and then on every node (a node-local or
 # root-owned secrets dir fails here, not as workers that never join).

@@ -14,7 +14,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use crate::controller::Acting;
-use crate::store::{Issued, RunFailure};
+use crate::store::RunFailure;
 
 /// What a run consists of.
 #[derive(Debug, Clone, PartialEq)]
@@ -422,25 +422,6 @@ impl Coordinator {
             }
         }
         restored
-    }
-
-    /// Re-learns attempts handed out before a restart: their submissions still count, and the
-    /// episodes, pending (their workers are unknown now), wait a while for their workers to
-    /// show themselves (`resume.rs`).
-    pub fn restore_issued(&mut self, issued: &[Issued]) {
-        let mut holders = Vec::new();
-        for Issued { episode, attempt, slot } in issued {
-            if !self.specs.contains_key(episode) {
-                continue;
-            }
-            if !self.was_issued(*episode, *attempt) {
-                self.issued.entry(*episode).or_default().push(*attempt);
-            }
-            if let Some(slot) = slot {
-                holders.push((*episode, slot.clone()));
-            }
-        }
-        self.hold_for_resume(holders);
     }
 
     /// Re-queues what the worker slot `worker` (`<process>/<slot>`) still holds. A slot runs one

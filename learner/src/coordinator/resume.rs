@@ -10,12 +10,32 @@ use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
 use super::{worker_process, Coordinator, Slot};
+use crate::store::Issued;
 
 /// How long after a resume an episode handed out before it waits even for a worker not (yet)
 /// seen alive: the liveliness tokens of the workers come in just after the learner starts.
 pub const RESUME_SETTLE: Duration = Duration::from_secs(5);
 
 impl Coordinator {
+    /// Re-learns attempts handed out before a restart: their submissions still count, and the
+    /// episodes, pending (their workers are unknown now), wait a while for their workers to
+    /// show themselves (`resume.rs`).
+    pub fn restore_issued(&mut self, issued: &[Issued]) {
+        let mut holders = Vec::new();
+        for Issued { episode, attempt, slot } in issued {
+            if !self.specs.contains_key(episode) {
+                continue;
+            }
+            if !self.was_issued(*episode, *attempt) {
+                self.issued.entry(*episode).or_default().push(*attempt);
+            }
+            if let Some(slot) = slot {
+                holders.push((*episode, slot.clone()));
+            }
+        }
+        self.hold_for_resume(holders);
+    }
+
     /// Remembers which slot held each of `episodes` (of this stage, pending) before the resume.
     pub(super) fn hold_for_resume(&mut self, episodes: impl IntoIterator<Item = (u64, String)>) {
         self.resumed.extend(episodes);

@@ -4,6 +4,8 @@
 use super::*;
 use autombpo_proto::AssignReply;
 
+use crate::store::Issued;
+
 fn coordinator() -> Coordinator {
     let config = RunConfig::preset("smoke").unwrap();
     Coordinator::new("r", config, Plan::Train, vec![0.0; 2], 100, 0)

@@ -35,9 +35,15 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
             return reply_error(&query, ErrorCode::Closed, message);
         }
         let released = shared.coordinator.release_slot(&slot);
-        let reply = match shared.coordinator.assign(&slot, &shared.workers) {
-            AssignReply::Finished if ctx.settings.next_phase => AssignReply::Wait { retry_after_ms: 1000 },
-            reply => reply,
+        // Draining: the worker waits (and is stopped with the job) rather than start an episode
+        // the requeue would cut short.
+        let reply = if shared.draining && !shared.coordinator.is_finished() {
+            AssignReply::Wait { retry_after_ms: 1000 }
+        } else {
+            match shared.coordinator.assign(&slot, &shared.workers) {
+                AssignReply::Finished if ctx.settings.next_phase => AssignReply::Wait { retry_after_ms: 1000 },
+                reply => reply,
+            }
         };
         (released, reply)
     };
@@ -45,7 +51,7 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
         warn!(worker = %slot, episodes = ?released, "a worker slot asked again without submitting; its episodes run again");
     }
     if let AssignReply::Assigned(a) = &reply {
-        if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt) {
+        if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt, &slot) {
             warn!(error = %e, "could not record the assignment; a resumed learner would not know it");
         }
         info!(episode = a.episode, worker = %request.worker, mode = ?a.mode, seed = a.seed, "assigned");
@@ -56,12 +62,18 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
 pub(super) async fn handle_act(ctx: &Arc<Ctx>, query: Query) {
     let Some(request) = decode_query::<ActRequest>(ctx, &query) else { return };
     let (epsilon, draw) = {
-        let shared = lock(ctx);
+        let mut shared = lock(ctx);
         let live = shared.coordinator.is_live(request.episode, request.attempt);
         let Some(run_seed) = shared.coordinator.seed_of(request.episode).filter(|_| live) else {
             drop(shared);
             return not_running(&query, request.episode, request.attempt);
         };
+        if shared.coordinator.adopt(request.episode, request.attempt) {
+            info!(
+                episode = request.episode,
+                "a worker still runs this episode, handed out before the resume: it runs there again"
+            );
+        }
         let draw = DrawKey { run_seed, hyper_step: request.hyper_step };
         (shared.coordinator.epsilon_of(request.episode), draw)
     };

@@ -21,9 +21,6 @@
 use autombpo_proto::config::SacConfig;
 use tch::{Device, Tensor};
 
-use std::fmt;
-use std::str::FromStr;
-
 use super::buffer::Batch;
 use super::error::{Error, Result};
 use super::params::{mlp_forward, Adam, FlatParams, Init};
@@ -64,27 +61,6 @@ pub enum SacKernel {
     /// Hand-written forward and backward passes into buffers kept between updates (CPU only):
     /// the same update to 1e-5, without the per-op cost that dominates at small shapes.
     Fused,
-}
-
-impl fmt::Display for SacKernel {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            SacKernel::Autograd => "autograd",
-            SacKernel::Fused => "fused",
-        })
-    }
-}
-
-impl FromStr for SacKernel {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "autograd" => Ok(SacKernel::Autograd),
-            "fused" => Ok(SacKernel::Fused),
-            _ => Err(Error::invalid("sac kernel", format!("{s:?} is neither autograd nor fused"))),
-        }
-    }
 }
 
 /// SAC agent state: networks, targets, temperature, optimisers.

@@ -146,8 +146,6 @@ fn fused_updates_repeat_bit_for_bit() {
     let (first, second) = (run(), run());
     assert_eq!(first.0, second.0);
     assert!(first.1.equal(&second.1) && first.2.equal(&second.2) && first.3.equal(&second.3));
-    assert_eq!("fused".parse::<SacKernel>().unwrap(), SacKernel::Fused);
-    assert!("tf".parse::<SacKernel>().is_err());
 }
 
 #[test]

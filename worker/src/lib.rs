@@ -1,11 +1,12 @@
 //! AutoMBPO worker library: the MBPO core ([`mbpo`]) and the distributed worker around it.
 
+pub mod checkpoint;
 pub mod env_client;
 pub mod hyper;
 pub mod mbpo;
 pub mod net;
-pub mod pbt;
 pub mod process;
+pub mod schedulers;
 
 pub use process::{run, WorkerSettings};
 

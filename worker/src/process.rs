@@ -17,12 +17,15 @@ use autombpo_proto::*;
 use tracing::{error, info, warn};
 use zenoh::Wait;
 
+use crate::checkpoint::{self, Checkpoints, SnapshotLink};
 use crate::env_client::{wait_for_local_servers, EnvClient, RemoteEnv, RemoteEnvSet};
-use crate::hyper::{epoch_record, worker_record, ActClient, ActOutcome, HyperScheduler, MetricsSink, Superseded};
 use crate::mbpo::compute::Kernels;
-use crate::mbpo::{self, Agent, Compute, Env, EpochStats, FixedScheduler, Knobs, Scheduler, StepContext, StepDecision};
+use crate::mbpo::{self, Agent, Compute, Env};
 use crate::net::{open_local_session, open_session, query, QueryError};
-use crate::pbt::{self, PbtScheduler, SnapshotLink};
+use crate::schedulers::controller::{ActClient, ActOutcome, HyperScheduler};
+use crate::schedulers::fixed::ReportingFixed;
+use crate::schedulers::pbt::{self, PbtScheduler};
+use crate::schedulers::record::{EpisodeRecord, EpisodeScheduler, MetricsSink, Superseded};
 
 /// Everything the worker process needs.
 #[derive(Debug, Clone)]
@@ -261,69 +264,6 @@ fn metrics_sink(ctx: &Ctx, n_epochs: u32) -> MetricsSink {
     })
 }
 
-/// Plain MBPO with its epochs reported as metrics.
-struct ReportingFixed {
-    inner: FixedScheduler,
-    sink: MetricsSink,
-    tags: Vec<(String, String)>,
-    fresh: usize,
-    model_errors: Vec<f32>,
-    /// Value loss and policy shift at the start of the epoch in progress.
-    features: Option<(f64, f64)>,
-    checkpoints: pbt::Checkpoints,
-}
-
-impl ReportingFixed {
-    fn new(config: &RunConfig, sink: MetricsSink, tags: Vec<(String, String)>, checkpoints: pbt::Checkpoints) -> Self {
-        ReportingFixed {
-            inner: FixedScheduler::new(&config.mbpo),
-            sink,
-            tags,
-            fresh: config.hyper.hyper_step as usize,
-            model_errors: Vec::new(),
-            features: None,
-            checkpoints,
-        }
-    }
-}
-
-impl Scheduler for ReportingFixed {
-    fn initial_knobs(&self) -> Knobs {
-        self.inner.initial_knobs()
-    }
-
-    fn before_step(&mut self, ctx: &StepContext, agent: &mut Agent, knobs: &mut Knobs) -> mbpo::Result<StepDecision> {
-        if ctx.step_in_epoch == 0 {
-            self.model_errors.extend(agent.model_errors(self.fresh)?);
-            // The hyper-state's value loss and policy shift, measured as a controlled run would
-            // see them (the value loss on a random stream of its own, so the run's course is
-            // unchanged): `autombpo-learner calibrate` takes the feature ranges from them.
-            if !agent.real_buffer().is_empty() {
-                let value_loss = agent.value_loss_aside(knobs.real_ratio, ctx.epoch as u64)?;
-                self.features = Some((value_loss, agent.policy_shift()?));
-            }
-        }
-        self.inner.before_step(ctx, agent, knobs)
-    }
-
-    fn after_epoch(&mut self, epoch: u32, eval_return: f64, stats: &EpochStats) -> mbpo::Result<()> {
-        let mut record = epoch_record(worker_record("epoch", &self.tags), stats);
-        if let Some((value_loss, policy_shift)) = self.features.take() {
-            record = record.value("losses/value", value_loss).value("charts/policy_shift", policy_shift);
-        }
-        (self.sink)(record);
-        self.checkpoints.record(eval_return);
-        self.inner.after_epoch(epoch, eval_return, stats)
-    }
-
-    fn between_epochs(&mut self, stats: &EpochStats, agent: &mut Agent, _: &mut Knobs) -> mbpo::Result<()> {
-        if self.checkpoints.due(stats.epoch) {
-            self.checkpoints.store(stats, agent, None)?;
-        }
-        Ok(())
-    }
-}
-
 struct ZenohActClient {
     session: zenoh::Session,
     key: String,
@@ -408,43 +348,37 @@ fn run_episode(ctx: &Ctx, slot: u32, a: &Assignment) -> anyhow::Result<Option<Tr
     // A re-assigned plain-MBPO run or PBT member goes on from its newest snapshot, when the
     // learner keeps one (long runs store them every `checkpoint_every` epochs).
     let resumed = match a.mode {
-        RunMode::Fixed | RunMode::Pbt => pbt::resume(&snapshots, &mut agent, a.episode)?,
+        RunMode::Fixed | RunMode::Pbt => checkpoint::resume(&snapshots, &mut agent, a.episode)?,
         RunMode::Train | RunMode::Eval => None,
     };
     let (start, history) = match &resumed {
         Some(r) => (r.start, r.epoch_returns.clone()),
         None => (mbpo::RunStart::FRESH, Vec::new()),
     };
-    let (summary, steps, model_errors) = match a.mode {
+    let mut scheduler: Box<dyn EpisodeScheduler> = match a.mode {
         RunMode::Fixed => {
             let checkpoints =
-                pbt::Checkpoints::new(snapshots, a.episode, a.attempt, config.mbpo.checkpoint_every, history.clone());
-            let mut scheduler = ReportingFixed::new(config, sink, tags, checkpoints);
-            let summary = mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, start, a.n_epochs, &ctx.stop);
-            (summary, Vec::new(), scheduler.model_errors)
+                Checkpoints::new(snapshots, a.episode, a.attempt, config.mbpo.checkpoint_every, history.clone());
+            Box::new(ReportingFixed::new(config, sink, tags, checkpoints))
         }
         RunMode::Train | RunMode::Eval => {
             let act = ZenohActClient::of(ctx);
-            let mut scheduler =
+            Box::new(
                 HyperScheduler::new(config, a.episode, a.attempt, a.baseline.0.clone(), Box::new(act), sink)
-                    .with_tags(tags);
-            let summary = mbpo::run(&mut agent, &mut env, &mut eval, &mut scheduler, a.n_epochs, &ctx.stop);
-            let (steps, errors) = scheduler.into_parts();
-            (summary, steps, errors)
+                    .with_tags(tags),
+            )
         }
         RunMode::Pbt => {
             let knobs = match &resumed {
                 Some(r) => pbt::knobs_of(&r.state)?,
                 None => pbt::assigned_knobs(config),
             };
-            let checkpoints = pbt::Checkpoints::new(snapshots, a.episode, a.attempt, 0, history.clone());
-            let mut scheduler =
-                PbtScheduler::new(knobs, a, ctx.keys.pbt(), ctx.settings.act_timeout, checkpoints, sink, tags);
-            let summary = mbpo::run_from(&mut agent, &mut env, &mut eval, &mut scheduler, start, a.n_epochs, &ctx.stop);
-            info!(episode = a.episode, log = ?scheduler.log, "member done");
-            (summary, Vec::new(), scheduler.into_model_errors())
+            let checkpoints = Checkpoints::new(snapshots, a.episode, a.attempt, 0, history.clone());
+            Box::new(PbtScheduler::new(knobs, a, ctx.keys.pbt(), ctx.settings.act_timeout, checkpoints, sink, tags))
         }
     };
+    let summary = mbpo::run_from(&mut agent, &mut env, &mut eval, &mut *scheduler, start, a.n_epochs, &ctx.stop);
+    let EpisodeRecord { steps, model_errors } = scheduler.finish();
     let summary = match summary {
         Ok(summary) => summary,
         Err(mbpo::Error::Scheduler(e)) if e.downcast_ref::<Superseded>().is_some() => return Ok(None),

@@ -8,13 +8,14 @@ use std::sync::{Arc, Mutex};
 
 use autombpo_proto::config::{ObsBound, RunConfig, TerminationConfig, TerminationRule};
 use autombpo_proto::{ActReply, ActRequest, ControllerAction};
-use autombpo_worker::hyper::{ActClient, ActOutcome, HyperScheduler};
 use autombpo_worker::mbpo::agent::pool_capacity;
 use autombpo_worker::mbpo::Env;
 use autombpo_worker::mbpo::{
-    driver, Agent, Compute, EnvSpec, EpochStats, Error, FixedScheduler, Knobs, LocalEnvSet, Result, Scheduler,
-    StepContext, StepDecision, Transition,
+    driver, Agent, Compute, EnvSpec, EpochStats, Error, Knobs, LocalEnvSet, Result, Scheduler, StepContext,
+    StepDecision, Transition,
 };
+use autombpo_worker::schedulers::controller::{ActClient, ActOutcome, HyperScheduler};
+use autombpo_worker::schedulers::fixed::FixedScheduler;
 use common::{tiny_config as tiny, Pendulum};
 
 fn agent(config: &RunConfig, seed: u64) -> Agent {

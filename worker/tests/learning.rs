@@ -5,7 +5,8 @@ mod common;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use autombpo_worker::mbpo::{driver, Agent, Compute, FixedScheduler, LocalEnvSet};
+use autombpo_worker::mbpo::{driver, Agent, Compute, LocalEnvSet};
+use autombpo_worker::schedulers::fixed::FixedScheduler;
 use common::{pendulum_config, Pendulum};
 
 /// Plain MBPO (β 0.5, G 10, k 1, model trained every 200 steps with patience 20, rollouts of

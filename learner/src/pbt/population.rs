@@ -298,7 +298,7 @@ pub fn perturbed(config: &RunConfig, knobs: &PbtKnobs, rng: &mut StdRng) -> PbtK
 }
 
 /// The config a member is assigned: the run's, with the member's knobs as its fixed schedule
-/// (the worker reads them back with `autombpo_worker::pbt::assigned_knobs`).
+/// (the worker reads them back with `autombpo_worker::schedulers::pbt::assigned_knobs`).
 pub fn member_config(base: &RunConfig, knobs: &PbtKnobs) -> RunConfig {
     let mut c = base.clone();
     c.mbpo.fixed.real_ratio = knobs.real_ratio;

@@ -20,7 +20,8 @@
 use autombpo_proto::config::HyperConfig;
 use autombpo_proto::{ControllerAction, Knob};
 
-use crate::mbpo::{Error, FixedScheduler, Knobs, Result, StepContext};
+use crate::mbpo::{Error, Knobs, Result, StepContext};
+use crate::schedulers::fixed::FixedScheduler;
 
 /// The measured quantities behind a hyper-state.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -33,8 +33,7 @@ pub mod trainer;
 pub use agent::Agent;
 pub use compute::Compute;
 pub use driver::{
-    run, run_from, EpochStats, EpochTime, FixedScheduler, Knobs, RunStart, RunSummary, Scheduler, StepContext,
-    StepDecision,
+    run, run_from, EpochStats, EpochTime, Knobs, RunStart, RunSummary, Scheduler, StepContext, StepDecision,
 };
 pub use env::{Env, EnvSet, EnvSpec, LocalEnvSet, Transition};
 pub use error::{Error, Result};

@@ -1,7 +1,7 @@
 //! One MBPO training run (Janner et al. 2019, algorithm 2), with the schedule of its knobs —
 //! real ratio β, SAC updates per step G, rollout length k, and when to train the model — left to
-//! a [`Scheduler`]: plain MBPO's fixed schedule ([`FixedScheduler`]) or AutoMBPO's
-//! hyper-controller (Lai et al. 2021, §4).
+//! a [`Scheduler`]: plain MBPO's fixed schedule, AutoMBPO's hyper-controller (Lai et al. 2021,
+//! §4) or a PBT member (the worker's `schedulers` module).
 //!
 //! Per run: uniform-random exploration until the real buffer holds `init_exploration_steps`
 //! transitions; for AutoMBPO ([`Scheduler::warm_start`]) one model training and one evaluation
@@ -37,7 +37,7 @@ use eval::evaluate;
 pub use real::MAX_PATH_LENGTH;
 use real::{Episode, Real};
 
-pub use schedule::{FixedScheduler, Knobs, Scheduler, StepContext, StepDecision};
+pub use schedule::{Knobs, Scheduler, StepContext, StepDecision};
 use stats::Tally;
 pub use stats::{EpochStats, EpochTime, RunSummary};
 

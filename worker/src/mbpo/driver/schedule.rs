@@ -1,6 +1,5 @@
-//! The knobs a scheduler sets, the [`Scheduler`] interface and plain MBPO's [`FixedScheduler`].
-
-use autombpo_proto::config::{FixedSchedule, Knob, MbpoConfig};
+//! The knobs a scheduler sets and the [`Scheduler`] interface the driver calls; the schedulers
+//! themselves (plain MBPO's among them) are the worker's `schedulers` module.
 
 use super::EpochStats;
 use crate::mbpo::agent::Agent;
@@ -77,72 +76,6 @@ pub trait Scheduler {
     /// Called after [`Scheduler::after_epoch`], before the next epoch: may replace the agent's
     /// whole state (PBT's exploit step) and set the knobs.
     fn between_epochs(&mut self, _stats: &EpochStats, _agent: &mut Agent, _knobs: &mut Knobs) -> Result<()> {
-        Ok(())
-    }
-}
-
-/// Plain MBPO: constant β and G, k from [`FixedSchedule::rollout_length`] at each epoch's
-/// start, the model trained every `fixed_model_train_every` real steps (counted from the first
-/// epoch's first step). It is also the rule for every knob no controller schedules: such a
-/// knob follows `mbpo.fixed` ([`FixedScheduler::start`], [`FixedScheduler::follow`]).
-#[derive(Debug, Clone)]
-pub struct FixedScheduler {
-    schedule: FixedSchedule,
-    train_every: u32,
-}
-
-impl FixedScheduler {
-    pub fn new(config: &MbpoConfig) -> Self {
-        FixedScheduler { schedule: config.fixed.clone(), train_every: config.fixed_model_train_every.max(1) }
-    }
-
-    /// Plain MBPO's knobs in `epoch`.
-    pub fn knobs(&self, epoch: u32) -> Knobs {
-        Knobs {
-            real_ratio: self.schedule.real_ratio,
-            policy_updates: self.schedule.policy_updates,
-            rollout_length: self.schedule.rollout_length(epoch),
-        }
-    }
-
-    /// The knobs at a run's start: those `scheduled` names at `initial`'s values, the others at
-    /// plain MBPO's.
-    pub fn start(&self, initial: Knobs, scheduled: impl Fn(Knob) -> bool) -> Knobs {
-        let fixed = self.knobs(0);
-        Knobs {
-            real_ratio: if scheduled(Knob::Ratio) { initial.real_ratio } else { fixed.real_ratio },
-            policy_updates: if scheduled(Knob::Policy) { initial.policy_updates } else { fixed.policy_updates },
-            rollout_length: if scheduled(Knob::Rollout) { initial.rollout_length } else { fixed.rollout_length },
-        }
-    }
-
-    /// Whether plain MBPO trains the model before this step.
-    pub fn trains(&self, ctx: &StepContext) -> bool {
-        let step = ctx.epoch as u64 * ctx.epoch_length as u64 + ctx.step_in_epoch as u64;
-        step.is_multiple_of(self.train_every as u64)
-    }
-
-    /// Plain MBPO's step for the knobs `scheduled` leaves out: k at an epoch's start (where MBPO
-    /// reads it; β and G are constant, set by [`FixedScheduler::start`]). Returns whether the
-    /// model is trained now on plain MBPO's cadence, false when a controller schedules that.
-    pub fn follow(&self, ctx: &StepContext, knobs: &mut Knobs, scheduled: impl Fn(Knob) -> bool) -> bool {
-        if ctx.step_in_epoch == 0 && !scheduled(Knob::Rollout) {
-            knobs.rollout_length = self.knobs(ctx.epoch).rollout_length;
-        }
-        !scheduled(Knob::Model) && self.trains(ctx)
-    }
-}
-
-impl Scheduler for FixedScheduler {
-    fn initial_knobs(&self) -> Knobs {
-        self.knobs(0)
-    }
-
-    fn before_step(&mut self, ctx: &StepContext, _: &mut Agent, knobs: &mut Knobs) -> Result<StepDecision> {
-        Ok(StepDecision { train_model: self.follow(ctx, knobs, |_| false) })
-    }
-
-    fn after_epoch(&mut self, _: u32, _: f64, _: &EpochStats) -> Result<()> {
         Ok(())
     }
 }

@@ -1,8 +1,8 @@
 //! Plain MBPO's fixed schedule (Janner et al. 2019, Algorithm 2, with the authors' per-env
 //! settings: constant β and G, k on a linear ramp over epochs, the model retrained at a fixed
-//! interval; docs/FAITHFULNESS.md), and [`ReportingFixed`],
-//! the worker's plain-MBPO run: that schedule with its epochs reported, the hyper-state measured
-//! aside for `calibrate`, and periodic checkpoints.
+//! interval; docs/FAITHFULNESS.md), and [`ReportingFixed`], the worker's plain-MBPO run: that
+//! schedule with its epochs reported, the hyper-state measured aside for `calibrate`, and
+//! periodic checkpoints.
 
 use autombpo_proto::config::{FixedSchedule, Knob, MbpoConfig};
 use autombpo_proto::RunConfig;

@@ -90,7 +90,7 @@ pub(super) fn gemm(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) -> Result
 const NARROW: usize = 4;
 
 /// `out[j·rows + i] = x[i·cols + j]`.
-fn transpose_into(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
+pub(super) fn transpose_into(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
     for i in 0..rows {
         for j in 0..cols {
             out[j * rows + i] = x[i * cols + j];

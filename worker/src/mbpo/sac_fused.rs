@@ -13,7 +13,7 @@
 use tch::{Device, Tensor};
 
 use super::error::{Error, Result};
-use super::gemm::{gemm, Strided};
+use super::gemm::{gemm, transpose_into, Strided};
 use super::tensor::KIND;
 
 const LOG_STD_MIN: f32 = -20.0;
@@ -458,15 +458,6 @@ fn bias_act(h: &mut [f32], bias: &[f32], relu: bool) {
 fn relu_mask(d: &mut [f32], h: &[f32]) {
     for (g, &x) in d.iter_mut().zip(h) {
         *g = if x > 0.0 { *g } else { 0.0 };
-    }
-}
-
-/// `out[j·rows + i] = x[i·cols + j]`.
-fn transpose_into(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
-    for i in 0..rows {
-        for j in 0..cols {
-            out[j * rows + i] = x[i * cols + j];
-        }
     }
 }
 

@@ -52,6 +52,11 @@ enum Slot {
 /// broken does not stop a run that other workers could carry.
 pub const FAILURES_TO_STOP: usize = 3;
 
+/// How long an episode waits for its worker's liveliness token: one handed to a worker whose
+/// token never shows up (or vanished unseen) goes back to the queue after this long, and so
+/// does one handed out before a resume whose worker has not reconnected by then (`resume.rs`).
+pub const TOKEN_GRACE: Duration = Duration::from_secs(30);
+
 /// One failed attempt, as its worker slot reported it.
 #[derive(Debug, Clone, PartialEq)]
 struct Failure {
@@ -104,7 +109,8 @@ pub struct Coordinator {
     failure: Option<RunFailure>,
     finished: bool,
     rng: StdRng,
-    /// Until then, the episodes of `resumed` wait even for workers not seen alive (`resume.rs`).
+    /// Until then, the episodes of `resumed` wait even for workers not seen alive (`resume.rs`);
+    /// `None` until the learner serves.
     resume_settle: Option<Instant>,
     /// The stage's episodes handed out before a resume, not yet running again, by their slot.
     resumed: BTreeMap<u64, String>,
@@ -438,7 +444,8 @@ impl Coordinator {
         self.requeue_running(|w, _| worker_process(w) == worker)
     }
 
-    /// Re-queues episodes running for longer than `grace` on workers not in `alive`.
+    /// Re-queues episodes running for longer than `grace` ([`TOKEN_GRACE`]) on workers not in
+    /// `alive`.
     pub fn requeue_unseen(&mut self, alive: &BTreeSet<String>, grace: Duration) -> Vec<u64> {
         self.requeue_running(|w, since| !alive.contains(worker_process(w)) && since.elapsed() > grace)
     }

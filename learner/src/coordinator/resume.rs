@@ -3,18 +3,16 @@
 //! were handed out, and to which worker slot. Such an episode is not handed to another slot
 //! while the slot's worker process is alive and the slot has not asked for another episode
 //! (which it does only once it has given the old one up); the first act query of its attempt
-//! makes it running on that slot again. Liveliness tokens arrive a moment after a start, so for
-//! [`RESUME_SETTLE`] every such episode waits.
+//! makes it running on that slot again. The learner is the workers' router: its workers' tokens
+//! come back only once they have reconnected (Zenoh's reconnect backoff, up to 4 s between tries,
+//! then the TLS handshake), so for [`TOKEN_GRACE`] after the learner starts serving every such
+//! episode waits, as long as an episode handed to a worker never seen alive does.
 
 use std::collections::BTreeSet;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use super::{worker_process, Coordinator, Slot};
+use super::{worker_process, Coordinator, Slot, TOKEN_GRACE};
 use crate::store::Issued;
-
-/// How long after a resume an episode handed out before it waits even for a worker not (yet)
-/// seen alive: the liveliness tokens of the workers come in just after the learner starts.
-const RESUME_SETTLE: Duration = Duration::from_secs(5);
 
 impl Coordinator {
     /// Re-learns attempts handed out before a restart: their submissions still count, and the
@@ -39,14 +37,19 @@ impl Coordinator {
     /// Remembers which slot held each of `episodes` (of this stage, pending) before the resume.
     pub(super) fn hold_for_resume(&mut self, episodes: impl IntoIterator<Item = (u64, String)>) {
         self.resumed.extend(episodes);
-        self.resume_settle = Some(Instant::now() + RESUME_SETTLE);
+    }
+
+    /// The learner serves from `since` on: the workers' tokens can come back from then, and the
+    /// episodes of `resumed` wait for them [`TOKEN_GRACE`] from then.
+    pub fn serving_since(&mut self, since: Instant) {
+        self.resume_settle = Some(since + TOKEN_GRACE);
     }
 
     /// Whether `episode` waits for the slot that held it before the resume, while the worker
-    /// processes `alive` are up.
+    /// processes `alive` are up. Before the learner serves it always does.
     pub(super) fn held_for_resume(&self, episode: u64, alive: &BTreeSet<String>) -> bool {
         let Some(slot) = self.resumed.get(&episode) else { return false };
-        alive.contains(worker_process(slot)) || self.resume_settle.is_some_and(|until| Instant::now() < until)
+        alive.contains(worker_process(slot)) || self.resume_settle.is_none_or(|until| Instant::now() < until)
     }
 
     /// The slot `worker` asks for an episode: it holds none from before the resume any more.

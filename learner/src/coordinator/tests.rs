@@ -300,6 +300,7 @@ fn an_episode_handed_out_before_a_resume_waits_for_its_slot_and_its_act_takes_it
     let alive: BTreeSet<String> = ["w1".to_string(), "w2".to_string()].into();
     let mut after = coordinator();
     after.restore_issued(&[Issued { episode: a.episode, attempt: a.attempt, slot: Some("w1/0".into()) }]);
+    after.serving_since(Instant::now());
     // Other slots get the stage's other episode, not the one w1/0 still runs.
     let b = take_among(&mut after, "w2/0", &alive);
     assert_ne!(b.episode, a.episode);
@@ -321,8 +322,24 @@ fn an_episode_from_before_a_resume_goes_to_others_once_its_slot_asks_again() {
     let alive: BTreeSet<String> = ["w1".to_string()].into();
     let mut after = coordinator();
     after.restore_issued(&[Issued { episode: a.episode, attempt: a.attempt, slot: Some("w1/0".into()) }]);
+    after.serving_since(Instant::now());
     let other = take_among(&mut after, "w1/1", &alive);
     assert_ne!(other.episode, a.episode, "w1/0 may still run it");
     after.release_slot("w1/0");
     assert_eq!(take_among(&mut after, "w1/0", &alive).episode, a.episode, "a slot that asks has given it up");
+}
+
+#[test]
+fn an_episode_from_before_a_resume_waits_for_its_worker_to_reconnect_for_the_token_grace() {
+    let mut before = coordinator();
+    let a = take(&mut before, "w1/0");
+    let nobody = BTreeSet::new();
+    let mut after = coordinator();
+    after.restore_issued(&[Issued { episode: a.episode, attempt: a.attempt, slot: Some("w1/0".into()) }]);
+    // The learner is w1's router: w1 is not seen until it has reconnected, seconds after.
+    assert_ne!(take_among(&mut after, "w2/0", &nobody).episode, a.episode, "held before serving");
+    after.serving_since(Instant::now() - TOKEN_GRACE / 2);
+    assert!(matches!(after.assign("w2/1", &nobody), AssignReply::Wait { .. }), "held within the grace");
+    after.serving_since(Instant::now() - TOKEN_GRACE - Duration::from_secs(1));
+    assert_eq!(take_among(&mut after, "w2/1", &nobody).episode, a.episode, "w1 never came back");
 }

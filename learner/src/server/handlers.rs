@@ -16,7 +16,7 @@ use super::stage::{maybe_finish_stage, publish, start_linger};
 use super::wire::{decode_payload, decode_query, payload_of, reply_error, reply_frame};
 use super::{lock, lock_snapshots, Ctx};
 use crate::controller::DrawKey;
-use crate::coordinator::{FailureVerdict, Verdict};
+use crate::coordinator::{FailureVerdict, Verdict, TOKEN_GRACE};
 use crate::pbt::ChunkError;
 use crate::store::{write_atomic, RunDir, RunFailure};
 
@@ -323,14 +323,10 @@ pub(super) fn handle_liveliness(ctx: &Arc<Ctx>, key: &str, kind: SampleKind) {
     }
 }
 
-/// An episode handed to a worker whose liveliness token never showed up (or
-/// vanished unseen) goes back to the queue after this long.
-const GHOST_GRACE: Duration = Duration::from_secs(30);
-
 pub(super) fn requeue_ghosts(ctx: &Ctx) {
     let mut shared = lock(ctx);
     let alive = shared.workers.clone();
-    let lost = shared.coordinator.requeue_unseen(&alive, GHOST_GRACE);
+    let lost = shared.coordinator.requeue_unseen(&alive, TOKEN_GRACE);
     if !lost.is_empty() {
         warn!(?lost, "episodes of workers without a liveliness token go back to the queue");
     }

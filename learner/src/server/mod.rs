@@ -17,7 +17,7 @@ mod wire;
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::sync::{mpsc, Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use autombpo_proto::connect::ZenohArgs;
 use autombpo_proto::keys::{Role, RunKeys};
@@ -389,6 +389,9 @@ async fn answer_queries(
         .await
         .map_err(Error::zenoh)?;
     info!(assign = %keys.assign(), "learner serving");
+    // The workers' tokens can come back from now on: the episodes they ran before a resume
+    // wait for them from here.
+    lock(ctx).coordinator.serving_since(Instant::now());
 
     // A resumed run whose stage was complete on disk trains on it right away.
     maybe_finish_stage(ctx);

@@ -35,8 +35,11 @@ cd "$ROOT"
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
 WORK="$ROOT/target/test-cluster"
 NODES="${TEST_CLUSTER_NODES:-3}"
-TESTS="${TEST_CLUSTER_TESTS:-smoke node_lost requeue join two_jobs scancel study}"
+TESTS="${TEST_CLUSTER_TESTS:-smoke node_lost requeue join two_jobs scancel scale study}"
 TIMEOUT="${TEST_CLUSTER_TIMEOUT:-900}"   # per job
+# The recipes' memory figures (deploy/slurm/memory.sh) for the smoke preset: what test_scale
+# measured, rounded up.
+SMOKE_MEM="MEM_PER_SLOT_MIB=64,MEM_PER_WORKER_MIB=256,MEM_PER_ENV_SERVER_MIB=160,MEM_LEARNER_MIB=256"
 # TEST_CLUSTER_SET="key=value ...": config overrides (`--set`) for every job of the tests, e.g.
 # "mbpo.init_exploration_steps=100" to make the work short (tests/README.md, issue 45).
 P=amc                                    # namespaces amc-br, amc-ctl, amc-n1...; hosts amctl, amn1...
@@ -227,8 +230,8 @@ submit() {
     [ "$#" -gt 0 ] || set -- --nodes="$NODES" --cpus-per-task="$cpus"
     mkdir -p "$run_dir"
     chown "$USER_NAME" "$run_dir"
-    as_user sbatch --parsable --output="$WORK/jobs/job-%j.log" "$@" \
-        --export="ALL,HOME=$WORK/home,AUTOMBPO_HOME=$ROOT,AUTOMBPO_BIN=$ROOT/target/debug,PRESET=smoke,RUN=cluster,RUN_DIR=$run_dir,SECRETS=$secrets,THREADS_PER_SLOT=1,SLOTS_PER_NODE=${SLOTS:-1},ENV_SERVERS_PER_NODE=1,LEARNER_ARGS=$args" \
+    as_user sbatch --parsable --output="$WORK/jobs/job-%j.log" --mem="${MEM:-2G}" "$@" \
+        --export="ALL,HOME=$WORK/home,AUTOMBPO_HOME=$ROOT,AUTOMBPO_BIN=$ROOT/target/debug,PRESET=smoke,RUN=cluster,RUN_DIR=$run_dir,SECRETS=$secrets,THREADS_PER_SLOT=1,SLOTS_PER_NODE=${SLOTS:-1},WORKERS_PER_NODE=${WORKERS:-1},ENV_SERVERS_PER_NODE=${ENV_SERVERS:-1},$SMOKE_MEM,LEARNER_ARGS=$args" \
         deploy/slurm/autombpo.sbatch
 }
 show_logs() { # show_logs JOB RUN_DIR
@@ -264,18 +267,18 @@ plain() { sed 's/\x1b\[[0-9;]*m//g' "$@"; }
 # grep's exit status without -q: reading to the end, it never cuts the writer of a pipe short
 # (with pipefail, a writer killed by SIGPIPE would fail a pipeline whose grep matched).
 hasline() { grep "$@" >/dev/null; }
-# check_run RUN_DIR [STAGES]: a finished run of STAGES (2) stages of two episodes, every episode
-# exactly once.
+# check_run RUN_DIR [STAGES [EPISODES]]: a finished run of STAGES (2) stages of EPISODES (2)
+# episodes, every episode exactly once.
 check_run() {
-    python3 - "$1" "${2:-2}" <<'PY' || fail "$1 is not a finished run with every episode exactly once"
+    python3 - "$1" "${2:-2}" "${3:-2}" <<'PY' || fail "$1 is not a finished run with every episode exactly once"
 import json, pathlib, sys
-run, n = pathlib.Path(sys.argv[1]), int(sys.argv[2])
+run, n, per = pathlib.Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 state = json.loads((run / "state.json").read_text())
 assert state["finished"] and state["stage"] == n, f"state {state}"
 stages = [json.loads(l) for l in (run / "stages.jsonl").read_text().splitlines()]
 assert [s["stage"] for s in stages] == list(range(n)), f"stages {[s['stage'] for s in stages]}"
 episodes = sorted(e for s in stages for e in s["episodes"])
-assert episodes == list(range(2 * n)), f"episodes {episodes}: each exactly once"
+assert episodes == list(range(per * n)), f"episodes {episodes}: each exactly once"
 for f in ["checkpoints/best.ot", "checkpoints/current.ot", "baseline.json", "config.toml"]:
     assert (run / f).is_file(), f"{f} missing"
 PY
@@ -507,6 +510,9 @@ hold_run() {
 # worker-only job joins a running run): scripts/test_cluster_supervised.sh.
 # shellcheck source=scripts/test_cluster_supervised.sh
 source "$ROOT/scripts/test_cluster_supervised.sh"
+# test_scale (many real workers against one learner): scripts/test_cluster_scale.sh.
+# shellcheck source=scripts/test_cluster_scale.sh
+source "$ROOT/scripts/test_cluster_scale.sh"
 
 test_two_jobs() {
     local a="$WORK/runs/two-a" b="$WORK/runs/two-b" ja jb
@@ -627,39 +633,46 @@ wait_head() {
 unit_pids() { pgrep -u "$USER_NAME" -f "$1" | tr '\n' ' '; }
 
 test_study() {
-    # The study's workflow through Snakemake's Slurm executor at smoke scale: first the reward
-    # baseline, MBPO's first chunk and a training run, the chunk's learner killed once (its unit
-    # fails and is retried) and the training run held until its 1-minute time limit kills it,
-    # twice: the chunk lands all the same. Then the workflow again: the training run resumes and
-    # the trained controller's chunk follows it.
-    local check="$WORK/study" docs="$WORK/study/study/protocol-1" rc pids killed="" held="" deadline
+    # The study's workflow through Snakemake's Slurm executor at smoke scale, in one go: the
+    # reward baseline, MBPO's first chunk and a training run with the trained controller's chunk
+    # after it. The chunk's learner is killed once (its unit fails and is retried); the training
+    # run's first attempt is held until its 1-minute time limit kills it, and its retry resumes
+    # from the run dir. The chunk lands meanwhile, and the controller's chunk follows the retried
+    # training run. Then the workflow again: nothing is left to run.
+    local check="$WORK/study" docs="$WORK/study/study/protocol-1" rc pids p killed="" held="" timed_out="" deadline
     rm -rf "$check"
     mkdir -p "$check"
     chown "$USER_NAME" "$check"
-    study_head first --set-resources train:runtime=1 -- study/protocol-1/results/mbpo/c0.json study/protocol-1/units/train-s1.json
+    study_head first --set-resources train:runtime=1 -- study/protocol-1/results/mbpo/c0.json study/protocol-1/results/autombpo-s1/c0.json
     deadline=$(( $(date +%s) + TIMEOUT ))
     while kill -0 "$head" 2>/dev/null; do
-        [ "$(date +%s)" -lt "$deadline" ] || { kill "$head"; fail "the study's first snakemake still running after $TIMEOUT s"; }
+        [ "$(date +%s)" -lt "$deadline" ] || { kill "$head"; fail "the study's snakemake still running after $TIMEOUT s"; }
         if [ -z "$killed" ] && pids="$(unit_pids "autombpo-learner baseline .*study-protocol-1-mbpo-c0")" && [ -n "$pids" ]; then
             # shellcheck disable=SC2086
             kill -KILL $pids && killed=1
         fi
-        # Every attempt's worker of the training run stopped: only the time limit ends it.
-        pids="$(unit_pids "autombpo-worker --run study-protocol-1-train-s1 ")"
-        # shellcheck disable=SC2086
-        [ -z "$pids" ] || { kill -STOP $pids; held=1; }
+        # The first attempt's worker of the training run stopped, so that only the time limit
+        # ends it; once those processes are gone, the retry runs free.
+        if [ -z "$timed_out" ]; then
+            pids="$(unit_pids "autombpo-worker --run study-protocol-1-train-s1 ")"
+            # shellcheck disable=SC2086
+            [ -z "$pids" ] || { kill -STOP $pids; held="$held $pids"; }
+            if [ -n "$held" ]; then
+                timed_out=1
+                for p in $held; do kill -0 "$p" 2>/dev/null && timed_out=""; done
+            fi
+        fi
         sleep 0.5
     done
     wait "$head" && rc=0 || rc=$?
-    [ -n "$killed" ] && [ -n "$held" ] || fail "the test neither killed mbpo/c0's learner nor held train-s1 ($WORK/study-head-first.log)"
-    [ "$rc" != 0 ] || fail "the first snakemake succeeded with train-s1 over its time limit"
-    hasline "Trying to restart job" "$WORK/study-head-first.log" || fail "no unit was retried: $(tail -n 30 "$WORK/study-head-first.log")"
-    [ -f "$docs/results/mbpo/c0.json" ] || fail "mbpo/c0 did not land beside the timed-out training run"
-    [ ! -f "$docs/units/train-s1.json" ] || fail "train-s1 landed through its time limit"
-    say "study: mbpo/c0 retried after its learner was killed and landed; train-s1 timed out twice, the rest went on"
-    study_head second -- study/protocol-1/results/autombpo-s1/c0.json
+    [ -n "$killed" ] && [ -n "$timed_out" ] || fail "the test neither killed mbpo/c0's learner nor held train-s1 to its time limit ($WORK/study-head-first.log)"
+    [ "$rc" = 0 ] || fail "the snakemake failed ($rc): $(tail -n 30 "$WORK/study-head-first.log")"
+    [ "$(grep -c "Trying to restart job" "$WORK/study-head-first.log")" -ge 2 ] || fail "mbpo/c0 and train-s1 were not both retried: $(tail -n 30 "$WORK/study-head-first.log")"
+    say "study: mbpo/c0 retried after its learner was killed; train-s1 retried after its time limit; everything landed"
+    study_head again -n -- study/protocol-1/results/mbpo/c0.json study/protocol-1/results/autombpo-s1/c0.json
     wait_head "$TIMEOUT"
-    [ "$head_rc" = 0 ] || fail "the second snakemake failed ($head_rc): $(tail -n 30 "$WORK/study-head-second.log")"
+    [ "$head_rc" = 0 ] || fail "the dry run failed ($head_rc): $(tail -n 30 "$WORK/study-head-again.log")"
+    hasline "Nothing to be done" "$WORK/study-head-again.log" || fail "the workflow would run units again: $(tail -n 30 "$WORK/study-head-again.log")"
     python3 - "$docs" <<'PY' || fail "the study's units left no results in $check"
 import json, math, pathlib, sys
 docs = pathlib.Path(sys.argv[1])
@@ -672,17 +685,17 @@ for arm, key in (("mbpo", "runs"), ("autombpo-s1", "controller_runs")):
     assert sorted(seeds) == list(range(3000, 3008)), f"{arm}: seeds {seeds}"
     assert all(r and all(math.isfinite(x) for x in r) for r in returns), f"{arm}: returns {returns}"
 # Each unit that landed has its own record, naming the machine that ran it, described; the
-# training run's names each attempt's (the two timed out, the one that finished).
+# training run's names each attempt's (the one that timed out, the one that finished).
 records = sorted(str(p.relative_to(docs / "units")) for p in (docs / "units").rglob("*.json"))
 assert records == ["autombpo-s1/c0.json", "mbpo/c0.json", "train-s1.json"], f"records: {records}"
 attempts = json.loads((docs / "units" / "train-s1.json").read_text())["machines"]
-assert len(attempts) == 3, f"train-s1's attempts: {attempts}"
+assert len(attempts) == 2, f"train-s1's attempts: {attempts}"
 for name in records:
     record = json.loads((docs / "units" / name).read_text())
     for ident in record["machines"]:
         assert json.loads((docs.parent / "machines" / f"{ident}.json").read_text())["cpu"], name
 PY
-    say "study: the workflow on the Slurm executor: a retried unit, a timed-out one that stalled nothing, then resumed"
+    say "study: the workflow on the Slurm executor: a retried unit, a timed-out one that stalled nothing and was retried; then nothing left to run"
 }
 
 # The nodes whose slurmd has gone or that slurmctld finds not responding (its state ends in

@@ -92,8 +92,8 @@ test_join() {
     wait_for 300 "a training episode in job $job" training
     # Held, that slot keeps its episode until the worker-only job has taken the other.
     hold_run "$run_dir"
-    wjob="$(as_user sbatch --parsable --output="$WORK/jobs/job-%j.log" --nodes=1 --cpus-per-task="$cpus" -w amn3 \
-        --export="ALL,HOME=$WORK/home,AUTOMBPO_HOME=$ROOT,AUTOMBPO_BIN=$ROOT/target/debug,RUN_DIR=$run_dir,JOIN_TIMEOUT=120,THREADS_PER_SLOT=1,SLOTS_PER_NODE=1,ENV_SERVERS_PER_NODE=1" \
+    wjob="$(as_user sbatch --parsable --output="$WORK/jobs/job-%j.log" --nodes=1 --cpus-per-task="$cpus" --mem=2G -w amn3 \
+        --export="ALL,HOME=$WORK/home,AUTOMBPO_HOME=$ROOT,AUTOMBPO_BIN=$ROOT/target/debug,RUN_DIR=$run_dir,JOIN_TIMEOUT=120,THREADS_PER_SLOT=1,SLOTS_PER_NODE=1,ENV_SERVERS_PER_NODE=1,$SMOKE_MEM" \
         deploy/slurm/worker.sbatch)"
     joined() {
         [[ "$(job_state "$wjob")" =~ ^(PENDING|CONFIGURING|RUNNING)$ ]] || { tail -n 5 "$WORK/jobs/job-$wjob.log"; fail "worker-only job $wjob is $(job_state "$wjob") before it took an episode"; }

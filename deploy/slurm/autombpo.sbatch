@@ -28,6 +28,7 @@
 #SBATCH --nodes=3
 #SBATCH --ntasks-per-node=1
 #SBATCH --cpus-per-task=16
+#SBATCH --mem=18G
 #SBATCH --time=48:00:00
 #SBATCH --no-kill
 #SBATCH --requeue
@@ -48,6 +49,9 @@ CPUS_PER_NODE="${CPUS_PER_NODE:-${SLURM_CPUS_PER_TASK:-$SLURM_CPUS_ON_NODE}}"
 THREADS_PER_SLOT="${THREADS_PER_SLOT:-2}"                # libtorch threads per MBPO instance
 SLOTS_PER_NODE="${SLOTS_PER_NODE:-$(( CPUS_PER_NODE / THREADS_PER_SLOT > 0 ? CPUS_PER_NODE / THREADS_PER_SLOT : 1 ))}"
 SLOTS_PER_ENV_SERVER="${SLOTS_PER_ENV_SERVER:-8}"
+# Worker processes per node, the node's slots split evenly between them: one process holds every
+# slot by default; more isolate the slots' failures (a crash takes its process's slots only).
+WORKERS_PER_NODE="${WORKERS_PER_NODE:-1}"
 ENV_SERVERS_PER_NODE="${ENV_SERVERS_PER_NODE:-$(( (SLOTS_PER_NODE + SLOTS_PER_ENV_SERVER - 1) / SLOTS_PER_ENV_SERVER ))}"
 LEARNER_CPUS="${LEARNER_CPUS:-$(( CPUS_PER_NODE < 2 ? CPUS_PER_NODE : 2 ))}"
 PROBE_TIMEOUT="${PROBE_TIMEOUT:-300}"                     # seconds until the learner must be up
@@ -65,7 +69,19 @@ workers=("${nodes[@]:1}")
 umask 077
 mkdir -p "$RUN_DIR/logs"
 say() { echo "autombpo[$SLURM_JOB_ID.${SLURM_RESTART_COUNT:-0}]: $*"; }
-say "head $head, workers ${workers[*]}: $SLOTS_PER_NODE slots x $THREADS_PER_SLOT threads and $ENV_SERVERS_PER_NODE env servers per node"
+if ! [[ "$WORKERS_PER_NODE" =~ ^[1-9][0-9]*$ ]] || (( SLOTS_PER_NODE % WORKERS_PER_NODE != 0 )); then
+    say "WORKERS_PER_NODE=$WORKERS_PER_NODE must be a whole number that divides SLOTS_PER_NODE=$SLOTS_PER_NODE"
+    exit 1
+fi
+slots_per_worker=$(( SLOTS_PER_NODE / WORKERS_PER_NODE ))
+# shellcheck source=deploy/slurm/memory.sh
+source "$AUTOMBPO_HOME/deploy/slurm/memory.sh"
+# A one-node job's head is also its worker node.
+need=$(worker_node_mib)
+[ "${#nodes[@]}" -gt 1 ] && (( MEM_LEARNER_MIB > need )) && need=$MEM_LEARNER_MIB
+[ "${#nodes[@]}" -gt 1 ] || need=$(( need + MEM_LEARNER_MIB ))
+check_memory "$need"
+say "head $head, workers ${workers[*]}: $SLOTS_PER_NODE slots x $THREADS_PER_SLOT threads in $WORKERS_PER_NODE worker processes and $ENV_SERVERS_PER_NODE env servers per node"
 
 # Near the time limit (--signal): drain, then requeue (the main loop below). The learner sees the
 # drain file, hands out no more episodes and exits once those in flight are in; Slurm then stops
@@ -197,10 +213,14 @@ for node in "${workers[@]}"; do
             "$VENV/bin/autombpo-env-server" --config "$zenoh/envserver/envserver.json5" --local-listen "$socket" \
             --id "env-$SLURM_JOB_ID-$node-$i" >>"$RUN_DIR/logs/env-$node-$i.log" 2>&1 &
     done
-    srun --nodes=1 --ntasks=1 -c "$CPUS_PER_NODE" --overlap -w "$node" "$AUTOMBPO_HOME/deploy/slurm/respawn.sh" \
-        "$BIN/autombpo-worker" --run "$RUN" --id "worker-$SLURM_JOB_ID-$node" --zenoh-config "$zenoh/worker/worker.json5" \
-        "${local_envs[@]}" --slots "$SLOTS_PER_NODE" --threads "$(( SLOTS_PER_NODE * THREADS_PER_SLOT ))" \
-        >>"$RUN_DIR/logs/worker-$node.log" 2>&1 &
+    for k in $(seq 1 "$WORKERS_PER_NODE"); do
+        id="worker-$SLURM_JOB_ID-$node" log="$RUN_DIR/logs/worker-$node.log"
+        [ "$WORKERS_PER_NODE" = 1 ] || { id="$id-$k"; log="$RUN_DIR/logs/worker-$node-$k.log"; }
+        srun --nodes=1 --ntasks=1 -c "$CPUS_PER_NODE" --overlap -w "$node" "$AUTOMBPO_HOME/deploy/slurm/respawn.sh" \
+            "$BIN/autombpo-worker" --run "$RUN" --id "$id" --zenoh-config "$zenoh/worker/worker.json5" \
+            "${local_envs[@]}" --slots "$slots_per_worker" --threads "$(( slots_per_worker * THREADS_PER_SLOT ))" \
+            >>"$log" 2>&1 &
+    done
 done
 
 # The job ends with the learner (Slurm then stops the env servers and workers) and with its

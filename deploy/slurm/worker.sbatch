@@ -15,6 +15,7 @@
 #SBATCH --nodes=1
 #SBATCH --ntasks-per-node=1
 #SBATCH --cpus-per-task=16
+#SBATCH --mem=18G
 #SBATCH --time=48:00:00
 #SBATCH --no-kill
 #SBATCH --open-mode=append
@@ -38,6 +39,9 @@ published="$zenoh/join"
 say() { echo "autombpo-workers[$SLURM_JOB_ID]: $*"; }
 mapfile -t nodes < <(scontrol show hostnames "$SLURM_JOB_NODELIST")
 umask 077
+# shellcheck source=deploy/slurm/memory.sh
+source "$AUTOMBPO_HOME/deploy/slurm/memory.sh"
+check_memory "$(worker_node_mib)"
 
 # field NAME: a line NAME=VALUE of the published file (read, never sourced: it is data).
 field() { sed -n "s/^$1=//p" "$published" | head -n 1; }

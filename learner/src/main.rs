@@ -13,9 +13,11 @@ use autombpo_learner::LearnerSettings;
 use autombpo_proto::codec::DEFAULT_MAX_PAYLOAD;
 use autombpo_proto::connect::ZenohArgs;
 use autombpo_proto::logs::{self, LogTo};
+use autombpo_proto::usage::Usage;
 use autombpo_proto::RunConfig;
 use clap::{Args, Parser, Subcommand};
 use tokio_util::sync::CancellationToken;
+use tracing::info;
 
 #[derive(Parser)]
 #[command(version, about = "AutoMBPO learner: PPO hyper-controller, action server and run coordinator")]
@@ -259,6 +261,17 @@ fn resume_settings(run: &RunArgs, dir: PathBuf) -> anyhow::Result<LearnerSetting
 async fn main() -> anyhow::Result<()> {
     logs::init(LogTo::Stdout, logs::PROCESS_FILTER);
     let cli = Cli::parse();
+    // `config`'s stdout is its TOML; every other command serves.
+    let serves = !matches!(cli.command, Command::Config { .. });
+    let outcome = dispatch(cli).await;
+    // The learner is also the router of a recipe's run: this line is both roles' footprint.
+    if let (true, Some(usage)) = (serves, Usage::of_self()) {
+        info!(cpu_secs = usage.cpu_secs_rounded(), peak_rss_mib = usage.peak_rss_mib_rounded(), "learner done");
+    }
+    outcome
+}
+
+async fn dispatch(cli: Cli) -> anyhow::Result<()> {
     let settings = match cli.command {
         Command::Train { run, resume, baseline, controller, pretrained } => {
             train_settings(&run, resume, baseline, controller, pretrained)?

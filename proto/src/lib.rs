@@ -11,6 +11,7 @@ pub mod keys;
 pub mod logs;
 pub mod messages;
 pub mod metrics;
+pub mod usage;
 
 pub use codec::{decode, decode_reply, encode, Message, FORMAT_VERSION};
 pub use config::{Knob, RunConfig};

@@ -11,6 +11,7 @@ import itertools
 import json
 import logging
 import os
+import resource
 import secrets
 import signal
 import socket
@@ -609,5 +610,13 @@ def main(argv: list[str] | None = None) -> int:
         if local_session is not None:
             local_session.close()
         session.close()
-    log.info("env server %r stopped", args.server_id)
+    # The same footprint line as the Rust binaries' (deploy/README.md's sizing table); the
+    # shard processes count on their own.
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    log.info(
+        "env server %r stopped cpu_secs=%.2f peak_rss_mib=%.1f",
+        args.server_id,
+        usage.ru_utime + usage.ru_stime,
+        usage.ru_maxrss / 1024,
+    )
     return 0

@@ -390,7 +390,7 @@ def test_sigterm_closes_everything_and_drops_the_token(tmp_path):
         assert time.monotonic() - t0 < secs(15)
         log = srv.log_text()
         assert log.count("INFO autombpo_env_server: close ") == 2, log
-        assert "received SIGTERM" in log and "stopped" in log
+        assert "received SIGTERM" in log and "stopped" in log and "peak_rss_mib=" in log
         sub.undeclare()
     finally:
         srv.client.undeclare()

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use autombpo_proto::connect::ZenohArgs;
 use autombpo_proto::keys::{Role, RunKeys};
+use autombpo_proto::usage::Usage;
 use autombpo_proto::*;
 use tracing::{error, info, warn};
 use zenoh::Wait;
@@ -103,7 +104,15 @@ pub fn run(settings: WorkerSettings, stop: Arc<AtomicBool>) -> anyhow::Result<()
         local.close().wait().map_err(|e| anyhow::anyhow!("closing the local session: {e}"))?;
     }
     session.close().wait().map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
-    info!(worker = %ctx.settings.id, "worker done");
+    match Usage::of_self() {
+        Some(u) => info!(
+            worker = %ctx.settings.id,
+            cpu_secs = u.cpu_secs_rounded(),
+            peak_rss_mib = u.peak_rss_mib_rounded(),
+            "worker done"
+        ),
+        None => info!(worker = %ctx.settings.id, "worker done"),
+    }
     Ok(())
 }
 

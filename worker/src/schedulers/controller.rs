@@ -8,6 +8,8 @@
 //! model loss and return. While the learner does not answer, the knobs keep their values and the
 //! model is trained at plain MBPO's cadence.
 
+use std::time::Instant;
+
 use autombpo_proto::config::HyperConfig;
 use autombpo_proto::{ActReply, ActRequest, ControllerAction, F32s, HyperStep, MetricsRecord, RunConfig};
 
@@ -125,11 +127,15 @@ impl HyperScheduler {
     ) -> crate::mbpo::Result<Decision> {
         let request = ActRequest { episode: self.episode, attempt: self.attempt, hyper_step: self.hyper_step, states };
         self.hyper_step += 1;
-        match self.client.act(&request) {
+        let asked = Instant::now();
+        let outcome = self.client.act(&request);
+        let act_ms = asked.elapsed().as_secs_f64() * 1e3;
+        match outcome {
             ActOutcome::Answered(reply) => {
                 let applied = mdp::apply_actions(&self.hyper, reply.actions, knobs, epoch_start)?;
                 Ok(Decision {
                     answered: true,
+                    act_ms,
                     policy_version: reply.policy_version,
                     train_model: applied.train_model.unwrap_or(unscheduled_train),
                     reward: applied.reward,
@@ -139,6 +145,7 @@ impl HyperScheduler {
             }
             ActOutcome::Unanswered => Ok(Decision {
                 answered: false,
+                act_ms,
                 policy_version: 0,
                 train_model: fallback_train,
                 reward: 0.0,
@@ -166,12 +173,15 @@ impl HyperScheduler {
             .value("losses/model", m.model_loss as f64)
             .value("losses/q", m.value_loss as f64)
             .value("charts/policy_shift", m.policy_shift as f64)
+            .value("perf/act_ms", d.act_ms)
     }
 }
 
 /// What a hyper-step decided.
 struct Decision {
     answered: bool,
+    /// The act query's round trip, its retries included, ms.
+    act_ms: f64,
     policy_version: u64,
     train_model: bool,
     reward: f32,

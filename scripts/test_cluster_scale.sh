@@ -69,8 +69,8 @@ fig = {
     "assign_spread_secs": round(spread, 2),
     "learner_router": learner_done[-1],
     "worker_peak_rss_mib_max": max(u["peak_rss_mib"] for u in worker_usage),
-    "worker_peak_rss_mib_median": statistics.median(u["peak_rss_mib"] for u in worker_usage),
-    "worker_cpu_secs_median": statistics.median(u["cpu_secs"] for u in worker_usage),
+    "worker_peak_rss_mib_median": round(statistics.median(u["peak_rss_mib"] for u in worker_usage), 1),
+    "worker_cpu_secs_median": round(statistics.median(u["cpu_secs"] for u in worker_usage), 2),
     "env_servers": len(envs),
     "env_server_peak_rss_mib_max": max((u["peak_rss_mib"] for u in envs), default=None),
 }

@@ -11,7 +11,6 @@ pub mod failure;
 pub mod monitor;
 pub mod pbt;
 pub mod record;
-pub mod ror;
 pub mod server;
 pub mod store;
 pub mod validate;

@@ -35,8 +35,8 @@ impl HyperController {
         learner.algorithm = Algorithm::Ppo;
         learner.value_baseline = false;
         let mut donor = HyperController::new(earlier, &learner, 0)?;
-        donor.vs.load(checkpoint)?;
-        let ours = self.vs.variables();
+        donor.networks.vs.load(checkpoint)?;
+        let ours = self.networks.vs.variables();
         let prefixes: Vec<String> = (0..n).map(|c| format!("controller{c}.")).collect();
         let mut copied = Vec::new();
         for (name, value) in donor.snapshot() {
@@ -55,7 +55,7 @@ impl HyperController {
     /// Writes the parameters and version atomically (temp file + rename).
     pub fn save(&self, path: &Path) -> Result<()> {
         let tmp = path.with_extension("tmp");
-        self.vs.save(&tmp)?;
+        self.networks.vs.save(&tmp)?;
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;
         crate::store::write_atomic(
             &path.with_extension("json"),
@@ -65,10 +65,8 @@ impl HyperController {
 
     /// Loads parameters (and version) written by [`save`](Self::save).
     pub fn load(&mut self, path: &Path) -> Result<()> {
-        self.vs.load(path)?;
-        if let Some(ror) = self.ror.as_mut() {
-            ror.sync_target(&self.vs)?;
-        }
+        self.networks.vs.load(path)?;
+        self.rule.loaded(&self.networks)?;
         let meta = std::fs::read_to_string(path.with_extension("json")).map_err(|e| Error::io(path, e))?;
         let meta: serde_json::Value =
             serde_json::from_str(&meta).map_err(|e| Error::Corrupt(format!("{}: {e}", path.display())))?;
@@ -79,13 +77,13 @@ impl HyperController {
     /// Copies of every parameter, to restore with [`restore`](Self::restore).
     pub fn snapshot(&self) -> Vec<(String, Tensor)> {
         let mut params: Vec<(String, Tensor)> =
-            self.vs.variables().into_iter().map(|(name, t)| (name, t.detach().copy())).collect();
+            self.networks.vs.variables().into_iter().map(|(name, t)| (name, t.detach().copy())).collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
         params
     }
 
     pub fn restore(&mut self, snapshot: &[(String, Tensor)]) {
-        let mut vars = self.vs.variables();
+        let mut vars = self.networks.vs.variables();
         tch::no_grad(|| {
             for (name, value) in snapshot {
                 if let Some(var) = vars.get_mut(name) {
@@ -99,6 +97,7 @@ impl HyperController {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::controller::ppo::Ppo;
     use crate::controller::Sample;
     use autombpo_proto::Knob;
 
@@ -133,7 +132,7 @@ mod tests {
                 return_to_go: 1.0,
             })
             .collect();
-        staged.ppo_update(&samples, 5, 2).unwrap();
+        Ppo::new(&second.learner).update(&mut staged.networks, &samples, 5, 2).unwrap();
         for ((name, before), (_, after)) in loaded.iter().zip(staged.snapshot().iter()) {
             let same = before.allclose(after, 0.0, 0.0, false);
             assert_eq!(same, name.starts_with("controller0."), "{name}");
@@ -156,7 +155,8 @@ mod tests {
             old_logps: vec![-0.7, -1.1],
             return_to_go: 1.0,
         }];
-        a.ppo_update(&samples, 3, 1).unwrap();
+        Ppo::new(&config.learner).update(&mut a.networks, &samples, 3, 1).unwrap();
+        a.version = 1;
         let path = dir.join("current.ot");
         a.save(&path).unwrap();
         let mut b = HyperController::new(&config.hyper, &config.learner, 4).unwrap();

@@ -1,57 +1,44 @@
-//! The hyper-controller and its PPO update (Lai et al. 2021, §4 and Appendix C; PPO's clipped
-//! objective from Schulman et al. 2017, §3), as the authors' `controller.py` computes it.
+//! The hyper-controller and how it learns (Lai et al. 2021, §4 and Appendix C; PPO's clipped
+//! objective from Schulman et al. 2017, §3; the RoR baseline of §5.1), as the authors'
+//! `controller.py` computes it.
 //!
 //! Each controller schedules a few knobs; each knob has its own network (one hidden layer of
-//! tanh units → logits). A controller's action is one index per head, and PPO takes a
-//! probability ratio per head, clips each one and sums the clipped terms over the heads. As in
-//! the paper there is no value function and no entropy bonus: the advantage is the
-//! undiscounted return-to-go of the hyper-episode. A learned value baseline and advantage
-//! normalisation are options, off by default.
+//! tanh units → one output per move). A controller's action is one index per head. How the
+//! networks learn from a stage's hyper-episodes, and so what their outputs mean, is the run's
+//! [`Rule`], two of them side by side: `ppo.rs`, AutoMBPO's PPO (the outputs are logits; per-head
+//! clipped ratios, the undiscounted return-to-go as advantage, no value function and no entropy
+//! bonus as in the paper, a learned baseline and advantage normalisation as options;
+//! `objective.rs` its advantage and surrogate), and `ror.rs`, RoR's value learning (the outputs
+//! are action values, acted on greedily; `replay.rs` its replay memory and target network).
 //!
-//! This module holds the controller and its acting; `net.rs` the per-head networks, `ppo.rs`
-//! the PPO update, `objective.rs` its advantage and clipped surrogate, `replay.rs` RoR's replay
-//! memory and target network, `checkpoint.rs` saving, loading and parameter snapshots.
+//! This module holds the controllers and their acting; `rule.rs` the networks every rule updates
+//! and the `Rule` itself, `net.rs` the per-head networks,
+//! `checkpoint.rs` saving, loading and parameter snapshots.
 
 mod checkpoint;
 mod net;
 mod objective;
 mod ppo;
-pub(crate) mod replay;
+mod replay;
+mod ror;
+mod rule;
 
 pub use objective::{clipped_surrogate, returns_to_go};
+pub use ppo::{samples_of, Sample};
+pub use replay::{transitions_of, Transition};
+pub use rule::UpdateStats;
+pub(crate) use rule::{Networks, Rule};
 
 use autombpo_proto::config::{Algorithm, HyperConfig, LearnerConfig};
-use autombpo_proto::ControllerAction;
+use autombpo_proto::{ControllerAction, Trajectory};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 use crate::error::{Error, Result};
-use replay::RorState;
 
-pub(crate) use net::{build_nets, ControllerNet};
-
-/// One training sample of one controller: a state, the action taken there, each head's
-/// log-prob of it when taken, and the return-to-go that followed.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Sample {
-    pub controller: usize,
-    pub state: Vec<f32>,
-    pub heads: Vec<u32>,
-    pub old_logps: Vec<f32>,
-    pub return_to_go: f32,
-}
-
-/// What one PPO update did.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct PpoStats {
-    pub loss: f64,
-    /// Share of the (sample, head) ratios outside the clip range.
-    pub clip_fraction: f64,
-    pub value_loss: f64,
-    pub steps: usize,
-}
+use net::build_nets;
 
 /// How a controller picks an action from its distribution outside training.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
@@ -64,25 +51,14 @@ pub enum Acting {
     Argmax,
 }
 
-/// All controllers of a run, their optimiser and a policy version.
+/// All controllers of a run, the rule they learn by and a policy version.
 pub struct HyperController {
-    pub(crate) vs: nn::VarStore,
-    pub(crate) nets: Vec<ControllerNet>,
-    pub(crate) opt: nn::Optimizer,
-    /// State length of each controller.
-    pub(crate) state_dims: Vec<usize>,
-    /// The leading controllers that act but are not trained (the staged scheme).
-    frozen: usize,
-    clip: f64,
-    normalize_advantage: bool,
+    pub(crate) networks: Networks,
+    rule: Box<dyn Rule>,
     pub(crate) version: u64,
-    /// PPO's and RoR's minibatch draws.
-    pub(crate) rng: StdRng,
     /// The seed of every action's draws (with each request's [`DrawKey`]).
     draw_seed: u64,
-    /// RoR's value learner state; `None` for PPO, whose heads are policies.
-    pub(crate) ror: Option<RorState>,
-    /// How PPO's heads pick their actions (RoR always acts greedily).
+    /// How the heads pick their actions where the rule leaves it open.
     acting: Acting,
 }
 
@@ -92,30 +68,30 @@ impl HyperController {
         // happen under one lock, so controllers built at once on other threads (tests run in
         // parallel) cannot take each other's draws, and a seed gives the same weights.
         static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let (vs, nets, opt, ror) = {
+        let (vs, controllers, opt, rule) = {
             let _init = INIT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
             tch::manual_seed(seed as i64);
             let vs = nn::VarStore::new(Device::Cpu);
-            let nets = build_nets(&vs, hyper, learner);
+            let controllers = build_nets(&vs, hyper, learner);
             let opt = nn::Adam::default().build(&vs, learner.lr)?;
-            let ror = match learner.algorithm {
-                Algorithm::Ppo => None,
-                Algorithm::Ror => Some(RorState::new(&vs, hyper, learner)?),
+            let rule: Box<dyn Rule> = match learner.algorithm {
+                Algorithm::Ppo => Box::new(ppo::Ppo::new(learner)),
+                Algorithm::Ror => Box::new(ror::Ror::new(&vs, hyper, learner)?),
             };
-            (vs, nets, opt, ror)
+            (vs, controllers, opt, rule)
         };
         Ok(Self {
-            vs,
-            nets,
-            opt,
-            state_dims: (0..hyper.controllers.len()).map(|c| hyper.state_dim(c)).collect(),
-            frozen: learner.frozen_controllers as usize,
-            clip: learner.clip as f64,
-            normalize_advantage: learner.normalize_advantage,
+            networks: Networks {
+                vs,
+                controllers,
+                opt,
+                state_dims: (0..hyper.controllers.len()).map(|c| hyper.state_dim(c)).collect(),
+                frozen: learner.frozen_controllers as usize,
+                rng: StdRng::seed_from_u64(seed ^ 0x5eed),
+            },
+            rule,
             version: 0,
-            rng: StdRng::seed_from_u64(seed ^ 0x5eed),
             draw_seed: seed,
-            ror,
             acting: Acting::Sample,
         })
     }
@@ -131,16 +107,29 @@ impl HyperController {
 
     /// Actions of each head, per controller.
     pub fn heads(&self) -> Vec<Vec<i64>> {
-        self.nets.iter().map(|n| n.n_actions.clone()).collect()
+        self.networks.controllers.iter().map(|n| n.n_actions.clone()).collect()
     }
 
     pub fn n_controllers(&self) -> usize {
-        self.nets.len()
+        self.networks.controllers.len()
     }
 
     /// State length of each controller.
     pub fn state_dims(&self) -> &[usize] {
-        &self.state_dims
+        &self.networks.state_dims
+    }
+
+    /// One stage's update by the run's rule from its hyper-episodes; bumps the version.
+    pub fn learn(&mut self, trajectories: &[&Trajectory], steps: usize, minibatch: usize) -> Result<UpdateStats> {
+        let stats = self.rule.learn(&mut self.networks, trajectories, steps, minibatch)?;
+        self.version += 1;
+        Ok(stats)
+    }
+
+    /// A resumed run's rule rebuilds what it keeps beside the networks (RoR's replay memory)
+    /// from the earlier stages' hyper-episodes, read by `earlier` if it needs them.
+    pub fn resume(&mut self, earlier: &mut dyn FnMut() -> Result<Vec<Trajectory>>) -> Result<()> {
+        self.rule.resume(&self.networks, earlier)
     }
 
     /// Samples actions for a batch of hyper-states in one forward pass per head.
@@ -163,15 +152,17 @@ impl HyperController {
                 draws.len()
             )));
         }
+        let nets = &self.networks.controllers;
+        let dims = &self.networks.state_dims;
         for (r, states) in requests.iter().enumerate() {
-            if states.len() != self.nets.len() {
+            if states.len() != nets.len() {
                 return Err(Error::BadState(format!(
                     "request {r} has {} states, the run has {} controllers",
                     states.len(),
-                    self.nets.len()
+                    nets.len()
                 )));
             }
-            for (state, &dim) in states.iter().zip(&self.state_dims) {
+            for (state, &dim) in states.iter().zip(dims) {
                 if state.len() != dim {
                     return Err(Error::BadState(format!(
                         "state has {} features, the controller takes {dim}",
@@ -183,17 +174,16 @@ impl HyperController {
                 }
             }
         }
-        let mut out: Vec<Vec<ControllerAction>> =
-            requests.iter().map(|_| Vec::with_capacity(self.nets.len())).collect();
+        let mut out: Vec<Vec<ControllerAction>> = requests.iter().map(|_| Vec::with_capacity(nets.len())).collect();
         if requests.is_empty() {
             return Ok(out);
         }
-        for c in 0..self.nets.len() {
+        let greedy = self.rule.greedy() || self.acting == Acting::Argmax;
+        for (c, net) in nets.iter().enumerate() {
             let flat: Vec<f32> = requests.iter().flat_map(|states| states[c].iter().copied()).collect();
-            let states = Tensor::from_slice(&flat).reshape([requests.len() as i64, self.state_dims[c] as i64]);
+            let states = Tensor::from_slice(&flat).reshape([requests.len() as i64, dims[c] as i64]);
             let log_probs: Vec<Vec<f32>> = tch::no_grad(|| {
-                self.nets[c]
-                    .heads
+                net.heads
                     .iter()
                     .map(|head| Vec::<f32>::try_from(head.forward(&states).log_softmax(-1, Kind::Float).flatten(0, -1)))
                     .collect::<std::result::Result<_, _>>()
@@ -204,11 +194,11 @@ impl HyperController {
                 let mut heads = Vec::with_capacity(log_probs.len());
                 let mut logps = Vec::with_capacity(log_probs.len());
                 for (h, lp) in log_probs.iter().enumerate() {
-                    let n = self.nets[c].n_actions[h] as usize;
+                    let n = net.n_actions[h] as usize;
                     let row = &lp[r * n..(r + 1) * n];
                     let choice = if random {
                         rng.random_range(0..n)
-                    } else if self.ror.is_some() || self.acting == Acting::Argmax {
+                    } else if greedy {
                         // Greedy on RoR's action values or the policy's logits (the log-softmax keeps their order).
                         argmax(row)
                     } else {

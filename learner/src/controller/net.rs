@@ -65,7 +65,7 @@ mod tests {
         let std_of = |preset: &str, name: &str| {
             let config = RunConfig::preset(preset).unwrap();
             let controller = HyperController::new(&config.hyper, &config.learner, 2).unwrap();
-            let vars = controller.vs.variables();
+            let vars = controller.networks.vs.variables();
             let w = &vars[name];
             (
                 w.std(true).double_value(&[]),

@@ -1,5 +1,5 @@
-//! RoR's replay memory and target network (Lai et al. 2021, §5.1; `crate::ror` is its update),
-//! kept inside the controller that acts with them.
+//! RoR's replay memory and target network (Lai et al. 2021, §5.1; `ror.rs` is its rule, which
+//! keeps them).
 
 use std::collections::VecDeque;
 

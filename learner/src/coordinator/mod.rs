@@ -166,7 +166,7 @@ impl Coordinator {
     }
 
     /// ε of a stage: max(0, 1 − stage / epsilon_stages), 0 when disabled (docs/ARCHITECTURE.md §6).
-    /// RoR never explores less than `ror_min_epsilon` (see `ror.rs`).
+    /// RoR never explores less than `ror_min_epsilon` (see `controller/ror.rs`).
     pub fn epsilon_for(config: &RunConfig, stage: u32) -> f32 {
         let stages = config.learner.epsilon_stages;
         let schedule = if stages == 0 { 0.0 } else { (1.0 - stage as f32 / stages as f32).max(0.0) };

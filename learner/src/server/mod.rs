@@ -29,9 +29,7 @@ use crate::controller::HyperController;
 use crate::coordinator::{Coordinator, Plan};
 use crate::error::{Error, Result};
 use crate::pbt::{Population, SnapshotStore};
-use crate::ror::transitions_of;
 use crate::store::{read_baseline, write_atomic, Baseline, RunDir, RunState};
-use autombpo_proto::config::Algorithm;
 
 use drain::{check_drain, maybe_drained};
 use handlers::{
@@ -41,7 +39,6 @@ use handlers::{
 use policy::{policy_loop, PolicyMsg};
 use stage::{maybe_finish_stage, publish_status};
 
-pub use stage::samples_of;
 
 /// Everything the learner process needs, resolved from the CLI.
 #[derive(Debug, Clone)]
@@ -306,9 +303,7 @@ fn start_controller(
     }
     if settings.resume && dir.checkpoint("current").exists() {
         controller.load(&dir.checkpoint("current"))?;
-        if config.learner.algorithm == Algorithm::Ror {
-            refill_ror_memory(&mut controller, dir, config, run_state.stage)?;
-        }
+        controller.resume(&mut || earlier_stages(dir, config, run_state.stage))?;
     } else if let Some(pretrained) = &settings.pretrained {
         let loaded = controller.load_leading(&pretrained.config, &pretrained.checkpoint, &config.hyper)?;
         info!(checkpoint = %pretrained.checkpoint.display(), frozen = loaded, "leading controllers loaded from an earlier run");
@@ -332,9 +327,8 @@ fn start_controller(
     Ok((controller, run_state))
 }
 
-/// RoR replays every earlier stage: a resumed run refills its memory from the persisted
-/// episodes of the stages before `stage`.
-fn refill_ror_memory(controller: &mut HyperController, dir: &RunDir, config: &RunConfig, stage: u32) -> Result<()> {
+/// The persisted complete training episodes of the stages before `stage`, each once.
+fn earlier_stages(dir: &RunDir, config: &RunConfig, stage: u32) -> Result<Vec<Trajectory>> {
     let done_before = stage as u64 * config.learner.episodes_per_stage as u64;
     let mut earlier: Vec<Trajectory> = dir
         .load_trajectories()?
@@ -344,10 +338,7 @@ fn refill_ror_memory(controller: &mut HyperController, dir: &RunDir, config: &Ru
     // A stale duplicate of an episode on disk is not replayed twice.
     earlier.sort_by_key(|t| t.episode);
     earlier.dedup_by_key(|t| t.episode);
-    let refs: Vec<&Trajectory> = earlier.iter().collect();
-    controller.remember(transitions_of(&refs, config.hyper.controllers.len()))?;
-    info!(episodes = earlier.len(), "RoR replay memory refilled");
-    Ok(())
+    Ok(earlier)
 }
 
 /// A PBT run's population, drawn afresh or reloaded when resuming, and the plan carrying its

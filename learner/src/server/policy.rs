@@ -1,5 +1,5 @@
 //! The policy thread: it owns the controller, batches act queries into one forward pass and
-//! runs the PPO and TD updates and checkpoint saves between them.
+//! runs the stage updates (by the run's rule) and checkpoint saves between them.
 
 use std::path::PathBuf;
 use std::sync::mpsc;
@@ -11,14 +11,12 @@ use zenoh::query::Query;
 
 use super::wire::reply_frame;
 use super::Ctx;
-use crate::controller::{DrawKey, HyperController, PpoStats, Sample};
+use crate::controller::{DrawKey, HyperController, UpdateStats};
 use crate::error::{Error, Result};
-use crate::ror::Transition;
 
 pub(super) enum PolicyMsg {
     Act { query: Query, request: ActRequest, epsilon: f32, draw: DrawKey },
-    Update { samples: Vec<Sample>, steps: usize, minibatch: usize, done: oneshot::Sender<Result<PpoStats>> },
-    TdUpdate { transitions: Vec<Transition>, steps: usize, minibatch: usize, done: oneshot::Sender<Result<PpoStats>> },
+    Learn { trajectories: Vec<Trajectory>, steps: usize, minibatch: usize, done: oneshot::Sender<Result<UpdateStats>> },
     Save { path: PathBuf, done: oneshot::Sender<Result<()>> },
 }
 
@@ -39,11 +37,9 @@ pub(super) fn policy_loop(mut controller: HyperController, rx: mpsc::Receiver<Po
         }
         for msg in others {
             match msg {
-                PolicyMsg::Update { samples, steps, minibatch, done } => {
-                    let _ = done.send(controller.ppo_update(&samples, steps, minibatch));
-                }
-                PolicyMsg::TdUpdate { transitions, steps, minibatch, done } => {
-                    let _ = done.send(controller.td_update(transitions, steps, minibatch));
+                PolicyMsg::Learn { trajectories, steps, minibatch, done } => {
+                    let refs: Vec<&Trajectory> = trajectories.iter().collect();
+                    let _ = done.send(controller.learn(&refs, steps, minibatch));
                 }
                 PolicyMsg::Save { path, done } => {
                     let _ = done.send(controller.save(&path));

@@ -1,5 +1,5 @@
-//! Stage ends: PPO sample extraction, the update or the plan's curve files, and the stage
-//! and status metrics.
+//! Stage ends: the controllers' update (by the run's rule, `controller/`) or the plan's curve
+//! files, and the stage and status metrics.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -11,10 +11,9 @@ use tracing::{info, warn};
 
 use super::policy::{call_policy, PolicyMsg};
 use super::{lock, Ctx};
-use crate::controller::{returns_to_go, PpoStats, Sample};
+use crate::controller::UpdateStats;
 use crate::coordinator::Plan;
 use crate::error::{Error, Result};
-use crate::ror::transitions_of;
 use crate::store::{write_atomic, Baseline, StageRecord};
 
 /// Starts the end-of-stage work once every episode of the stage is in.
@@ -43,16 +42,6 @@ pub(super) fn maybe_finish_stage(ctx: &Arc<Ctx>) {
     });
 }
 
-/// Whether a recorded decision fits controller `c` of this run (a malformed trajectory must not
-/// stop the run's training; its bad steps are left out).
-fn fits_controller(config: &RunConfig, c: usize, state: &[f32], heads: &[u32]) -> bool {
-    let Some(knobs) = config.hyper.controllers.get(c) else { return false };
-    state.len() == config.hyper.state_dim(c)
-        && state.iter().all(|x| x.is_finite())
-        && heads.len() == knobs.len()
-        && heads.iter().zip(knobs).all(|(&h, k)| (h as usize) < k.n_actions())
-}
-
 /// A stage end that failed (a full disk, say) is retried after this long.
 const STAGE_RETRY: Duration = Duration::from_secs(5);
 
@@ -78,33 +67,6 @@ fn mean_return(trajectories: &[&Trajectory]) -> f64 {
     per_episode.iter().sum::<f64>() / per_episode.len() as f64
 }
 
-/// PPO samples of trajectories: every answered controller action, with the
-/// undiscounted return-to-go of the hyper-episode as its advantage.
-pub fn samples_of(trajectories: &[&Trajectory], n_controllers: usize) -> Vec<Sample> {
-    let mut samples = Vec::new();
-    for t in trajectories {
-        let rewards: Vec<f32> = t.steps.iter().map(|s| s.reward).collect();
-        for (step, return_to_go) in t.steps.iter().zip(returns_to_go(&rewards)) {
-            if !step.answered || step.actions.len() != n_controllers || step.states.len() != n_controllers {
-                continue;
-            }
-            for (c, action) in step.actions.iter().enumerate() {
-                if action.heads.is_empty() {
-                    continue;
-                }
-                samples.push(Sample {
-                    controller: c,
-                    state: step.states[c].0.clone(),
-                    heads: action.heads.clone(),
-                    old_logps: action.logps.clone(),
-                    return_to_go,
-                });
-            }
-        }
-    }
-    samples
-}
-
 async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
     let (stage, epsilon, trajectories, mut run_state) = {
         let shared = lock(ctx);
@@ -114,7 +76,7 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
     let refs: Vec<&Trajectory> = trajectories.iter().collect();
     let mean = mean_return(&refs);
     let config = &ctx.settings.config;
-    let mut stats = PpoStats::default();
+    let mut stats = UpdateStats::default();
     match &ctx.settings.plan {
         Plan::Train => {
             if run_state.best_return.is_none_or(|best| mean > best) {
@@ -124,30 +86,10 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
                 run_state.best_return = Some(mean);
                 run_state.best_stage = Some(stage);
             }
-            let n_controllers = config.hyper.controllers.len();
             let steps = (config.learner.updates_per_episode as usize) * trajectories.len();
             let minibatch = config.learner.minibatch_size as usize;
-            stats = match config.learner.algorithm {
-                Algorithm::Ppo => {
-                    let mut samples = samples_of(&refs, n_controllers);
-                    samples.retain(|s| {
-                        fits_controller(config, s.controller, &s.state, &s.heads)
-                            && s.old_logps.len() == s.heads.len()
-                            && s.old_logps.iter().all(|l| l.is_finite() && *l <= 0.0)
-                            && s.return_to_go.is_finite()
-                    });
-                    call_policy(ctx, |done| PolicyMsg::Update { samples, steps, minibatch, done }).await?
-                }
-                Algorithm::Ror => {
-                    let mut transitions = transitions_of(&refs, n_controllers);
-                    transitions.retain(|t| {
-                        fits_controller(config, t.controller, &t.state, &t.heads)
-                            && t.next_state.as_ref().is_none_or(|s| fits_controller(config, t.controller, s, &t.heads))
-                            && t.reward.is_finite()
-                    });
-                    call_policy(ctx, |done| PolicyMsg::TdUpdate { transitions, steps, minibatch, done }).await?
-                }
-            };
+            let trajectories = trajectories.clone();
+            stats = call_policy(ctx, |done| PolicyMsg::Learn { trajectories, steps, minibatch, done }).await?;
             // Written beside `current` and promoted only after state.json commits the stage: a
             // learner killed in between resumes from the parameters the committed state names,
             // and never applies a stage's update twice (RunDir::settle_next).
@@ -302,50 +244,4 @@ pub(super) async fn publish_status(ctx: &Ctx) {
         }
     };
     publish(ctx, record).await;
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn step(reward: f32, answered: bool, heads: Vec<Vec<u32>>) -> HyperStep {
-        HyperStep {
-            epoch: 0,
-            env_steps: 0,
-            states: heads.iter().map(|_| F32s(vec![0.0; 8])).collect(),
-            actions: heads.into_iter().map(|h| ControllerAction { logps: vec![-1.0; h.len()], heads: h }).collect(),
-            answered,
-            policy_version: 0,
-            reward,
-            real_ratio: 0.05,
-            policy_updates: 10,
-            rollout_length: 1,
-            model_trained: false,
-        }
-    }
-
-    #[test]
-    fn samples_carry_undiscounted_returns_to_go_and_skip_unanswered_steps() {
-        let t = Trajectory {
-            run: "r".into(),
-            episode: 0,
-            attempt: 1,
-            worker: "w".into(),
-            mode: RunMode::Train,
-            env: "Hopper".into(),
-            seed: 0,
-            complete: true,
-            steps: vec![
-                step(1.0, true, vec![vec![1, 0], vec![2]]),
-                step(-0.5, false, vec![vec![], vec![]]),
-                step(2.0, true, vec![vec![0, 1], vec![]]),
-            ],
-            epoch_returns: F32s(vec![100.0]),
-            env_failovers: 0,
-            model_errors: F32s::default(),
-        };
-        let samples = samples_of(&[&t], 2);
-        let got: Vec<(usize, f32)> = samples.iter().map(|s| (s.controller, s.return_to_go)).collect();
-        assert_eq!(got, vec![(0, 2.5), (1, 2.5), (0, 2.0)]);
-    }
 }

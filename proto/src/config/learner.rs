@@ -11,7 +11,7 @@ use crate::error::Result;
 pub enum Algorithm {
     /// AutoMBPO's PPO (docs/ARCHITECTURE.md §6).
     Ppo,
-    /// RoR: value-based learning of the schedule (after Dong et al.), see `learner/src/ror.rs`.
+    /// RoR: value-based learning of the schedule (after Dong et al.), see `learner/src/controller/ror.rs`.
     Ror,
 }
 

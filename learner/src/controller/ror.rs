@@ -25,20 +25,67 @@
 //! - Their heuristic warm start from a hand-made policy is not used: the paper's comparison
 //!   starts every learner from scratch.
 
+use autombpo_proto::config::{HyperConfig, LearnerConfig};
+use autombpo_proto::Trajectory;
 use rand::Rng;
-use tch::nn::Module;
+use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-use crate::controller::replay::RorState;
-pub use crate::controller::replay::{transitions_of, Transition};
-use crate::controller::{HyperController, PpoStats};
+use super::replay::{transitions_of, RorState, Transition};
+use super::rule::{Networks, Rule, UpdateStats};
 use crate::error::{Error, Result};
 
-impl HyperController {
-    /// Adds transitions to RoR's replay memory (a resumed learner refills it from disk).
-    pub fn remember(&mut self, transitions: Vec<Transition>) -> Result<()> {
-        self.check_transitions(&transitions)?;
-        let ror = self.ror.as_mut().ok_or_else(|| Error::Usage("this learner is not RoR".into()))?;
+/// RoR's rule: the heads are action values, acted on greedily; beside them its replay memory
+/// and target network.
+pub(crate) struct Ror {
+    memory: RorState,
+}
+
+impl Rule for Ror {
+    fn learn(
+        &mut self,
+        networks: &mut Networks,
+        trajectories: &[&Trajectory],
+        steps: usize,
+        minibatch: usize,
+    ) -> Result<UpdateStats> {
+        let mut transitions = transitions_of(trajectories, networks.controllers.len());
+        transitions.retain(|t| {
+            networks.fits(t.controller, &t.state, &t.heads)
+                && t.next_state.as_ref().is_none_or(|s| networks.fits(t.controller, s, &t.heads))
+                && t.reward.is_finite()
+        });
+        self.td_update(networks, transitions, steps, minibatch)
+    }
+
+    fn greedy(&self) -> bool {
+        true
+    }
+
+    /// RoR replays every earlier stage: a resumed run refills its memory from them.
+    fn resume(&mut self, networks: &Networks, earlier: &mut dyn FnMut() -> Result<Vec<Trajectory>>) -> Result<()> {
+        let earlier = earlier()?;
+        let refs: Vec<&Trajectory> = earlier.iter().collect();
+        self.remember(networks, transitions_of(&refs, networks.controllers.len()))?;
+        tracing::info!(episodes = earlier.len(), "RoR replay memory refilled");
+        Ok(())
+    }
+
+    fn loaded(&mut self, networks: &Networks) -> Result<()> {
+        self.memory.sync_target(&networks.vs)
+    }
+}
+
+impl Ror {
+    /// Its target network is built (and drawn) after the online one, from `online`'s values.
+    pub(crate) fn new(online: &nn::VarStore, hyper: &HyperConfig, learner: &LearnerConfig) -> Result<Self> {
+        Ok(Ror { memory: RorState::new(online, hyper, learner)? })
+    }
+
+    /// Adds transitions to the replay memory, refusing any that does not fit its controller.
+    pub(crate) fn remember(&mut self, networks: &Networks, transitions: Vec<Transition>) -> Result<()> {
+        check_transitions(networks, &transitions)?;
+        let ror = &mut self.memory;
         ror.replay.extend(transitions);
         while ror.replay.len() > ror.capacity {
             ror.replay.pop_front();
@@ -46,65 +93,49 @@ impl HyperController {
         Ok(())
     }
 
-    fn check_transitions(&self, transitions: &[Transition]) -> Result<()> {
-        for t in transitions {
-            let net = self
-                .nets
-                .get(t.controller)
-                .ok_or_else(|| Error::BadState("transition of unknown controller".into()))?;
-            let dim = self.state_dims[t.controller];
-            let state_ok = t.state.len() == dim && t.next_state.as_ref().is_none_or(|s| s.len() == dim);
-            if !state_ok || t.heads.len() != net.heads.len() {
-                return Err(Error::BadState("transition shape does not match its controller".into()));
-            }
-            if t.heads.iter().zip(&net.n_actions).any(|(a, n)| i64::from(*a) >= *n) {
-                return Err(Error::BadState("transition action outside its head".into()));
-            }
-            if !t.reward.is_finite() || t.state.iter().chain(t.next_state.iter().flatten()).any(|x| !x.is_finite()) {
-                return Err(Error::BadState("transition is not finite".into()));
-            }
-        }
-        Ok(())
-    }
-
     /// Remembers `transitions`, then `steps` TD minibatch steps of `minibatch` transitions drawn
-    /// from the whole replay memory; bumps the version. `loss` is the mean Huber TD loss.
-    pub fn td_update(&mut self, transitions: Vec<Transition>, steps: usize, minibatch: usize) -> Result<PpoStats> {
-        self.remember(transitions)?;
-        let mut stats = PpoStats { steps, ..PpoStats::default() };
-        let n = self.ror.as_ref().map_or(0, RorState::replay_len);
+    /// from the whole replay memory. `loss` is the mean Huber TD loss.
+    pub(crate) fn td_update(
+        &mut self,
+        networks: &mut Networks,
+        transitions: Vec<Transition>,
+        steps: usize,
+        minibatch: usize,
+    ) -> Result<UpdateStats> {
+        self.remember(networks, transitions)?;
+        let mut stats = UpdateStats { steps, ..UpdateStats::default() };
+        let n = self.memory.replay_len();
         if n > 0 {
             let minibatch = minibatch.clamp(1, n);
             for _ in 0..steps {
-                let picks: Vec<usize> = (0..minibatch).map(|_| self.rng.random_range(0..n)).collect();
-                let loss = self.td_loss(&picks);
-                self.opt.zero_grad();
+                let picks: Vec<usize> = (0..minibatch).map(|_| networks.rng.random_range(0..n)).collect();
+                let loss = self.td_loss(networks, &picks);
+                networks.opt.zero_grad();
                 loss.backward();
-                self.opt.step();
+                networks.opt.step();
                 stats.loss += loss.double_value(&[]) / steps as f64;
-                let ror = self.ror.as_mut().expect("checked by remember");
+                let ror = &mut self.memory;
                 ror.steps += 1;
                 if ror.steps.is_multiple_of(ror.target_every) {
-                    ror.target_vs.copy(&self.vs)?;
+                    ror.target_vs.copy(&networks.vs)?;
                 }
             }
         }
-        self.version += 1;
         Ok(stats)
     }
 
-    fn td_loss(&self, picks: &[usize]) -> Tensor {
-        let ror = self.ror.as_ref().expect("RoR state");
+    fn td_loss(&self, networks: &Networks, picks: &[usize]) -> Tensor {
+        let ror = &self.memory;
         let batch: Vec<&Transition> = picks.iter().map(|&i| &ror.replay[i]).collect();
         let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
-        for (c, net) in self.nets.iter().enumerate() {
+        for (c, net) in networks.controllers.iter().enumerate() {
             let rows: Vec<&&Transition> = batch.iter().filter(|t| t.controller == c).collect();
             if rows.is_empty() {
                 continue;
             }
             let n = rows.len() as i64;
-            let dim = self.state_dims[c] as i64;
-            let zeros = vec![0.0f32; self.state_dims[c]];
+            let dim = networks.state_dims[c] as i64;
+            let zeros = vec![0.0f32; networks.state_dims[c]];
             let states = Tensor::from_slice(&rows.iter().flat_map(|t| t.state.iter().copied()).collect::<Vec<_>>())
                 .reshape([n, dim]);
             let next = Tensor::from_slice(
@@ -128,10 +159,31 @@ impl HyperController {
     }
 }
 
+fn check_transitions(networks: &Networks, transitions: &[Transition]) -> Result<()> {
+    for t in transitions {
+        let net = networks
+            .controllers
+            .get(t.controller)
+            .ok_or_else(|| Error::BadState("transition of unknown controller".into()))?;
+        let dim = networks.state_dims[t.controller];
+        let state_ok = t.state.len() == dim && t.next_state.as_ref().is_none_or(|s| s.len() == dim);
+        if !state_ok || t.heads.len() != net.heads.len() {
+            return Err(Error::BadState("transition shape does not match its controller".into()));
+        }
+        if t.heads.iter().zip(&net.n_actions).any(|(a, n)| i64::from(*a) >= *n) {
+            return Err(Error::BadState("transition action outside its head".into()));
+        }
+        if !t.reward.is_finite() || t.state.iter().chain(t.next_state.iter().flatten()).any(|x| !x.is_finite()) {
+            return Err(Error::BadState("transition is not finite".into()));
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::controller::DrawKey;
+    use crate::controller::{DrawKey, HyperController};
     use autombpo_proto::config::{Algorithm, Knob};
     use autombpo_proto::{ControllerAction, F32s, HyperStep, RunConfig, RunMode, Trajectory};
 
@@ -184,7 +236,7 @@ mod tests {
             let episodes: Vec<Trajectory> =
                 (0..8).map(|e| trajectory(play(&mut controller, 0.3, stage * 9 + e))).collect();
             let refs: Vec<&Trajectory> = episodes.iter().collect();
-            controller.td_update(transitions_of(&refs, 1), 30 * 8, 64).unwrap();
+            controller.learn(&refs, 30 * 8, 64).unwrap();
             greedy_return = play(&mut controller, 0.0, stage * 9 + 8).iter().map(|s| s.reward).sum::<f32>();
             if greedy_return >= 6.0 {
                 break;
@@ -253,7 +305,8 @@ mod tests {
     #[test]
     fn malformed_transitions_are_refused() {
         let config = ror_config();
-        let mut controller = HyperController::new(&config.hyper, &config.learner, 1).unwrap();
+        let controller = HyperController::new(&config.hyper, &config.learner, 1).unwrap();
+        let mut ror = Ror::new(&controller.networks.vs, &config.hyper, &config.learner).unwrap();
         let dim = config.hyper.state_dim(0);
         let good = Transition { controller: 0, state: vec![0.0; dim], heads: vec![1], reward: 1.0, next_state: None };
         let bad = [
@@ -263,11 +316,8 @@ mod tests {
             Transition { reward: f32::NAN, ..good.clone() },
         ];
         for t in bad {
-            assert!(controller.remember(vec![t]).is_err());
+            assert!(ror.remember(&controller.networks, vec![t]).is_err());
         }
-        assert!(controller.remember(vec![good]).is_ok());
-        let ppo = RunConfig::preset("smoke").unwrap();
-        let mut ppo = HyperController::new(&ppo.hyper, &ppo.learner, 1).unwrap();
-        assert!(ppo.td_update(Vec::new(), 1, 1).is_err(), "a PPO learner has no replay memory");
+        assert!(ror.remember(&controller.networks, vec![good]).is_ok());
     }
 }

@@ -56,7 +56,8 @@ fn cpu_secs(stat: &str) -> Option<f64> {
 }
 
 fn peak_rss_mib(status: &str) -> Option<f64> {
-    let kib: f64 = status.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().strip_suffix("kB")?.trim().parse().ok()?;
+    let kib: f64 =
+        status.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().strip_suffix("kB")?.trim().parse().ok()?;
     Some(kib / 1024.0)
 }
 

@@ -72,4 +72,3 @@ pub(crate) trait Rule: Send {
         Ok(())
     }
 }
-

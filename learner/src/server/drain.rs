@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use tracing::info;
 
-use super::{lock, Ctx};
+use super::ctx::{lock, Ctx};
 
 /// Whether the drain file is there; said once, with the episodes still to come in.
 pub(super) fn check_drain(ctx: &Arc<Ctx>) {

@@ -11,17 +11,17 @@ use tracing::{error, info, warn};
 use zenoh::query::Query;
 use zenoh::sample::SampleKind;
 
+use super::ctx::{lock, lock_snapshots, Ctx};
 use super::policy::PolicyMsg;
 use super::stage::{maybe_finish_stage, publish, start_linger};
 use super::wire::{decode_payload, decode_query, payload_of, reply_error, reply_frame};
-use super::{lock, lock_snapshots, Ctx};
 use crate::controller::DrawKey;
 use crate::coordinator::{FailureVerdict, Verdict, TOKEN_GRACE};
 use crate::pbt::ChunkError;
 use crate::store::{write_atomic, RunDir, RunFailure};
 
 pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
-    let Some(request) = decode_query::<AssignRequest>(ctx, &query) else { return };
+    let Some(request) = decode_query::<AssignRequest>(ctx.settings.max_payload, &query) else { return };
     if let Err(e) = keys::validate_chunk("worker id", &request.worker) {
         return reply_error(&query, ErrorCode::InvalidArgument, e.to_string());
     }
@@ -60,7 +60,7 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
 }
 
 pub(super) async fn handle_act(ctx: &Arc<Ctx>, query: Query) {
-    let Some(request) = decode_query::<ActRequest>(ctx, &query) else { return };
+    let Some(request) = decode_query::<ActRequest>(ctx.settings.max_payload, &query) else { return };
     let (epsilon, draw) = {
         let mut shared = lock(ctx);
         let live = shared.coordinator.is_live(request.episode, request.attempt);
@@ -83,8 +83,8 @@ pub(super) async fn handle_act(ctx: &Arc<Ctx>, query: Query) {
 }
 
 pub(super) async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
-    let Some(frame) = payload_of(ctx, &query) else { return };
-    let Some(SubmitRequest { trajectory }) = decode_payload(ctx, &query, &frame) else { return };
+    let Some(frame) = payload_of(ctx.settings.max_payload, &query) else { return };
+    let Some(SubmitRequest { trajectory }) = decode_payload(ctx.settings.max_payload, &query, &frame) else { return };
     let verdict = lock(ctx).coordinator.verdict(&trajectory);
     let status = match verdict {
         Verdict::Unknown => {
@@ -140,7 +140,7 @@ pub(super) async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
 /// A worker slot's report of a failed episode: counted, and the run stopped on it when it cannot
 /// run (docs/ARCHITECTURE.md §2, "Failed episodes").
 pub(super) async fn handle_failure(ctx: &Arc<Ctx>, query: Query) {
-    let Some(report) = decode_query::<FailureReport>(ctx, &query) else { return };
+    let Some(report) = decode_query::<FailureReport>(ctx.settings.max_payload, &query) else { return };
     if let Err(e) = keys::validate_chunk("worker id", &report.worker) {
         return reply_error(&query, ErrorCode::InvalidArgument, e.to_string());
     }
@@ -225,7 +225,7 @@ fn not_pbt(query: &Query) {
 }
 
 pub(super) async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
-    let Some(report) = decode_query::<PbtReport>(ctx, &query) else { return };
+    let Some(report) = decode_query::<PbtReport>(ctx.settings.max_payload, &query) else { return };
     let outcome = {
         let mut guard = lock(ctx);
         let shared = &mut *guard;
@@ -273,7 +273,7 @@ pub(super) async fn handle_snapshot(ctx: &Arc<Ctx>, query: Query) {
 }
 
 fn serve_snapshot(ctx: &Ctx, query: &Query) {
-    let Some(request) = decode_query::<SnapshotRequest>(ctx, query) else { return };
+    let Some(request) = decode_query::<SnapshotRequest>(ctx.settings.max_payload, query) else { return };
     if let SnapshotRequest::Put { attempt, chunk } = &request {
         if !lock(ctx).coordinator.is_live(chunk.id.episode, *attempt) {
             return reply_error(

@@ -5,12 +5,15 @@
 //! are answered from one forward pass, and PPO updates run between stages on
 //! the same thread, so no lock guards the tensors.
 //!
-//! This module holds start-up, resume and the select loop; `handlers.rs` the queries,
-//! `stage.rs` the stage ends, `policy.rs` the policy thread, `wire.rs` the reply helpers.
+//! This module holds start-up, resume and the select loop; `settings.rs` what the process is
+//! told, `ctx.rs` the state its handlers share, `handlers.rs` the queries, `stage.rs` the stage
+//! ends, `drain.rs` the drain, `policy.rs` the policy thread, `wire.rs` the reply helpers.
 
+mod ctx;
 mod drain;
 mod handlers;
 mod policy;
+mod settings;
 mod stage;
 mod wire;
 
@@ -31,91 +34,15 @@ use crate::error::{Error, Result};
 use crate::pbt::{Population, SnapshotStore};
 use crate::store::{read_baseline, write_atomic, Baseline, RunDir, RunState};
 
+use ctx::{lock, Ctx, Shared};
 use drain::{check_drain, maybe_drained};
 use handlers::{
     handle_act, handle_assign, handle_failure, handle_liveliness, handle_pbt, handle_snapshot, handle_submit,
     pbt_state_path, requeue_ghosts,
 };
-use policy::{policy_loop, PolicyMsg};
+use policy::policy_loop;
+pub use settings::{LearnerSettings, Pretrained};
 use stage::{maybe_finish_stage, publish_status};
-
-
-/// Everything the learner process needs, resolved from the CLI.
-#[derive(Debug, Clone)]
-pub struct LearnerSettings {
-    pub run: String,
-    pub id: String,
-    pub run_dir: PathBuf,
-    pub config: RunConfig,
-    pub plan: Plan,
-    pub zenoh: ZenohArgs,
-    /// Reward baseline file: read by train and eval, written by the baseline plan
-    /// (default: `<run-dir>/baseline.json`).
-    pub baseline: Option<PathBuf>,
-    /// Controller to load before serving (eval, or a transfer).
-    pub controller: Option<PathBuf>,
-    /// Controllers of an earlier run that lead this run's and are not trained (staged scheme).
-    pub pretrained: Option<Pretrained>,
-    pub resume: bool,
-    /// Start over in a run dir that already holds a run (refused without it).
-    pub force: bool,
-    pub seed: u64,
-    pub max_payload: usize,
-    /// How long to keep answering `Finished` after the run ends (not between phases), or
-    /// `Closed` after it stopped on a failed episode.
-    pub linger: Duration,
-    /// libtorch threads of the policy thread. The hyper-controller is small: more
-    /// threads than one only spin in OpenMP between batches and take the CPU
-    /// from the Zenoh threads that carry the answers.
-    pub threads: usize,
-    /// Record the run's metrics into `<run_dir>/tensorboard` and `<run_dir>/csv` ([`crate::record`]).
-    pub record: bool,
-    /// Another phase follows in this process ([`run_phases`]): once this plan is done, workers
-    /// are told to wait rather than that the run is over, so they stay for the next phase.
-    pub next_phase: bool,
-    /// A file whose appearance asks the learner to drain and stop (`drain.rs`): the Slurm
-    /// recipe writes it on the time-limit signal.
-    pub drain_file: Option<PathBuf>,
-}
-
-/// An earlier run whose controllers, from one of its checkpoints, lead a new run's.
-#[derive(Debug, Clone)]
-pub struct Pretrained {
-    /// The earlier run's resolved config.
-    pub config: RunConfig,
-    pub checkpoint: PathBuf,
-}
-
-struct Shared {
-    coordinator: Coordinator,
-    /// A PBT run's population.
-    population: Option<Population>,
-    /// When PBT last warned that members wait for members no slot has taken.
-    starved_warning: Option<std::time::Instant>,
-    run_state: RunState,
-    workers: BTreeSet<String>,
-    stage_running: bool,
-    /// Submitted trajectories refused for a value no sane worker sends.
-    refused_submissions: u64,
-    /// The drain file was seen: no more episodes are handed out.
-    draining: bool,
-    /// Drained: the serve loop ended with episodes of the run still to run.
-    drained: bool,
-}
-
-struct Ctx {
-    settings: LearnerSettings,
-    keys: RunKeys,
-    dir: RunDir,
-    shared: Mutex<Shared>,
-    /// Workers' snapshots: PBT exchanges and checkpoints of long runs. Apart from `shared`, so
-    /// that their disk work (chunks of MiBs, fsync) never holds up assign, act or submit; taken
-    /// after `shared` where both are needed, never the other way round.
-    snapshots: Mutex<SnapshotStore>,
-    policy: mpsc::Sender<PolicyMsg>,
-    session: zenoh::Session,
-    done: CancellationToken,
-}
 
 /// Runs the learner until the plan is done (plus the linger time) or `shutdown`.
 pub async fn run(settings: LearnerSettings, shutdown: CancellationToken) -> Result<()> {
@@ -445,14 +372,6 @@ fn check_baseline(baseline: &Baseline, config: &RunConfig) -> Result<()> {
 
 pub async fn open_session(args: &ZenohArgs) -> Result<zenoh::Session> {
     zenoh::open(args.zenoh_config()?).await.map_err(Error::zenoh)
-}
-
-fn lock(ctx: &Ctx) -> std::sync::MutexGuard<'_, Shared> {
-    ctx.shared.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-
-fn lock_snapshots(ctx: &Ctx) -> std::sync::MutexGuard<'_, SnapshotStore> {
-    ctx.snapshots.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 /// `D/best` or `D` → `D/checkpoints/best.ot`; a file path is taken as is.

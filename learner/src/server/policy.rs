@@ -10,7 +10,6 @@ use tokio::sync::oneshot;
 use zenoh::query::Query;
 
 use super::wire::reply_frame;
-use super::Ctx;
 use crate::controller::{DrawKey, HyperController, UpdateStats};
 use crate::error::{Error, Result};
 
@@ -79,8 +78,12 @@ fn answer_acts(controller: &mut HyperController, acts: Vec<(Query, ActRequest, f
     }
 }
 
-pub(super) async fn call_policy<T>(ctx: &Ctx, make: impl FnOnce(oneshot::Sender<Result<T>>) -> PolicyMsg) -> Result<T> {
+/// Asks the policy thread behind `policy` for what `make` builds, and waits for its answer.
+pub(super) async fn call_policy<T>(
+    policy: &mpsc::Sender<PolicyMsg>,
+    make: impl FnOnce(oneshot::Sender<Result<T>>) -> PolicyMsg,
+) -> Result<T> {
     let (tx, rx) = oneshot::channel();
-    ctx.policy.send(make(tx)).map_err(|_| Error::Usage("policy thread is gone".into()))?;
+    policy.send(make(tx)).map_err(|_| Error::Usage("policy thread is gone".into()))?;
     rx.await.map_err(|_| Error::Usage("policy thread dropped a request".into()))?
 }

@@ -9,8 +9,8 @@ use autombpo_proto::keys::Role;
 use autombpo_proto::*;
 use tracing::{info, warn};
 
+use super::ctx::{lock, Ctx};
 use super::policy::{call_policy, PolicyMsg};
-use super::{lock, Ctx};
 use crate::controller::UpdateStats;
 use crate::coordinator::Plan;
 use crate::error::{Error, Result};
@@ -82,19 +82,19 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
             if run_state.best_return.is_none_or(|best| mean > best) {
                 // `best` holds the parameters that produced the best stage, i.e. before its update.
                 let path = ctx.dir.checkpoint("best");
-                call_policy(ctx, |done| PolicyMsg::Save { path, done }).await?;
+                call_policy(&ctx.policy, |done| PolicyMsg::Save { path, done }).await?;
                 run_state.best_return = Some(mean);
                 run_state.best_stage = Some(stage);
             }
             let steps = (config.learner.updates_per_episode as usize) * trajectories.len();
             let minibatch = config.learner.minibatch_size as usize;
             let trajectories = trajectories.clone();
-            stats = call_policy(ctx, |done| PolicyMsg::Learn { trajectories, steps, minibatch, done }).await?;
+            stats = call_policy(&ctx.policy, |done| PolicyMsg::Learn { trajectories, steps, minibatch, done }).await?;
             // Written beside `current` and promoted only after state.json commits the stage: a
             // learner killed in between resumes from the parameters the committed state names,
             // and never applies a stage's update twice (RunDir::settle_next).
             let path = ctx.dir.checkpoint("next");
-            call_policy(ctx, |done| PolicyMsg::Save { path, done }).await?;
+            call_policy(&ctx.policy, |done| PolicyMsg::Save { path, done }).await?;
             run_state.policy_version += 1;
         }
         Plan::Baseline { .. } => write_baseline_curve(ctx, &refs)?,

@@ -7,8 +7,6 @@ use tracing::warn;
 use zenoh::query::Query;
 use zenoh::Wait;
 
-use super::Ctx;
-
 pub(super) fn reply_frame(query: &Query, frame: Vec<u8>) {
     if let Err(e) = query.reply(query.key_expr().clone(), frame).wait() {
         warn!(error = %e, "reply failed");
@@ -20,26 +18,24 @@ pub(super) fn reply_error(query: &Query, code: ErrorCode, message: String) {
     reply_frame(query, codec::encode(&ErrorReply { code, message }));
 }
 
-pub(super) fn payload_of(ctx: &Ctx, query: &Query) -> Option<Vec<u8>> {
+/// The query's payload, or `None` (the query answered `TooLarge`) when it is over `max_payload`
+/// bytes.
+pub(super) fn payload_of(max_payload: usize, query: &Query) -> Option<Vec<u8>> {
     let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-    if bytes.len() > ctx.settings.max_payload {
-        reply_error(
-            query,
-            ErrorCode::TooLarge,
-            format!("{} bytes over the {} limit", bytes.len(), ctx.settings.max_payload),
-        );
+    if bytes.len() > max_payload {
+        reply_error(query, ErrorCode::TooLarge, format!("{} bytes over the {max_payload} limit", bytes.len()));
         return None;
     }
     Some(bytes)
 }
 
-pub(super) fn decode_query<M: Message>(ctx: &Ctx, query: &Query) -> Option<M> {
-    decode_payload(ctx, query, &payload_of(ctx, query)?)
+pub(super) fn decode_query<M: Message>(max_payload: usize, query: &Query) -> Option<M> {
+    decode_payload(max_payload, query, &payload_of(max_payload, query)?)
 }
 
 /// Decodes `bytes`, answering the query with the decode error when it fails.
-pub(super) fn decode_payload<M: Message>(ctx: &Ctx, query: &Query, bytes: &[u8]) -> Option<M> {
-    match decode_with_limit::<M>(bytes, ctx.settings.max_payload) {
+pub(super) fn decode_payload<M: Message>(max_payload: usize, query: &Query, bytes: &[u8]) -> Option<M> {
+    match decode_with_limit::<M>(bytes, max_payload) {
         Ok(message) => Some(message),
         Err(e) => {
             let reply = error_for(&e);

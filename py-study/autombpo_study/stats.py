@@ -3,7 +3,9 @@
 Welch's t-test on the pooled arm's per-seed means, two-sided and one-sided "below", the paired
 t-test by seed and Mann-Whitney U as checks) and docs/study/PROTOCOL-2.md ("Tests and decision
 rule": the paired t-test of argmax - sample on per-seed means, with its 95 % t interval and the
-Wilcoxon signed-rank test as its check).
+Wilcoxon signed-rank test as its check) and docs/study/PROTOCOL-3.md ("Tests and decision rule":
+the same paired test with its 97.5 % interval too, Holm's correction over a family of two, and
+McNemar's test of success on paired seeds).
 """
 
 from __future__ import annotations
@@ -121,6 +123,49 @@ def paired(a: dict[int, float], b: dict[int, float]) -> dict:
         "paired_p": float(t.pvalue),
         "wilcoxon_p": float(stats.wilcoxon(d).pvalue),
     }
+
+
+def t_interval(differences, level: float) -> list[float] | None:
+    """The two-sided `level` t interval of the mean of paired differences (None below two, or
+    when every difference is the same and the interval is a point without a spread)."""
+    d = np.asarray(differences, dtype=float)
+    if len(d) < 2 or np.ptp(d) == 0:
+        return None
+    half = stats.t.ppf(0.5 + level / 2, len(d) - 1) * d.std(ddof=1) / math.sqrt(len(d))
+    return [float(d.mean() - half), float(d.mean() + half)]
+
+
+def holm(pvalues: dict[str, float | None], alpha: float = 0.05) -> dict[str, dict]:
+    """Holm's step-down correction over a family: the smallest p is compared with alpha / m, the
+    next with alpha / (m - 1), ..., stopping at the first that fails; each test's adjusted p
+    (the running maximum of (m - i) p_(i), capped at 1) is below alpha exactly where it is
+    rejected. An undefined p (a test that could not be made) is never rejected and still counts
+    in m, so it does not loosen the others' thresholds."""
+    m = len(pvalues)
+    order = sorted(pvalues, key=lambda k: (pvalues[k] is None, pvalues[k] if pvalues[k] is not None else 0.0))
+    out, running, stopped = {}, 0.0, False
+    for i, key in enumerate(order):
+        p = pvalues[key]
+        threshold = alpha / (m - i)
+        if p is None:
+            out[key] = {"threshold": threshold, "adjusted_p": None, "rejected": False}
+            stopped = True
+            continue
+        running = max(running, min(1.0, (m - i) * p))
+        rejected = not stopped and p < threshold
+        stopped = stopped or not rejected
+        out[key] = {"threshold": threshold, "adjusted_p": running, "rejected": rejected}
+    return {k: out[k] for k in pvalues}
+
+
+def mcnemar(a: dict[int, bool], b: dict[int, bool]) -> dict:
+    """McNemar's exact test of two paired binary outcomes on the seeds both have: the two-sided
+    binomial test of the discordant pairs (a only against b only); p 1 without a discordant pair."""
+    common = sorted(set(a) & set(b))
+    only_a = sum(bool(a[s]) and not b[s] for s in common)
+    only_b = sum(bool(b[s]) and not a[s] for s in common)
+    p = float(stats.binomtest(only_a, only_a + only_b, 0.5).pvalue) if only_a + only_b else 1.0
+    return {"n": len(common), "only_x": only_a, "only_y": only_b, "p": p}
 
 
 def clean(value):

@@ -3,9 +3,9 @@
 # set against what the job was given (--mem, SLURM_MEM_PER_NODE). Each figure can be set in the
 # job's environment for a run whose envs or shapes differ.
 MEM_PER_SLOT_MIB="${MEM_PER_SLOT_MIB:-2048}"            # one MBPO instance; 872 MiB peak at paper-hopper, full k = 15 pool
-MEM_PER_WORKER_MIB="${MEM_PER_WORKER_MIB:-256}"         # a worker process beside its slots; 148 MiB peak with one smoke slot
+MEM_PER_WORKER_MIB="${MEM_PER_WORKER_MIB:-256}"         # a worker process beside its slots; 148-205 MiB peak with one smoke slot
 MEM_PER_ENV_SERVER_MIB="${MEM_PER_ENV_SERVER_MIB:-512}" # 59 MiB of imports, ~30 MiB per PyBullet env (8 slots' envs)
-MEM_LEARNER_MIB="${MEM_LEARNER_MIB:-1024}"              # the learner and router; 161 MiB peak with 32 workers
+MEM_LEARNER_MIB="${MEM_LEARNER_MIB:-1024}"              # the learner and router; 161-217 MiB peak with 32 workers
 
 # worker_node_mib: what a worker node's worker processes, slots and env servers need.
 worker_node_mib() {

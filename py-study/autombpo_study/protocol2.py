@@ -18,7 +18,6 @@ probability of improvement.
 
 from __future__ import annotations
 
-import argparse
 import json
 import tomllib
 from pathlib import Path
@@ -28,7 +27,7 @@ import numpy as np
 from . import plots, robust
 from . import summary as study_summary
 from .protocol1 import PPO_SEEDS, rliable_table
-from .results import curves, finals, finite, hours_by_phase, load_results, protocol_commit
+from .results import curves, finals, finite, hours_by_phase, load_results, protocol_commit, report_main
 from .schedules import schedules
 from .stats import SUCCESS, clean, describe, fmt, paired, per_seed, pooled_row, seed_means, tests
 
@@ -210,13 +209,7 @@ def table(summary: dict) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("docs", type=Path, help="the protocol's folder (docs/study/protocol-2)")
-    parser.add_argument("--durations", type=Path)
-    args = parser.parse_args()
-    summary = report(args.docs, args.durations, draw=True)
-    print(table(summary))
-    print(json.dumps(summary["decision"]))
+    report_main(report, table, "docs/study/protocol-2")
 
 
 if __name__ == "__main__":

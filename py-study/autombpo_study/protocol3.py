@@ -21,7 +21,6 @@ tested nowhere (the protocol's stopping rule).
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import math
@@ -33,7 +32,7 @@ from scipy import stats as sps
 
 from . import plots, robust
 from .protocol1 import hyper_rewards
-from .results import curves, finite, hours_by_phase, load_results, protocol_commit, read_jsonl
+from .results import curves, finite, hours_by_phase, load_results, protocol_commit, read_jsonl, report_main
 from .schedules import schedules
 from .stats import SUCCESS, clean, describe, fmt, holm, mcnemar, paired, seed_means, t_interval, tests
 
@@ -175,23 +174,14 @@ def decisions(primary: dict, complete: bool, phase_b: dict) -> list[str]:
                 "landed): protocol 3 makes no claim about AutoMBPO against either fixed schedule."]
     h1, h2 = primary["H1"], primary["H2"]
     lines = []
-    if h1["direction"] == "up":
-        lines.append(f"AutoMBPO schedules MBPO better than MBPO's schedule on this problem (H1: {interval_text(h1)}, "
-                     f"Holm-adjusted p {fmt(h1['holm_p'], 4)}).")
-    elif h1["direction"] == "down":
-        # The rule names only the upward claim for H1; a downward rejection is stated as H2's is.
-        lines.append(f"AutoMBPO schedules MBPO below MBPO's schedule on this problem (H1: {interval_text(h1)}, "
-                     f"Holm-adjusted p {fmt(h1['holm_p'], 4)}).")
-    else:
-        lines.append(f"The difference between AutoMBPO and MBPO's schedule is not shown (H1: {interval_text(h1)}).")
-    if h2["direction"] == "up":
-        lines.append(f"AutoMBPO schedules MBPO better than the best fixed schedule on this problem "
-                     f"(H2: {interval_text(h2)}, Holm-adjusted p {fmt(h2['holm_p'], 4)}).")
-    elif h2["direction"] == "down":
-        lines.append(f"AutoMBPO schedules MBPO below the best fixed schedule on this problem "
-                     f"(H2: {interval_text(h2)}, Holm-adjusted p {fmt(h2['holm_p'], 4)}).")
-    else:
-        lines.append(f"The difference between AutoMBPO and the best fixed schedule is not shown (H2: {interval_text(h2)}).")
+    # The rule names only the upward claim for H1; a downward rejection is stated as H2's is.
+    for name, r, fixed in (("H1", h1, "MBPO's schedule"), ("H2", h2, "the best fixed schedule")):
+        if r["direction"] in ("up", "down"):
+            ranked = "better than" if r["direction"] == "up" else "below"
+            lines.append(f"AutoMBPO schedules MBPO {ranked} {fixed} on this problem ({name}: {interval_text(r)}, "
+                         f"Holm-adjusted p {fmt(r['holm_p'], 4)}).")
+        else:
+            lines.append(f"The difference between AutoMBPO and {fixed} is not shown ({name}: {interval_text(r)}).")
     lines.append("Protocol 1's claim is confirmed." if h1["direction"] == "up" else "Protocol 1's claim is not confirmed.")
     for name, r in (("H1", h1), ("H2", h2)):
         if r["below_planned_power"]:
@@ -567,13 +557,7 @@ def table(summary: dict) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("docs", type=Path, help="the protocol's folder (docs/study/protocol-3)")
-    parser.add_argument("--durations", type=Path)
-    args = parser.parse_args()
-    summary = report(args.docs, args.durations, draw=True)
-    print(table(summary))
-    print(json.dumps(summary["decision"]))
+    report_main(report, table, "docs/study/protocol-3")
 
 
 if __name__ == "__main__":

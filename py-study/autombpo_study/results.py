@@ -5,6 +5,7 @@ bookkeeping beside them (durations.tsv, machines.tsv, the commit that added a pr
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -176,3 +177,15 @@ def machines_by_chunk(docs: Path) -> dict[str, dict[str, str | None]]:
     for chunk in sorted((docs / "results").glob("*/c*.json")):
         out.setdefault(chunk.parent.name, {})[chunk.stem] = tags.get(f"{chunk.parent.name}/{chunk.stem}")
     return out
+
+
+def report_main(report, table, folder: str) -> None:
+    """A protocol report's command line: its docs folder (`folder`, e.g. docs/study/protocol-2)
+    and `--durations`; writes the summary with its plots, prints the table and the decision."""
+    parser = argparse.ArgumentParser()
+    parser.add_argument("docs", type=Path, help=f"the protocol's folder ({folder})")
+    parser.add_argument("--durations", type=Path)
+    args = parser.parse_args()
+    summary = report(args.docs, args.durations, draw=True)
+    print(table(summary))
+    print(json.dumps(summary["decision"]))

@@ -7,6 +7,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+from made_up import write_chunk
 
 from autombpo_study import protocol1 as sp
 from autombpo_study import results, robust, summary
@@ -28,11 +29,6 @@ reward_scale = 300.0
 model_decision_bonus = 0.05
 """
 BASELINE = [-1300.0, -1000.0]
-
-
-def write_chunk(results: Path, arm: str, k: int, data: dict) -> None:
-    (results / arm).mkdir(parents=True, exist_ok=True)
-    (results / arm / f"c{k}.json").write_text(json.dumps(data))
 
 
 def controller_run(seed: int, returns: list[float], trained: list[bool]) -> dict:

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from made_up import controller_run, curve, write_chunk
+
 from autombpo_study import protocol3 as sp3
 from autombpo_study.stats import holm, mcnemar, t_interval
 
@@ -22,22 +24,6 @@ ROOT = Path(__file__).resolve().parents[2]
 RECORD = ROOT / "docs" / "study" / "record"
 SEEDS = list(range(6000, 6064))
 PBT_SEEDS = list(range(6000, 6016))
-STEPS = 48  # 6 epochs of 8 hyper-steps in the preset's config
-
-
-def write_chunk(results: Path, arm: str, k: int, data: dict) -> None:
-    (results / arm).mkdir(parents=True, exist_ok=True)
-    (results / arm / f"c{k}.json").write_text(json.dumps(data))
-
-
-def curve(final: float) -> list[float]:
-    return [-1200.0, -900.0, -700.0, -600.0, -550.0, final]
-
-
-def controller_run(seed: int, final: float, trainings: int) -> dict:
-    return {"seed": seed, "returns": curve(final),
-            "schedule": {"model_trained": [True] * trainings + [False] * (STEPS - trainings),
-                         "real_ratio": [0.05] * STEPS, "policy_updates": [20] * STEPS}}
 
 
 def zero_mean(rng, scale: float) -> dict[int, float]:

@@ -2,8 +2,6 @@
 //! table is read from those lines): its CPU time, all threads, and its peak resident memory.
 //! Read from Linux's `/proc/self`; elsewhere nothing is known.
 
-use std::fmt;
-
 /// The process's CPU time and peak RSS so far.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Usage {
@@ -35,12 +33,6 @@ impl Usage {
     /// Peak RSS to 0.1 MiB.
     pub fn peak_rss_mib_rounded(&self) -> f64 {
         (self.peak_rss_mib * 10.0).round() / 10.0
-    }
-}
-
-impl fmt::Display for Usage {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "cpu_secs={:.2} peak_rss_mib={:.1}", self.cpu_secs, self.peak_rss_mib)
     }
 }
 
@@ -76,7 +68,7 @@ mod tests {
     #[test]
     fn this_process_has_used_something() {
         let usage = Usage::of_self().expect("/proc/self on Linux");
-        assert!(usage.peak_rss_mib > 1.0, "{usage}");
-        assert!(usage.cpu_secs >= 0.0, "{usage}");
+        assert!(usage.peak_rss_mib > 1.0, "{usage:?}");
+        assert!(usage.cpu_secs >= 0.0, "{usage:?}");
     }
 }

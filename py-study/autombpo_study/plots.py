@@ -160,9 +160,12 @@ def schedules(sched: dict, out: Path, name: str = "schedules") -> list[Path]:
     return save(fig, out, name)
 
 
-def paired(rows: list[dict], out: Path, name: str = "paired") -> list[Path]:
+def paired(rows: list[dict], out: Path, name: str = "paired",
+           xlabel: str = "argmax − sample, final-epoch return of the same evaluation seed",
+           title: str = "argmax − sample by seed (dot), mean and 95 % t interval (bar)", unit: str = "") -> list[Path]:
     """Per-seed differences a row a comparison (a dot a seed), with the mean difference and its
-    95 % t interval (the protocol's paired test). Rows: label, differences, mean, ci95."""
+    95 % t interval (the protocol's paired test). Rows: label, differences, mean, ci95; the
+    defaults name protocol 2's comparison, `unit` follows each row's n."""
     fig, ax = plt.subplots(figsize=(10, 0.45 * len(rows) + 1.3))
     rng = np.random.default_rng(0)
     for i, row in enumerate(rows):
@@ -176,8 +179,8 @@ def paired(rows: list[dict], out: Path, name: str = "paired") -> list[Path]:
         if row.get("mean") is not None:
             ax.plot(row["mean"], y, "|", color="black", markersize=14, mew=2)
     ax.axvline(0, color="black", ls="--", lw=1)
-    ax.set_yticks(range(len(rows)), [f"{r['label']} (n {len(r['differences'])})" for r in reversed(rows)])
-    ax.set_xlabel("argmax − sample, final-epoch return of the same evaluation seed")
-    ax.set_title("argmax − sample by seed (dot), mean and 95 % t interval (bar)")
+    ax.set_yticks(range(len(rows)), [f"{r['label']} (n {len(r['differences'])}{unit})" for r in reversed(rows)])
+    ax.set_xlabel(xlabel)
+    ax.set_title(title)
     fig.tight_layout()
     return save(fig, out, name)

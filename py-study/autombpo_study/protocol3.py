@@ -405,28 +405,6 @@ def _common(a: dict[int, float], b: dict[int, float]) -> tuple[list[float], list
     return [a[s] for s in common], [b[s] for s in common]
 
 
-def paired_plot(rows: list[dict], out: Path, name: str = "paired") -> list[Path]:
-    """The per-seed differences of the primary and ablation tests (a dot a seed), each with its
-    mean and 95 % t interval; plots.paired draws the same for protocol 2 but names its arms."""
-    fig, ax = plots.plt.subplots(figsize=(10, 0.45 * len(rows) + 1.3))
-    rng = np.random.default_rng(0)
-    for i, row in enumerate(rows):
-        y = len(rows) - 1 - i
-        d = np.asarray(row["differences"], dtype=float)
-        ax.scatter(d, y + rng.uniform(-0.2, 0.2, len(d)), s=10, color=plots.PALETTE[i % len(plots.PALETTE)],
-                   alpha=0.6, linewidths=0)
-        if row.get("ci95"):
-            ax.plot(row["ci95"], [y, y], color="black", lw=2)
-        if row.get("mean") is not None:
-            ax.plot(row["mean"], y, "|", color="black", markersize=14, mew=2)
-    ax.axvline(0, color="black", ls="--", lw=1)
-    ax.set_yticks(range(len(rows)), [f"{r['label']} (n {len(r['differences'])} seeds)" for r in reversed(rows)])
-    ax.set_xlabel("difference on the same evaluation seed (final-epoch return; A1: model trainings per run)")
-    ax.set_title("Per-seed differences (dot), mean and 95 % t interval (bar)")
-    fig.tight_layout()
-    return plots.save(fig, out, name)
-
-
 def draw_plots(arms: dict, summary: dict, metric: dict, value, out: Path) -> None:
     diffs = []
     for key, section, kind in (("H1", summary["primary"], "final"), ("H2", summary["primary"], "final"),
@@ -438,7 +416,9 @@ def draw_plots(arms: dict, summary: dict, metric: dict, value, out: Path) -> Non
         diffs.append({"label": f"{key}: {r['x']} − {r['y']}", "differences": np.subtract(a, b),
                       "mean": r.get("mean_difference"), "ci95": r.get("ci95")})
     if diffs:
-        paired_plot(diffs, out)
+        plots.paired(diffs, out,
+                     xlabel="difference on the same evaluation seed (final-epoch return; A1: model trainings per run)",
+                     title="Per-seed differences (dot), mean and 95 % t interval (bar)", unit=" seeds")
     rows = summary["arms"]
     finals_rows = []
     for name, row in rows.items():

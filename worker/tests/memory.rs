@@ -6,18 +6,13 @@
 use std::time::Instant;
 
 use autombpo_proto::config::RunConfig;
+use autombpo_proto::usage::Usage;
 use autombpo_worker::mbpo::agent::pool_capacity;
 use autombpo_worker::mbpo::rng::Rng;
 use autombpo_worker::mbpo::{Agent, Compute};
 
 fn peak_rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let kib = status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .unwrap_or(f64::NAN);
-    kib / 1024.0
+    Usage::of_self().map_or(f64::NAN, |u| u.peak_rss_mib)
 }
 
 /// paper-hopper config and shapes (obs 11, act 3, 55 000 real transitions = a 50-epoch run,

@@ -73,6 +73,7 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
         let trajectories: Vec<Trajectory> = shared.coordinator.stage_trajectories().into_iter().cloned().collect();
         (shared.coordinator.stage(), shared.coordinator.epsilon(), trajectories, shared.run_state.clone())
     };
+    let episodes: Vec<u64> = trajectories.iter().map(|t| t.episode).collect();
     let refs: Vec<&Trajectory> = trajectories.iter().collect();
     let mean = mean_return(&refs);
     let config = &ctx.settings.config;
@@ -88,7 +89,6 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
             }
             let steps = (config.learner.updates_per_episode as usize) * trajectories.len();
             let minibatch = config.learner.minibatch_size as usize;
-            let trajectories = trajectories.clone();
             stats = call_policy(&ctx.policy, |done| PolicyMsg::Learn { trajectories, steps, minibatch, done }).await?;
             // Written beside `current` and promoted only after state.json commits the stage: a
             // learner killed in between resumes from the parameters the committed state names,
@@ -103,7 +103,7 @@ async fn finish_stage(ctx: &Arc<Ctx>) -> Result<()> {
     }
     let record = StageRecord {
         stage,
-        episodes: trajectories.iter().map(|t| t.episode).collect(),
+        episodes,
         epsilon,
         mean_return: mean,
         best_return: run_state.best_return.unwrap_or(mean),

@@ -16,7 +16,8 @@ and its verdict. Secondary, uncorrected: each controller, RoR (its run chosen by
 record) and PBT (best member, member 0) against the fixed arms and the pooled one, with auc,
 success (McNemar) and model trainings. rliable's IQM and probability of improvement (`robust`) on
 the same per-seed values. A phase that has not landed all its runs is described (n, means) and
-tested nowhere (the protocol's stopping rule).
+tested nowhere (the protocol's stopping rule). Each comparison across phases counts its pairs
+that ran on one machine (`sharing`). The headline goes under `protocol_3` of docs/study/summary.json.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ import numpy as np
 from scipy import stats as sps
 
 from . import plots, robust
+from . import summary as study_summary
+from .sharing import on_one_machine, run_machines
 from .protocol1 import hyper_rewards
 from .results import curves, finite, hours_by_phase, load_results, protocol_commit, read_jsonl, report_main
 from .schedules import schedules
@@ -267,6 +270,7 @@ def report(docs: Path, durations: Path | None = None, out: Path | None = None, d
             metric["trainings"][name] = {s: per_run for s in done}
     pooled = {"autombpo": CONTROLLERS, "nobonus": NOBONUS, "autombpo-s1-s3": CONTROLLERS[:3],
               "ror": ror_arm or landed_rors}
+    machines = run_machines(results) if results.is_dir() else {}
 
     def value(values: dict[str, dict[int, float]], name: str, seeds: list[int]) -> dict[int, float]:
         """An arm's per-seed values on `seeds`: a pooled arm's by the mean over its arms, on the
@@ -275,6 +279,13 @@ def report(docs: Path, durations: Path | None = None, out: Path | None = None, d
             # A pooled arm without arms (RoR before any run landed) has no seed.
             return seed_means(values, pooled[name], seeds) if pooled[name] else {}
         return {s: v for s, v in values.get(name, {}).items() if s in seeds}
+
+    def sharing(x: str, y: str, kind: str, seeds: list[int]) -> dict:
+        """How many of the pairs x − y compares (on `kind`) ran on one machine."""
+        runs_of = {"ror-best": [ror_best], "pbt-best": ["pbt"], "pbt-member0": ["pbt"]}
+        sides = [pooled.get(n) or runs_of.get(n) or [n] for n in (x, y)]
+        common = sorted(set(value(metric[kind], x, seeds)) & set(value(metric[kind], y, seeds)))
+        return on_one_machine(machines, *sides, common)
 
     # The descriptive rows: every arm with what it landed, whatever its phase.
     rows = {}
@@ -321,6 +332,9 @@ def report(docs: Path, durations: Path | None = None, out: Path | None = None, d
                    **confirmatory(value(metric["final"], "nobonus", EVAL_SEEDS),
                                   value(metric["final"], "autombpo-s1-s3", EVAL_SEEDS), len(EVAL_SEEDS))},
         })
+        # Phase C's runs against phase B's: pairs across phases.
+        for key, kind in (("A1", "trainings"), ("A2", "final")):
+            tests_[key]["machine_sharing"] = sharing("nobonus", "autombpo-s1-s3", kind, EVAL_SEEDS)
         ablation = {"computed": True, **tests_, "verdict": ablation_verdict(tests_["A1"], tests_["A2"])}
 
     # Secondary comparisons, uncorrected; each only once every phase it draws on is complete.
@@ -335,6 +349,8 @@ def report(docs: Path, durations: Path | None = None, out: Path | None = None, d
         # RoR is tested on three runs at least; with fewer it is described, never tested.
         if all(status[k]["complete"] for k in needed) and (x not in ror_names or ror_arm):
             secondary.append({"phases": needed, **compare(x, y, metric, value, seeds, set(pooled))})
+            if len(needed) > 1:
+                secondary[-1]["machine_sharing"] = sharing(x, y, "final", seeds)
         elif x in ror_names and not ror_arm and all(status[k]["complete"] for k in needed if k != "D1"):
             secondary.append({"x": x, "y": y, "computed": False,
                               "reason": "phase D1 incomplete (fewer than three RoR runs complete): descriptive only"})
@@ -385,10 +401,37 @@ def report(docs: Path, durations: Path | None = None, out: Path | None = None, d
     summary = clean(summary)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    study_summary.update(out.parent / "summary.json", "protocol_3", headline(summary), config)
     (out / "table.md").write_text(table(summary))
     if draw:
         draw_plots(arms, summary, metric, value, out)
     return summary
+
+
+# The study summary's part of a test and of an arm's row (docs/study/SUMMARY.md).
+TEST_KEYS = ("x", "y", "n", "missing_seeds", "mean_difference", "ci95", "ci975", "paired_t", "paired_p", "holm_p",
+             "rejected", "direction")
+ARM_KEYS = ("n", "final_mean", "final_ci95", "auc_mean", "success_rate", "model_trainings_per_run")
+
+
+def headline(summary: dict) -> dict:
+    """Protocol 3 in the study summary: its commit, seeds, phases, decision, the primary tests and
+    the ablation's, and each arm's row with its IQM."""
+    section = {key: summary[key] for key in ("protocol", "protocol_commit", "unit", "eval_seeds", "pbt_seeds",
+                                             "success_threshold")}
+    section["phases"] = {k: {f: p[f] for f in ("name", "complete", "runs_landed", "runs_planned")}
+                         for k, p in summary["phases"].items()}
+    section["decision"] = summary["decision"]
+    section["primary"] = {k: {f: r.get(f) for f in TEST_KEYS} for k, r in summary["primary"].items()}
+    a = summary["ablation"]
+    section["ablation"] = ({"computed": True, "verdict": a["verdict"],
+                            **{k: {**{f: a[k].get(f) for f in TEST_KEYS}, "machine_sharing": a[k]["machine_sharing"]}
+                               for k in ("A1", "A2")}}
+                           if a["computed"] else {"computed": False, "reason": a["reason"]})
+    section["arms"] = {name: {**{k: row.get(k) for k in ARM_KEYS}, "iqm": row["iqm"].get("iqm"),
+                              "iqm_ci95": row["iqm"].get("iqm_ci95")}
+                       for name, row in summary["arms"].items()}
+    return section
 
 
 def _t(n: int) -> float:
@@ -477,7 +520,9 @@ def table(summary: dict) -> str:
     lines += ["", "### Ablation: nobonus − autombpo, PPO seeds 1-3 pooled by seed (Holm at 0.05 over A1, A2)", ""]
     if a["computed"]:
         lines += header + [test_row(f"{k} ({a[k]['metric']})", a[k]) for k in ("A1", "A2")]
-        lines += ["", f"Verdict on the explanation: **{a['verdict']}**."]
+        lines += ["", f"Verdict on the explanation: **{a['verdict']}**.", "",
+                  "Pairs on one machine (phase C's runs against phase B's, on the seed): "
+                  + "; ".join(f"{k} {machine_text(a[k]['machine_sharing'])}" for k in ("A1", "A2")) + "."]
     else:
         lines.append(f"Not computed: {a['reason']}.")
     ror = summary["ror"]
@@ -495,11 +540,12 @@ def table(summary: dict) -> str:
               f"{ror['highest_evaluation_mean'] or '—'}."]
     lines += ["", "### Secondary comparisons (uncorrected, not decided on): x − y paired by evaluation seed", "",
               "| x | y | n (seeds) | final: mean difference | 95 % CI | p (paired t) | Welch p | share of seeds x > y | "
-              "P(x > y) [95 % CI] | auc difference | model trainings difference | McNemar p (success) |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+              "P(x > y) [95 % CI] | auc difference | model trainings difference | McNemar p (success) | "
+              "pairs on one machine |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for c in summary["secondary"]:
         if c.get("computed") is False:
-            lines.append(f"| {c['x']} | {c['y']} | — | not computed: {c['reason']} | | | | | | | | |")
+            lines.append(f"| {c['x']} | {c['y']} | — | not computed: {c['reason']} | | | | | | | | | |")
             continue
         imp = c["improvement"]
         p = (f"{fmt(imp['probability'], 3)} [{fmt(imp['ci95'][0], 3)}, {fmt(imp['ci95'][1], 3)}]"
@@ -509,7 +555,8 @@ def table(summary: dict) -> str:
                      f"{'[' + fmt(ci[0]) + ', ' + fmt(ci[1]) + ']' if ci else '—'} | {fmt(c.get('paired_p'), 4)} | "
                      f"{fmt(c.get('welch_p'), 4)} | {fmt(c.get('share_x_above'), 2)} | {p} | "
                      f"{fmt(c['auc'].get('mean_difference'))} | {fmt(c['trainings'].get('mean_difference'), 2)} | "
-                     f"{fmt((c.get('success') or {}).get('p'), 4)} |")
+                     f"{fmt((c.get('success') or {}).get('p'), 4)} | "
+                     f"{machine_text(c['machine_sharing']) if 'machine_sharing' in c else '— (one phase)'} |")
     pbt = summary["pbt"]
     lines += ["", "### PBT: one result a population (n = populations, seeds 6000-6015)", ""]
     if not pbt["run"]:
@@ -534,6 +581,11 @@ def table(summary: dict) -> str:
             lines.append(f"| {name} | {d['n']} | {fmt(d['final_mean'])} | "
                          + " | ".join(fmt(r.get(name, {}).get("total"), 2) for r in rewards.values()) + " |")
     return "\n".join(lines) + "\n"
+
+
+def machine_text(shared: dict) -> str:
+    unknown = f", {shared['machine_unknown']} with a machine not recorded" if shared["machine_unknown"] else ""
+    return f"{shared['one_machine']} of {shared['pairs']}{unknown}"
 
 
 def main() -> None:

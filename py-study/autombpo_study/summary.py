@@ -1,6 +1,6 @@
 """docs/study/summary.json, the study's one summary (its fields: docs/study/SUMMARY.md): the
 current protocols' headline numbers, each protocol's report writing its own key and leaving the
-other's, and the withdrawn earlier run under `withdrawn`, never at the top level.
+others' (protocol 3's once its report has run), and the withdrawn earlier run under `withdrawn`, never at the top level.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from .stats import clean
 
 SCHEMA = "docs/study/SUMMARY.md"
 METHOD = "AutoMBPO"
-TOP_LEVEL = ("schema", "method", "env", "preset", "protocol_1", "protocol_2", "withdrawn")
+TOP_LEVEL = ("schema", "method", "env", "preset", "protocol_1", "protocol_2", "protocol_3", "withdrawn")
 # The second study run of 2026-12-17 (one PPO seed, held-out seeds 1000-1015; docs/study/README.md,
 # "Result"), superseded by protocol 1: its keys live under withdrawn.one_seed_run_2026_12 only.
 WITHDRAWN = "one_seed_run_2026_12"

@@ -1,13 +1,14 @@
 """One unit of the study, as workflow/Snakefile's rules run it: a recorded fixed schedule (the
-reward baseline or a grid cell), a training run, an arm's chunk of seeds, or a chunk evaluated
-again (make study-eval). Each unit runs a learner, an env server and a worker of its own on a
-free loopback port, so several run at once on one machine; its run dir under the study's `out`
-lets an interrupted unit resume, and its result lands in docs/study/ by rename, whole or not at
-all, with the unit's own record (the machine and seconds of its run) beside it.
+reward baseline or a grid cell), a training run, an arm's chunk of seeds, a phase's chunk (every
+arm of a phase on the same seeds, protocol 3), or a chunk evaluated again (make study-eval).
+Each unit runs a learner, an env server and a worker of its own on a free loopback port, so
+several run at once on one machine; its run dir under the study's `out` lets an interrupted unit
+resume, and its result lands in docs/study/ by rename, whole or not at all, with the unit's own
+record (the machine and seconds of its run) beside it.
 
     python -m autombpo_study.unit CONFIG_JSON record NAME | train PROTOCOL RUN | chunk PROTOCOL ARM K |
-                                   reeval PROTOCOL ARM K | compare | tables PROTOCOL | report | grid |
-                                   check-config
+                                   phase PROTOCOL PHASE K | reeval PROTOCOL ARM K | compare |
+                                   tables PROTOCOL | report | grid | check-config
 """
 
 from __future__ import annotations
@@ -26,9 +27,9 @@ import time
 import tomllib
 from pathlib import Path
 
-from . import grid, machine, protocol1, protocol2, reeval
+from . import grid, machine, protocol1, protocol2, protocol3, reeval
 from .results import training_episodes
-from .workflow import Chunk, Study
+from .workflow import Chunk, PhaseChunk, Study
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -210,6 +211,55 @@ class Runner:
         return machine.machine(self.study.study / "machines")
 
 
+def phase(runner: Runner, pc: PhaseChunk) -> None:
+    """A phase chunk: every arm's chunk on this machine, one after another, landing together with
+    the unit's machine, code commit and each arm's config hash (PROTOCOL-3.md, "How it runs").
+    Its run dir keeps the finished arms for a resume on the same machine only; begun on another,
+    the chunk runs again whole from its seeds (another CPU makes other bits)."""
+    study = runner.study
+    runner.check_protocol(pc.protocol)
+    out = study.out / study.protocols[pc.protocol].runs / "phases" / pc.phase / f"c{pc.k}"
+    here = runner.machine()
+    began, done_path = out / "machine", out / "finished.json"
+    done = json.loads(done_path.read_text()) if done_path.exists() else {}
+    if began.exists() and began.read_text().strip() != here:
+        # RUNS.md lists what is discarded here.
+        print(f"study: {pc.protocol} {pc.unit} began on {began.read_text().strip()}: its finished chunks "
+              f"({', '.join(done) or 'none'}) discarded, run again whole on {here}")
+        shutil.rmtree(out)
+        done = {}
+    write_atomic(began, here + "\n")
+    for c in pc.chunks:
+        if c.unit in done:
+            continue
+        tag, run = f"{c.protocol}-{c.arm}-c{c.k}", out / c.arm / f"c{c.k}"
+        if c.kind == "fixed":
+            done[c.unit] = runner.fixed(tag, run, ["--runs", str(c.count), "--seed", str(c.first),
+                                                   *set_args(c.spec.get("set", []))])
+        elif c.kind == "controller":
+            done[c.unit] = runner.evaluate(tag, c, run)
+        else:
+            sys.exit(f"study: {pc.protocol} {pc.unit}: a phase chunk runs fixed schedules and controllers, not {c.kind}")
+        write_atomic(done_path, json.dumps(done) + "\n")
+    landed = {"unit": pc.unit, "machine": here, "commit": code_commit()}
+    for c in pc.chunks:
+        made = out / c.arm / f"c{c.k}" / ("baseline.json" if c.kind == "fixed" else "eval.json")
+        config = runner.learner_output("config", "--preset", runner.preset, *set_args(c.spec.get("set", [])))
+        result = json.loads(made.read_text())
+        result["landed"] = {**landed, "config_sha256": hashlib.sha256(config.encode()).hexdigest()}
+        write_atomic(study.result(c), json.dumps(result) + "\n")
+    write_record(study.record(pc.protocol, pc.unit), [here], [sum(done.values())])
+
+
+def code_commit() -> str | None:
+    """The checkout's commit; a unit run from outside a checkout names none (RUNS.md then does)."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out.stdout.strip()
+
+
 def finished(run: Path) -> bool:
     return (run / "state.json").exists() and json.loads((run / "state.json").read_text()).get("finished") is True
 
@@ -333,14 +383,14 @@ def compare(study: Study) -> None:
             print(reeval.compare_table(result))
 
 
-REPORTS = {"protocol1": protocol1.report, "protocol2": protocol2.report}
+REPORTS = {"protocol1": protocol1.report, "protocol2": protocol2.report, "protocol3": protocol3.report}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("config", help="the study config as JSON (workflow/Snakefile passes its own)")
-    parser.add_argument("command", choices=["record", "train", "chunk", "reeval", "compare", "tables", "report", "grid",
-                                            "check-config"])
+    parser.add_argument("command", choices=["record", "train", "chunk", "phase", "reeval", "compare", "tables", "report",
+                                            "grid", "check-config"])
     parser.add_argument("names", nargs="*")
     args = parser.parse_args()
     study = Study(json.loads(args.config), ROOT)
@@ -372,6 +422,9 @@ def main() -> None:
         runner.record(name, runs, sets)
     elif args.command == "train":
         runner.train(*args.names)
+    elif args.command == "phase":
+        protocol, name, k = args.names
+        phase(runner, study.phase_chunk(protocol, name, int(k)))
     else:
         protocol, arm, k = args.names
         c = study.chunk(protocol, arm, int(k))

@@ -6,13 +6,19 @@ lands. Nothing here runs anything; autombpo_study.unit runs a unit.
 A protocol file: `runs` (its run dirs under the study's `out`), `chunk` (seeds an evaluation
 unit), `training` (run -> learner seed and --set options), `arms` (arm -> first seed and count,
 and either --set options for a fixed schedule, a `controller` as PROTOCOL/RUN/CHECKPOINT with its
-`act`, or a PBT `population`), `reeval` (the arms make study-eval evaluates again), `tables` (the
-names a unit's machine and cost have in the derived machines.tsv and durations.tsv: the machine
-tag rule) and `report` (the module of autombpo_study that writes its tables and plots).
+`act`, or a PBT `population`; an arm's own `chunk` where it differs, PBT's `member_seeds` where
+its members do not run the learner seed + m), `reeval` (the arms make study-eval evaluates
+again), `tables` (the names a unit's machine and cost have in the derived machines.tsv and
+durations.tsv: the machine tag rule) and `report` (the module of autombpo_study that writes its tables and plots).
+
+A protocol may also group its arms and training runs into `phases` (phase -> its `training`
+runs and `arms`, in the order the phases run; protocol 3). A phase's evaluation unit is then a
+phase chunk, PHASE/cK: `chunk` seeds × every arm of the phase on one machine, landing each
+arm's chunk files, so that the arms of a seed within a phase share a machine. A phase with
+`waits_for` is expanded but not run: what it waits for is not there yet.
 """
 
 from __future__ import annotations
-
 
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +55,30 @@ class Chunk:
         return protocol, run, checkpoint
 
 
+@dataclass(frozen=True)
+class PhaseChunk:
+    """The unit PHASE/cK: the chunks of every arm of the phase on one window of `chunk` seeds
+    (one chunk an arm, or one a PBT population of the window)."""
+
+    protocol: str
+    phase: str
+    k: int
+    chunks: tuple[Chunk, ...]
+    waits_for: str | None = None
+
+    @property
+    def unit(self) -> str:
+        return f"{self.phase}/c{self.k}"
+
+    @property
+    def arms(self) -> list[str]:
+        return list(dict.fromkeys(c.arm for c in self.chunks))
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted({s for c in self.chunks for s in c.seeds})
+
+
 @dataclass
 class Protocol:
     name: str
@@ -59,15 +89,47 @@ class Protocol:
     reeval: list
     tables: dict
     report: str
+    phases: dict = field(default_factory=dict)
 
     def chunks(self, max_seeds: int | None = None) -> list[Chunk]:
         out = []
         for arm, spec in self.arms.items():
             first, count = spec["seeds"]
             count = min(count, max_seeds) if max_seeds else count
-            for k in range(count // self.chunk):
-                out.append(Chunk(self.name, arm, k, first + k * self.chunk, self.chunk, spec))
+            # An arm's own `chunk`: PBT's result file is one population.
+            size = spec.get("chunk", self.chunk)
+            for k in range(count // size):
+                out.append(Chunk(self.name, arm, k, first + k * size, size, spec))
         return out
+
+    def phase_chunks(self, max_seeds: int | None = None) -> list[PhaseChunk]:
+        """Every phase's chunks, waiting phases too, in the phases' order."""
+        chunks = self.chunks(max_seeds)
+        out = []
+        for phase, spec in self.phases.items():
+            arms = spec.get("arms", [])
+            if not arms:
+                continue
+            first, count = self.arms[arms[0]]["seeds"]
+            count = min(count, max_seeds) if max_seeds else count
+            for k in range(count // self.chunk):
+                window = range(first + k * self.chunk, first + (k + 1) * self.chunk)
+                members = tuple(c for c in chunks if c.arm in arms and c.first in window)
+                out.append(PhaseChunk(self.name, phase, k, members, spec.get("waits_for")))
+        return out
+
+    def waiting(self) -> set[str]:
+        """The arms of the phases that wait."""
+        return {a for spec in self.phases.values() if spec.get("waits_for") for a in spec.get("arms", [])}
+
+    def priority(self, unit: str) -> int:
+        """A unit's rank in the phases' order, the first phase highest (0 outside phases), so that
+        no unit of an earlier phase waits while one of a later phase runs; UNIT is a training run
+        or a phase chunk PHASE/cK."""
+        phase = unit.split("/")[0] if "/" in unit else next(
+            (name for name, spec in self.phases.items() if unit in spec.get("training", [])), None)
+        order = list(self.phases)
+        return len(order) - order.index(phase) if phase in order else 0
 
     def table_name(self, table: str, unit: str) -> str:
         """A unit's name in machines.tsv or durations.tsv (`tables` in the protocol file)."""
@@ -76,8 +138,25 @@ class Protocol:
 
 def load_protocol(path: Path) -> Protocol:
     data = yaml.safe_load(Path(path).read_text())
-    return Protocol(name=data["name"], runs=data["runs"], chunk=data["chunk"], training=data.get("training", {}),
-                    arms=data.get("arms", {}), reeval=data.get("reeval", []), tables=data["tables"], report=data["report"])
+    p = Protocol(name=data["name"], runs=data["runs"], chunk=data["chunk"], training=data.get("training", {}),
+                 arms=data.get("arms", {}), reeval=data.get("reeval", []), tables=data["tables"], report=data["report"],
+                 phases=data.get("phases", {}))
+    if p.phases:
+        check_phases(p, path)
+    return p
+
+
+def check_phases(p: Protocol, path: Path) -> None:
+    """Phases cover every arm and training run once, and a phase's arms share their seeds (the
+    unit is a window of them); a protocol with phases has no unit outside them."""
+    for kind, names in (("arms", p.arms), ("training", p.training)):
+        listed = [n for spec in p.phases.values() for n in spec.get(kind, [])]
+        if sorted(listed) != sorted(names):
+            raise ValueError(f"{path}: its phases' {kind} are not its {kind}, each once")
+    for phase, spec in p.phases.items():
+        seeds = {tuple(p.arms[a]["seeds"]) for a in spec.get("arms", [])}
+        if len(seeds) > 1:
+            raise ValueError(f"{path}: phase {phase}'s arms run on different seeds {sorted(seeds)}")
 
 
 def grid_cells(grid: dict | None) -> dict[str, list[str]]:
@@ -105,8 +184,25 @@ class Study:
         return self.study / protocol
 
     def chunks(self, protocol: str | None = None) -> list[Chunk]:
+        """The arms' chunks the study lands (none of a waiting phase)."""
         names = [protocol] if protocol else list(self.protocols)
-        return [c for n in names for c in self.protocols[n].chunks(self.max_seeds)]
+        return [c for n in names for c in self.protocols[n].chunks(self.max_seeds)
+                if c.arm not in self.protocols[n].waiting()]
+
+    def phase_chunks(self, protocol: str | None = None) -> list[PhaseChunk]:
+        """The phase chunks the study runs (none of a waiting phase)."""
+        names = [protocol] if protocol else list(self.protocols)
+        return [pc for n in names for pc in self.protocols[n].phase_chunks(self.max_seeds) if not pc.waits_for]
+
+    def phase_chunk(self, protocol: str, phase: str, k: int) -> PhaseChunk:
+        for pc in self.phase_chunks(protocol):
+            if pc.phase == phase and pc.k == k:
+                return pc
+        raise KeyError(f"{protocol} has no unit {phase}/c{k} to run")
+
+    def chunked(self) -> list[str]:
+        """The protocols whose arms run chunk by chunk (no phases): the Snakefile's `chunk` rule."""
+        return [n for n, p in self.protocols.items() if not p.phases]
 
     def chunk(self, protocol: str, arm: str, k: int) -> Chunk:
         for c in self.chunks(protocol):
@@ -122,10 +218,15 @@ class Study:
         return self.docs(protocol) / "units" / f"{unit}.json"
 
     def units(self, protocol: str) -> list[str]:
-        return [*self.protocols[protocol].training, *(c.unit for c in self.chunks(protocol))]
+        evaluations = ([pc.unit for pc in self.phase_chunks(protocol)] if self.protocols[protocol].phases else
+                       [c.unit for c in self.chunks(protocol)])
+        return [*self.protocols[protocol].training, *evaluations]
 
-    def needs(self, c: Chunk) -> list[Path]:
-        """What a chunk waits for: the reward baseline, and a controller's finished training run."""
+    def needs(self, c: Chunk | PhaseChunk) -> list[Path]:
+        """What a chunk waits for: the reward baseline, and a controller's finished training run;
+        a phase chunk, what each of its chunks waits for."""
+        if isinstance(c, PhaseChunk):
+            return list(dict.fromkeys(p for member in c.chunks for p in self.needs(member)))
         out = [self.study / "record" / "baseline.json", self.docs(c.protocol) / "config.sha256"]
         if c.kind == "controller":
             protocol, run, _ = c.controller()

@@ -62,7 +62,9 @@ def test_the_primary_numbers_are_the_frozen_ones() -> None:
 
 def test_the_study_summary_holds_no_withdrawn_key_at_its_top() -> None:
     study = json.loads((STUDY / "summary.json").read_text())
-    assert list(study) == list(summary.TOP_LEVEL)
+    # Protocol 3's headline is there once its report has run, and only then.
+    reported = (STUDY / "protocol-3" / "summary.json").exists()
+    assert list(study) == [k for k in summary.TOP_LEVEL if k != "protocol_3" or reported]
     assert not set(study) & set(summary.WITHDRAWN_KEYS)
     withdrawn = study["withdrawn"][summary.WITHDRAWN]
     assert set(summary.WITHDRAWN_KEYS) <= set(withdrawn) and withdrawn["p_value"] == pytest.approx(0.0138, abs=1e-4)
@@ -71,10 +73,21 @@ def test_the_study_summary_holds_no_withdrawn_key_at_its_top() -> None:
 def test_every_field_of_the_study_summary_is_documented() -> None:
     study = json.loads((STUDY / "summary.json").read_text())
     doc = (STUDY / "SUMMARY.md").read_text()
-    documented = set(re.findall(r"`([a-z0-9_]+)`", doc))
+    documented = set(re.findall(r"`([A-Za-z0-9_]+)`", doc))
     fields = set(study)
     for key in ("protocol_1", "protocol_2"):
         fields |= set(study[key]) | {k for row in study[key]["arms"].values() for k in row}
         fields |= {k for p in study[key]["improvement"] for k in p}
     fields |= set(study["withdrawn"]) | set(study["withdrawn"][summary.WITHDRAWN])
+    if "protocol_3" in study:
+        fields |= protocol_3_fields(study["protocol_3"])
     assert not fields - documented, f"not in docs/study/SUMMARY.md: {sorted(fields - documented)}"
+
+
+def protocol_3_fields(section: dict) -> set[str]:
+    """Every field name of protocol 3's headline, at each level (tests/test_protocol3.py checks them on
+    made-up results until its own land)."""
+    fields = set(section) | set(section["decision"]) | set(section["ablation"])
+    fields |= {k for part in ("phases", "primary", "arms") for entry in section[part].values() for k in entry}
+    tests = [section["ablation"][k] for k in ("A1", "A2") if k in section["ablation"]]
+    return fields | {k for t in tests for k in (*t, *t["machine_sharing"])}

@@ -2,10 +2,12 @@
 before any of its runs exist: a pooled controller well above both fixed arms rejects both primary
 hypotheses upwards, no difference is "not shown" with its interval, Holm's procedure takes the
 p values in the right order, an incomplete phase is described and never tested, the ablation's
-three verdicts, ror-best picked by its training record and not by the evaluation seeds, and PBT
-scored by population. Every number is checked against SciPy on the same made-up values."""
+three verdicts, ror-best picked by its training record and not by the evaluation seeds, PBT
+scored by population, the pairs across phases that ran on one machine counted, and the headline
+in the study summary. Every number is checked against SciPy on the same made-up values."""
 
 import json
+import re
 import runpy
 import shutil
 import sys
@@ -16,6 +18,7 @@ import pytest
 from scipy import stats
 
 from made_up import controller_run, curve, write_chunk
+from test_committed import protocol_3_fields
 
 from autombpo_study import protocol3 as sp3
 from autombpo_study.stats import holm, mcnemar, t_interval
@@ -399,3 +402,54 @@ def test_the_command_writes_the_summary_the_table_and_the_plots(tmp_path: Path, 
     assert (docs / "table.md").read_text() in out
     for name in ("paired", "finals", "curves"):
         assert (docs / f"{name}.svg").exists() and (docs / f"{name}.png").exists()
+
+
+def land(docs: Path, arm: str, k: int, machine: str) -> None:
+    """The chunk file as a phase chunk lands it: naming its machine."""
+    path = docs / "results" / arm / f"c{k}.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "landed": {"unit": f"x/c{k}", "machine": machine}}))
+
+
+def test_pairs_across_phases_count_those_on_one_machine(tmp_path: Path) -> None:
+    docs = write_protocol(tmp_path, ablation=(lambda s: 5 + s % 2, 60.0))
+    for k in range(8):
+        for arm in ("mbpo", "best-fixed", *CONTROLLERS):
+            land(docs, arm, k, "b" if k < 4 else "c")
+        # Phase C: c0-c2 on phase B's machine, c3 on another, c4-c6 on B's but for nobonus-s2's
+        # c5, c7 names no machine.
+        for p in (1, 2, 3):
+            if k < 7:
+                land(docs, f"nobonus-s{p}", k, "d" if (k == 5 and p == 2) else "b" if k < 3 else "c")
+    summary = sp3.report(docs)
+    expected = {"pairs": 64, "one_machine": 40, "machine_unknown": 8}
+    a = summary["ablation"]
+    assert a["A1"]["machine_sharing"] == a["A2"]["machine_sharing"] == expected
+    beside = {c["y"]: c for c in summary["secondary"] if c["x"] == "nobonus"}
+    assert beside["mbpo"]["machine_sharing"] == beside["best-fixed"]["machine_sharing"] == expected
+    # A comparison within phase B reports none: its pairs share a machine chunk by chunk.
+    within = next(c for c in summary["secondary"] if c["x"] == "autombpo-s1" and c["y"] == "mbpo")
+    assert "machine_sharing" not in within
+    table = (docs / "table.md").read_text()
+    assert "A1 40 of 64, 8 with a machine not recorded" in table
+    study = json.loads((docs.parent / "summary.json").read_text())
+    assert study["protocol_3"]["ablation"]["A2"]["machine_sharing"] == expected
+
+
+def test_the_headline_lands_in_the_study_summary_every_field_documented(tmp_path: Path) -> None:
+    docs = write_protocol(tmp_path, ablation=(lambda s: 5 + s % 2, 60.0))
+    study_path = docs.parent / "summary.json"
+    # The committed study summary, protocols 1 and 2 kept beside protocol 3's headline.
+    shutil.copy(ROOT / "docs" / "study" / "summary.json", study_path)
+    summary = sp3.report(docs)
+    study = json.loads(study_path.read_text())
+    assert list(study) == list(sp3.study_summary.TOP_LEVEL)
+    committed = json.loads((ROOT / "docs" / "study" / "summary.json").read_text())
+    assert study["protocol_1"] == committed["protocol_1"] and study["withdrawn"] == committed["withdrawn"]
+    head = study["protocol_3"]
+    assert head["decision"] == summary["decision"] and head["primary"]["H1"]["paired_p"] == summary["primary"]["H1"]["paired_p"]
+    assert head["arms"]["autombpo"]["n"] == 64 and head["arms"]["autombpo"]["iqm"] == summary["arms"]["autombpo"]["iqm"]["iqm"]
+    assert head["phases"]["B"] == {"name": "primary", "complete": True, "runs_landed": 448, "runs_planned": 448}
+    doc = (ROOT / "docs" / "study" / "SUMMARY.md").read_text()
+    documented = set(re.findall(r"`([A-Za-z0-9_]+)`", doc))
+    fields = protocol_3_fields(head)
+    assert not fields - documented, sorted(fields - documented)

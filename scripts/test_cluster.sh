@@ -23,8 +23,9 @@
 #   scancel   with every env server gone, scancel ends every process within KillWait; a
 #             resubmission resumes and completes
 #   study     the study's workflow (workflow/Snakefile) through Snakemake's Slurm executor at
-#             smoke scale: a unit whose learner is killed is retried and lands, one held past its
-#             time limit is killed twice without stalling the rest, and a second run resumes it
+#             smoke scale, its units behind one secure router and two on a node: a unit whose
+#             learner is killed is retried and lands, one held past its time limit is killed
+#             without stalling the rest and retried, and a second run finds nothing to do
 #
 # TEST_CLUSTER_NODES=1 TEST_CLUSTER_TESTS=smoke is the one-node case (everything beside the
 # learner on amn1; 55 s here). The daemons, namespaces and /etc/hosts lines are removed on exit,
@@ -199,9 +200,10 @@ all_idle() { [ "$(ctl sinfo -h -N -o '%T' 2>/dev/null | grep -c '^idle$')" = "$N
 wait_for 90 "all $NODES nodes idle in sinfo (see $WORK/slurm/*.log): $(ctl sinfo -N 2>&1 | tr '\n' ' ')" all_idle
 say "$NODES-node Slurm up: ${node_names[*]} ($cpus CPUs each), task/affinity, jobs as $USER_NAME"
 
-# A test CA, and a router certificate that names every node, since any can become a job's head.
+# A test CA, and a router certificate that names every node, since any can become a job's head,
+# and the controller's host, where the study's router runs beside its snakemake.
 secrets="$WORK/secrets"
-deploy/zenohd/make-test-certs.sh "$secrets" "${node_names[@]}" >/dev/null
+deploy/zenohd/make-test-certs.sh "$secrets" "${node_names[@]}" amctl >/dev/null
 chown -R "$USER_NAME" "$secrets"
 chmod 700 "$secrets"
 
@@ -608,14 +610,16 @@ wait_array() {
 }
 
 # study_head RUN [SNAKEMAKE_ARG...]: the study's workflow at smoke scale on the cluster, its
-# snakemake (the Slurm executor) as the user on the controller's host, in the background; its
-# output in $WORK/study-head-RUN.log, its pid in $head.
+# snakemake (the Slurm executor) behind the study's secure router (autombpo_study.router), both
+# as the user on the controller's host, in the background; its output in $WORK/study-head-RUN.log,
+# its pid in $head. Units of one CPU, so that two share a node.
 study_head() {
     local run="$1"
     shift
-    as_user_viewing env HOME="$WORK/home" "$ROOT/.venv/bin/snakemake" -s "$ROOT/workflow/Snakefile" \
+    as_user_viewing env HOME="$WORK/home" "$ROOT/.venv/bin/python" -m autombpo_study.router \
+        --secrets "$WORK/study-secrets" --host amctl --bundles "$WORK/study/zenoh" --bin "$ROOT/target/debug" -- \
         --profile "$ROOT/workflow/profiles/slurm" --configfile "$ROOT/workflow/check.yaml" --directory "$WORK/study" \
-        --config study="$WORK/study/study" out="$WORK/study/study-results" bin="$ROOT/target/debug" slots="$cpus" \
+        --config study="$WORK/study/study" out="$WORK/study/study-results" bin="$ROOT/target/debug" slots=1 \
         "$@" >"$WORK/study-head-$run.log" 2>&1 &
     head=$!
 }
@@ -629,6 +633,12 @@ wait_head() {
     head_rc=0
     wait "$head" || head_rc=$?
 }
+# study_probe CONFIG: whether train-s1's learner is seen through the study's router from amn1,
+# logged in with CONFIG.
+study_probe() {
+    ip netns exec "$P-n1" "$ROOT/target/debug/autombpo-monitor" --run study-protocol-1-train-s1 --probe learner/learner \
+        --zenoh-config "$1" >>"$WORK/study-probes.log" 2>&1
+}
 # unit_pids PATTERN: the user's processes whose command line matches PATTERN.
 unit_pids() { pgrep -u "$USER_NAME" -f "$1" | tr '\n' ' '; }
 
@@ -640,13 +650,27 @@ test_study() {
     # from the run dir. The chunk lands meanwhile, and the controller's chunk follows the retried
     # training run. Then the workflow again: nothing is left to run.
     local check="$WORK/study" docs="$WORK/study/study/protocol-1" rc pids p killed="" held="" timed_out="" deadline
-    rm -rf "$check"
+    local packed="" probed="" bundles="$WORK/study/zenoh"
+    rm -rf "$check" "$WORK/study-secrets"
     mkdir -p "$check"
-    chown "$USER_NAME" "$check"
+    # The study's router takes client learners: the test secrets with a learner line.
+    cp -r "$secrets" "$WORK/study-secrets"
+    echo "learner:$(openssl rand -hex 16)" >>"$WORK/study-secrets/credentials.txt"
+    chown -R "$USER_NAME" "$check" "$WORK/study-secrets"
     study_head first --set-resources train:runtime=1 -- study/protocol-1/results/mbpo/c0.json study/protocol-1/results/autombpo-s1/c0.json
     deadline=$(( $(date +%s) + TIMEOUT ))
     while kill -0 "$head" 2>/dev/null; do
         [ "$(date +%s)" -lt "$deadline" ] || { kill "$head"; fail "the study's snakemake still running after $TIMEOUT s"; }
+        # Two units' jobs running on one node at once: no unit holds a node of its own.
+        [ -n "$packed" ] || ! ctl squeue -h -t R -o %N | sort | uniq -d | grep -q . || packed=1
+        # The training run's learner, reached through the router with the monitor's credentials,
+        # not without them; then with them again, so the refusal was not the learner gone.
+        if [ -z "$probed" ] && [ -n "$(unit_pids "autombpo-learner train .*study-protocol-1-train-s1")" ] && study_probe "$bundles/monitor/monitor.json5"; then
+            sed '/usrpwd/d' "$bundles/monitor/monitor.json5" >"$WORK/study-no-password.json5"
+            ! study_probe "$WORK/study-no-password.json5" || fail "a monitor without a password reached train-s1's learner through the study's router"
+            study_probe "$bundles/monitor/monitor.json5" || fail "train-s1's learner, seen through the study's router, was gone before the refusal was checked"
+            probed=1
+        fi
         if [ -z "$killed" ] && pids="$(unit_pids "autombpo-learner baseline .*study-protocol-1-mbpo-c0")" && [ -n "$pids" ]; then
             # shellcheck disable=SC2086
             kill -KILL $pids && killed=1
@@ -667,6 +691,9 @@ test_study() {
     wait "$head" && rc=0 || rc=$?
     [ -n "$killed" ] && [ -n "$timed_out" ] || fail "the test neither killed mbpo/c0's learner nor held train-s1 to its time limit ($WORK/study-head-first.log)"
     [ "$rc" = 0 ] || fail "the snakemake failed ($rc): $(tail -n 30 "$WORK/study-head-first.log")"
+    [ -n "$packed" ] || fail "no two units ran on one node at once"
+    [ -n "$probed" ] || fail "train-s1's learner was never seen through the study's router"
+    say "study: the units behind one router (QUIC, TLS, passwords): two on one node at once; a monitor without a password refused"
     [ "$(grep -c "Trying to restart job" "$WORK/study-head-first.log")" -ge 2 ] || fail "mbpo/c0 and train-s1 were not both retried: $(tail -n 30 "$WORK/study-head-first.log")"
     say "study: mbpo/c0 retried after its learner was killed; train-s1 retried after its time limit; everything landed"
     study_head again -n -- study/protocol-1/results/mbpo/c0.json study/protocol-1/results/autombpo-s1/c0.json

@@ -1,7 +1,8 @@
 //! AutoMBPO learner: the PPO hyper-controller ([`controller`]), the run
 //! coordinator ([`coordinator`]), persistence ([`store`]) and the Zenoh
 //! process around them ([`server`]); run records on disk ([`record`]); hyper-MDP feature
-//! ranges measured on plain-MBPO runs ([`calibrate`]).
+//! ranges measured on plain-MBPO runs ([`calibrate`]); a router alone for client learners
+//! ([`router`]).
 
 pub mod calibrate;
 pub mod controller;
@@ -11,6 +12,7 @@ pub mod failure;
 pub mod monitor;
 pub mod pbt;
 pub mod record;
+pub mod router;
 pub mod server;
 pub mod store;
 pub mod validate;

@@ -1,4 +1,4 @@
-//! `autombpo-learner`: train, launch, baseline, calibrate, eval, pbt and config.
+//! `autombpo-learner`: train, launch, baseline, calibrate, eval, pbt, config and router.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -125,6 +125,13 @@ enum Command {
         /// Continue the PBT run in this directory.
         #[arg(long, conflicts_with = "run_dir")]
         resume: Option<PathBuf>,
+    },
+    /// Be the Zenoh router only, for learners that connect as clients (the `learner` line of
+    /// make-bundles.sh): several runs behind one router with TLS, credentials and the ACL, as
+    /// the study's units on Slurm (deploy/README.md, "The study on Slurm").
+    Router {
+        #[command(flatten)]
+        zenoh: ZenohArgs,
     },
 }
 
@@ -278,6 +285,9 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Launch { run, baseline_runs } => {
             return launch(&run, baseline_runs).await;
+        }
+        Command::Router { zenoh } => {
+            return Ok(autombpo_learner::router::serve(&zenoh, shutdown_on_signal()).await?);
         }
         Command::Config { config } => {
             print!("{}", config.resolve()?.to_toml());

@@ -22,6 +22,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import tomllib
@@ -55,6 +56,9 @@ class Runner:
         self.slots = int(cfg.get("slots", 2))
         self.resolved = self.learner_output("config", "--preset", self.preset)
         self.baseline = study.study / "record" / "baseline.json"
+        # The study's secure router's bundles (autombpo_study.router), else each unit its own
+        # router on loopback without credentials: for one machine only.
+        self.router = Path(cfg["router_bundles"]) if cfg.get("router_bundles") else None
 
     def learner_output(self, *args: str) -> str:
         return subprocess.run([str(self.bin / "autombpo-learner"), *args], capture_output=True, text=True,
@@ -77,6 +81,9 @@ class Runner:
     def run(self, tag: str, args: list[str], slots: int | None = None) -> int:
         """One learner run with its env server and worker, each slot on one libtorch thread (a
         run's returns are then the same bits on any number of slots); its wall seconds."""
+        if self.router is None and os.environ.get("SLURM_JOB_ID"):
+            sys.exit("study: a unit in a Slurm job shares its node, so it needs the study's secure router: run "
+                     "the workflow through `python -m autombpo_study.router` (deploy/README.md, \"The study on Slurm\")")
         slots = slots or self.slots
         # Room for every slot's training env and evaluation envs at once (PBT's 8 members need
         # more than the server's default of 64).
@@ -84,8 +91,6 @@ class Runner:
         envs = max(64, slots * (1 + eval_episodes))
         logs = self.study.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        port = free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
         run = f"study-{tag}"
         started = time.monotonic()
         procs: list[subprocess.Popen] = []
@@ -95,17 +100,33 @@ class Runner:
                 procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
             return procs[-1]
 
+        env_server = [str(Path(sys.prefix) / "bin" / "autombpo-env-server"), "--id", f"{run}-env", "--max-envs", str(envs)]
+        worker = [str(self.bin / "autombpo-worker"), "--run", run, "--id", f"{run}-worker", "--slots", str(slots),
+                  "--threads", str(slots)]
+        monitor = [str(self.bin / "autombpo-monitor"), "--run", run, "--until-learner-exits"]
+        sockets = None
         try:
-            learner = start("learner", [str(self.bin / "autombpo-learner"), *args, "--run", run,
-                                        "--zenoh-mode", "router", "--listen", endpoint])
-            wait_for_port(port, learner, deadline=time.monotonic() + 60)
-            start("env", [str(Path(sys.prefix) / "bin" / "autombpo-env-server"), "--connect", endpoint,
-                          "--mode", "client", "--id", f"{run}-env", "--max-envs", str(envs)])
-            start("worker", [str(self.bin / "autombpo-worker"), "--run", run, "--id", f"{run}-worker",
-                             "--connect", endpoint, "--zenoh-mode", "client", "--slots", str(slots),
-                             "--threads", str(slots)])
-            subprocess.run([str(self.bin / "autombpo-monitor"), "--run", run, "--connect", endpoint,
-                            "--zenoh-mode", "client", "--until-learner-exits"])
+            if self.router is None:
+                port = free_port()
+                endpoint = f"tcp/127.0.0.1:{port}"
+                learner = start("learner", [str(self.bin / "autombpo-learner"), *args, "--run", run,
+                                            "--zenoh-mode", "router", "--listen", endpoint])
+                wait_for_port(port, learner, deadline=time.monotonic() + 60)
+                start("env", [*env_server, "--connect", endpoint, "--mode", "client"])
+                start("worker", [*worker, "--connect", endpoint, "--zenoh-mode", "client"])
+                procs.append(subprocess.Popen([*monitor, "--connect", endpoint, "--zenoh-mode", "client"]))
+            else:
+                # Behind the study's router (autombpo_study.router): each process logs in with its
+                # role's bundle, and the env server's steps go over an owner-only unix socket.
+                sockets = tempfile.mkdtemp(prefix="autombpo-study-")
+                local = f"unixsock-stream/{sockets}/env.sock"
+                learner = start("learner", [str(self.bin / "autombpo-learner"), *args, "--run", run,
+                                            "--zenoh-config", str(self.router / "learner" / "learner.json5")])
+                start("env", [*env_server, "--config", str(self.router / "envserver" / "envserver.json5"),
+                              "--local-listen", local])
+                start("worker", [*worker, "--zenoh-config", str(self.router / "worker" / "worker.json5"),
+                                 "--local-env", local])
+                procs.append(subprocess.Popen([*monitor, "--zenoh-config", str(self.router / "monitor" / "monitor.json5")]))
             if learner.wait() != 0:
                 log = (logs / f"learner-{tag}.log").read_text().splitlines()
                 sys.exit(f"study: the learner of {run} failed:\n" + "\n".join(log[-20:]))
@@ -114,6 +135,8 @@ class Runner:
                 p.terminate()
             for p in procs:
                 p.wait()
+            if sockets:
+                shutil.rmtree(sockets, ignore_errors=True)
         return round(time.monotonic() - started)
 
     def record(self, name: str, runs: int, sets: list[str]) -> None:

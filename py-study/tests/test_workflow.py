@@ -111,14 +111,15 @@ def test_the_smoke_check_runs_one_chunk_of_every_arm() -> None:
 
 
 def test_the_slurm_profile_runs_the_same_workflow(copy: Path) -> None:
-    """make test-cluster runs it on a cluster; here, its units' time limits and whole nodes."""
+    """make test-cluster runs it on a cluster; here, its units' time limits and their memory a
+    CPU (they share nodes behind the study's router, not a node each)."""
     assert dry_run("--profile", "workflow/profiles/slurm", "--config", f"study={copy}") == {}
     (copy / "protocol-1" / "results" / "pbt" / "c2.json").unlink()
     out = subprocess.run([sys.executable, "-m", "snakemake", "-s", "workflow/Snakefile", "--profile",
                           "workflow/profiles/slurm", "--dry-run", "--config", f"study={copy}"],
                          cwd=ROOT, capture_output=True, text=True, check=True).stdout
     chunk = out[out.index("rule chunk:"):].split("\n\n")[0]
-    assert "runtime=180" in chunk and "slurm_extra=--exclusive" in chunk
+    assert "runtime=180" in chunk and "mem_mb_per_cpu=1024" in chunk and "exclusive" not in chunk
 
 
 PROTOCOL_3 = "workflow/protocols/protocol-3.yaml"

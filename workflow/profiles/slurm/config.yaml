@@ -10,10 +10,12 @@ slurm-status-command: squeue
 slurm-no-account: true
 slurm-init-seconds-before-status-checks: 5
 seconds-between-status-checks: 5
-# A unit's learner listens on its node's loopback without credentials, as `make study`'s do:
-# whole nodes, so that no other user's process shares that loopback.
+# Run through `python -m autombpo_study.router`: every unit logs in to the study's one router
+# (TLS, a password per role, the ACL), so units share nodes, each a job of its rule's threads.
+# Memory a CPU: a unit of 2 slots at study-pendulum peaked at 390 MiB in all (learner 128,
+# worker 185, env server 75 MiB; deploy/README.md, "The study on Slurm").
 default-resources:
-  slurm_extra: "'--exclusive'"
+  mem_mb_per_cpu: 1024
 # A failed or timed-out unit is retried once, resuming from its run dir; the others go on.
 retries: 1
 keep-going: true

@@ -190,17 +190,24 @@ class Runner:
             seconds = self.fixed(tag, out, ["--runs", str(c.count), "--seed", str(c.first), *set_args(spec.get("set", []))])
             made = out / "baseline.json"
         elif c.kind == "pbt":
-            # Members wait for each other at every epoch's end: each needs a slot of its own.
-            args = (["pbt", "--resume", str(out)] if (out / "state.json").exists() else
-                    ["pbt", "--preset", self.preset, "--population", str(spec["population"]), "--seed", str(c.first),
-                     "--run-dir", str(out), "--set", "mbpo.checkpoint_every=1"])
-            seconds = self.run(tag, args, slots=spec["population"])
+            seconds = self.pbt(tag, c, out)
             made = out / "pbt.json"
         else:
             seconds = self.evaluate(tag, c, out)
             made = out / "eval.json"
         copy_atomic(made, self.study.result(c))
         write_record(self.study.record(c.protocol, c.unit), [self.machine()], [seconds])
+
+    def pbt(self, tag: str, c: Chunk, out: Path) -> int:
+        """A PBT population on the chunk's first seed, resumed from its run dir; the arm's --set
+        options choose its rules (protocol 3's) and `member_seeds` its members' seeds."""
+        if (out / "state.json").exists():
+            args = ["pbt", "--resume", str(out)]
+        else:
+            args = ["pbt", "--preset", self.preset, "--population", str(c.spec["population"]), "--seed", str(c.first),
+                    "--run-dir", str(out), "--set", "mbpo.checkpoint_every=1", *set_args(pbt_sets(c))]
+        # Members wait for each other at every epoch's end: each needs a slot of its own.
+        return self.run(tag, args, slots=c.spec["population"])
 
     def evaluate(self, tag: str, c: Chunk, out: Path) -> int:
         """A controller on the chunk's seeds; an interrupted evaluation starts over (its episodes
@@ -262,12 +269,13 @@ def phase(runner: Runner, pc: PhaseChunk) -> None:
         elif c.kind == "controller":
             done[c.unit] = runner.evaluate(tag, c, run)
         else:
-            sys.exit(f"study: {pc.protocol} {pc.unit}: a phase chunk runs fixed schedules and controllers, not {c.kind}")
+            done[c.unit] = runner.pbt(tag, c, run)
         write_atomic(done_path, json.dumps(done) + "\n")
     landed = {"unit": pc.unit, "machine": here, "commit": code_commit()}
     for c in pc.chunks:
-        made = out / c.arm / f"c{c.k}" / ("baseline.json" if c.kind == "fixed" else "eval.json")
-        config = runner.learner_output("config", "--preset", runner.preset, *set_args(c.spec.get("set", [])))
+        made = out / c.arm / f"c{c.k}" / {"fixed": "baseline.json", "controller": "eval.json", "pbt": "pbt.json"}[c.kind]
+        sets = pbt_sets(c) if c.kind == "pbt" else c.spec.get("set", [])
+        config = runner.learner_output("config", "--preset", runner.preset, *set_args(sets))
         result = json.loads(made.read_text())
         result["landed"] = {**landed, "config_sha256": hashlib.sha256(config.encode()).hexdigest()}
         write_atomic(study.result(c), json.dumps(result) + "\n")
@@ -295,6 +303,18 @@ def fixed_part(config: str) -> str:
         if keep:
             out.append(line)
     return "\n".join(out)
+
+
+def pbt_sets(c: Chunk) -> list[str]:
+    """A PBT arm's --set options, with its members' seeds where the arm gives them: member 0 on
+    the population's seed, member m = 1.. on member_seeds + (m − 1)·(the arm's seed count) + K
+    for population K (PROTOCOL-3.md, "PBT"), so that no two populations share a member seed."""
+    sets = list(c.spec.get("set", []))
+    if "member_seeds" in c.spec:
+        stride = c.spec["seeds"][1]
+        members = [c.first, *(c.spec["member_seeds"] + (m - 1) * stride + c.k for m in range(1, c.spec["population"]))]
+        sets.append(f"pbt.member_seeds=[{','.join(map(str, members))}]")
+    return sets
 
 
 def set_args(sets: list[str]) -> list[str]:

@@ -14,8 +14,7 @@ durations.tsv: the machine tag rule) and `report` (the module of autombpo_study 
 A protocol may also group its arms and training runs into `phases` (phase -> its `training`
 runs and `arms`, in the order the phases run; protocol 3). A phase's evaluation unit is then a
 phase chunk, PHASE/cK: `chunk` seeds × every arm of the phase on one machine, landing each
-arm's chunk files, so that the arms of a seed within a phase share a machine. A phase with
-`waits_for` is expanded but not run: what it waits for is not there yet.
+arm's chunk files, so that the arms of a seed within a phase share a machine.
 """
 
 from __future__ import annotations
@@ -64,7 +63,6 @@ class PhaseChunk:
     phase: str
     k: int
     chunks: tuple[Chunk, ...]
-    waits_for: str | None = None
 
     @property
     def unit(self) -> str:
@@ -103,7 +101,7 @@ class Protocol:
         return out
 
     def phase_chunks(self, max_seeds: int | None = None) -> list[PhaseChunk]:
-        """Every phase's chunks, waiting phases too, in the phases' order."""
+        """Every phase's chunks, in the phases' order."""
         chunks = self.chunks(max_seeds)
         out = []
         for phase, spec in self.phases.items():
@@ -115,12 +113,8 @@ class Protocol:
             for k in range(count // self.chunk):
                 window = range(first + k * self.chunk, first + (k + 1) * self.chunk)
                 members = tuple(c for c in chunks if c.arm in arms and c.first in window)
-                out.append(PhaseChunk(self.name, phase, k, members, spec.get("waits_for")))
+                out.append(PhaseChunk(self.name, phase, k, members))
         return out
-
-    def waiting(self) -> set[str]:
-        """The arms of the phases that wait."""
-        return {a for spec in self.phases.values() if spec.get("waits_for") for a in spec.get("arms", [])}
 
     def priority(self, unit: str) -> int:
         """A unit's rank in the phases' order, the first phase highest (0 outside phases), so that
@@ -184,15 +178,14 @@ class Study:
         return self.study / protocol
 
     def chunks(self, protocol: str | None = None) -> list[Chunk]:
-        """The arms' chunks the study lands (none of a waiting phase)."""
+        """The arms' chunks the study lands."""
         names = [protocol] if protocol else list(self.protocols)
-        return [c for n in names for c in self.protocols[n].chunks(self.max_seeds)
-                if c.arm not in self.protocols[n].waiting()]
+        return [c for n in names for c in self.protocols[n].chunks(self.max_seeds)]
 
     def phase_chunks(self, protocol: str | None = None) -> list[PhaseChunk]:
-        """The phase chunks the study runs (none of a waiting phase)."""
+        """The phase chunks the study runs."""
         names = [protocol] if protocol else list(self.protocols)
-        return [pc for n in names for pc in self.protocols[n].phase_chunks(self.max_seeds) if not pc.waits_for]
+        return [pc for n in names for pc in self.protocols[n].phase_chunks(self.max_seeds)]
 
     def phase_chunk(self, protocol: str, phase: str, k: int) -> PhaseChunk:
         for pc in self.phase_chunks(protocol):

@@ -153,12 +153,21 @@ def test_protocol_3_is_its_training_runs_and_phase_chunks_of_8_seeds_every_arm()
         assert pc.seeds == list(range(window, window + 8))
     assert sum(c.count for pc in chunks if pc.phase == "primary" for c in pc.chunks) == 448
     assert [len(pc.chunks) for pc in chunks if pc.phase == "pbt"] == [8, 8]
-    # PBT waits for its rules: expanded, never run.
-    assert [pc.phase for pc in chunks if pc.waits_for] == ["pbt", "pbt"]
-    assert [pc.unit for pc in s.phase_chunks("protocol-3")] == [pc.unit for pc in chunks if not pc.waits_for]
-    assert s.units("protocol-3") == [*p.training, *(pc.unit for pc in chunks if pc.phase != "pbt")]
+    assert [pc.unit for pc in s.phase_chunks("protocol-3")] == [pc.unit for pc in chunks]
+    assert s.units("protocol-3") == [*p.training, *(pc.unit for pc in chunks)]
     landed = {(c.arm, c.k) for c in s.chunks("protocol-3")}
-    assert landed == {(c.arm, c.k) for pc in chunks if pc.phase != "pbt" for c in pc.chunks} and len(landed) == 128
+    assert landed == {(c.arm, c.k) for pc in chunks for c in pc.chunks} and len(landed) == 128 + 16
+    # A population's rules are PROTOCOL-3.md's, its members on their own seeds: member 0 on the
+    # population's seed, the others on 7000 + 16 (m - 1) + K.
+    pops = [c for c in s.chunks("protocol-3") if c.arm == "pbt"]
+    assert [c.seeds for c in pops] == [[6000 + k] for k in range(16)]
+    sets = unit.pbt_sets(pops[15])
+    assert sets[-1] == "pbt.member_seeds=[6015,7015,7031,7047,7063,7079,7095,7111,7127,7143]"
+    assert {"pbt.resample_probability=0.25", "pbt.redraw_after_copy=true", "pbt.perturb_probability=1.0",
+            "pbt.start_real_ratio=[0.025, 0.1]", "pbt.start_policy_updates=[16, 20]",
+            "pbt.start_model_train_every=[25, 50, 100]"} == set(sets[:-1])
+    # Protocol 1's population keeps its command: no member seeds, no rules of protocol 3's.
+    assert unit.pbt_sets(study().chunk("protocol-1", "pbt", 0)) == []
     # The phases' order, training with its phase: A first.
     ranks = [p.priority(u) for u in ("train-s4", "primary/c0", "train-nobonus-s1", "ablation/c3", "train-r2",
                                       "ror-3/c0", "pbt/c0", "train-r6", "ror-6/c7")]
@@ -194,7 +203,7 @@ def test_the_protocol_3_dag_is_its_training_runs_and_phase_chunks(copy: Path) ->
         if rule.startswith("protocol_3_"):
             phase = re.sub(r"_c\d+$", "", rule.removeprefix("protocol_3_")).replace("_", "-")
             phases[phase] = phases.get(phase, 0) + n
-    assert phases == {"primary": 8, "ablation": 8, "ror-3": 8, "ror-6": 8}
+    assert phases == {"primary": 8, "ablation": 8, "ror-3": 8, "pbt": 2, "ror-6": 8}
     assert {r: n for r, n in jobs.items() if not r.startswith("protocol_3_")} == {
         "train": 10, "tables": 1, "report": 1, "all": 1}
 
@@ -232,6 +241,25 @@ class FakeRunner:
         return 20
 
 
+    def pbt(self, tag: str, c, out: Path) -> int:
+        self.ran.append(f"{c.arm}/c{c.k}")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "pbt.json").write_text(json.dumps({"seed": c.first, "sets": unit.pbt_sets(c)}))
+        return 30
+
+
+def test_a_pbt_phase_chunk_runs_its_8_populations_and_lands_each(tmp_path: Path) -> None:
+    s = study(protocols=WITH_3, study=str(tmp_path / "study"), out=str(tmp_path / "out"))
+    runner = FakeRunner(s, "m1")
+    unit.phase(runner, s.phase_chunk("protocol-3", "pbt", 1))
+    assert runner.ran == [f"pbt/c{k}" for k in range(8, 16)]
+    for k in range(8, 16):
+        result = json.loads(s.result(s.chunk("protocol-3", "pbt", k)).read_text())
+        assert result["seed"] == 6000 + k and result["landed"]["unit"] == "pbt/c1"
+        assert result["sets"][-1].startswith(f"pbt.member_seeds=[{6000 + k},{7000 + k},")
+    assert json.loads(s.record("protocol-3", "pbt/c1").read_text()) == {"machines": ["m1"], "seconds": [8 * 30]}
+
+
 def test_a_phase_chunk_runs_every_arm_on_one_machine_and_lands_them_naming_it(tmp_path: Path, capsys) -> None:
     s = study(protocols=WITH_3, study=str(tmp_path / "study"), out=str(tmp_path / "out"))
     pc = s.phase_chunk("protocol-3", "primary", 2)
@@ -262,14 +290,16 @@ def test_a_phase_chunk_runs_every_arm_on_one_machine_and_lands_them_naming_it(tm
 
 def test_protocol_3_lands_by_phase_chunks_only(copy: Path) -> None:
     """An arm's chunk of protocol 3 is never a unit of its own (its seeds' other arms would run
-    elsewhere), and PBT under today's rules is never protocol 3's: no other rule makes those files."""
+    elsewhere): no other rule than its phase chunk's makes those files."""
     (copy / "protocol-3").mkdir()
     shutil.copy(copy / "protocol-1" / "config.sha256", copy / "protocol-3" / "config.sha256")
     results = Path(os.path.relpath(copy / "protocol-3" / "results", ROOT))
     with_3 = ("--config", f"study={copy}", f"protocols=[{','.join(WITH_3)}]")
     # train-s4 and train-s5 first: autombpo-s4 and -s5 run in the chunk.
     assert dry_run(str(results / "mbpo" / "c0.json"), *with_3) == {"train": 2, "protocol_3_primary_c0": 1}
-    for target, only in ((results / "mbpo" / "c0.json", ["--allowed-rules", "chunk"]), (results / "pbt" / "c0.json", [])):
+    # A population lands by its phase chunk, the other 7 of the chunk's 8 with it.
+    assert dry_run(str(results / "pbt" / "c0.json"), *with_3) == {"protocol_3_pbt_c0": 1}
+    for target in (results / "mbpo" / "c0.json", results / "pbt" / "c0.json"):
         out = subprocess.run([sys.executable, "-m", "snakemake", "-s", "workflow/Snakefile", "--cores", "2", "--dry-run",
-                              str(target), *only, *with_3], cwd=ROOT, capture_output=True, text=True)
+                              str(target), "--allowed-rules", "chunk", *with_3], cwd=ROOT, capture_output=True, text=True)
         assert out.returncode != 0 and "MissingRuleException" in out.stdout + out.stderr, out.stdout + out.stderr

@@ -40,8 +40,19 @@ arms:
   ror-r5: {seeds: [6000, 64], controller: protocol-3/train-r5/best}
   ror-r6: {seeds: [6000, 64], controller: protocol-3/train-r6/best}
   # A population of 10 a seed (its own result file, results/pbt/cK.json for population pK): member
-  # 0 on the seed itself, member m = 1..9 on 7000 + 16 (m - 1) + K.
-  pbt: {seeds: [6000, 16], chunk: 1, population: 10, member_seeds: 7000}
+  # 0 on the seed itself, member m = 1..9 on 7000 + 16 (m - 1) + K. Its rules (PROTOCOL-3.md,
+  # "PBT"; the [pbt] options of f9ff674): a bottom member copies a top one's networks, buffers and
+  # knobs, then re-draws them with probability 0.25 or else perturbs them; starting and re-drawn
+  # knobs around MBPO's schedule. The preset's [pbt] holds the rest (10 members, truncation 0.2,
+  # the ranges, k at 1, the intervals 25-200).
+  pbt:
+    seeds: [6000, 16]
+    chunk: 1
+    population: 10
+    member_seeds: 7000
+    set: [pbt.resample_probability=0.25, pbt.redraw_after_copy=true, pbt.perturb_probability=1.0,
+          "pbt.start_real_ratio=[0.025, 0.1]", "pbt.start_policy_updates=[16, 20]",
+          "pbt.start_model_train_every=[25, 50, 100]"]
 # PROTOCOL-3.md's phases A, B, C, D1, E, D2, in order: the training runs each trains and the arms
 # each evaluates.
 phases:
@@ -49,8 +60,6 @@ phases:
   primary: {arms: [mbpo, best-fixed, autombpo-s1, autombpo-s2, autombpo-s3, autombpo-s4, autombpo-s5]}
   ablation: {training: [train-nobonus-s1, train-nobonus-s2, train-nobonus-s3], arms: [nobonus-s1, nobonus-s2, nobonus-s3]}
   ror-3: {training: [train-r2, train-r3], arms: [ror-r1, ror-r2, ror-r3]}
-  # Today's learner runs protocol 1's PBT rules, which this protocol does not use: the phase's
-  # units are not run until its own rules are merged, and until then PBT is reported as not run.
-  pbt: {arms: [pbt], waits_for: "PROTOCOL-3.md's PBT rules in the learner (a later issue)"}
+  pbt: {arms: [pbt]}
   ror-6: {training: [train-r4, train-r5, train-r6], arms: [ror-r4, ror-r5, ror-r6]}
 tables: {machines: "{unit}", durations: "{name}"}

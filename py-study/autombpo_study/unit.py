@@ -59,13 +59,16 @@ class Runner:
         # The study's secure router's bundles (autombpo_study.router), else each unit its own
         # router on loopback without credentials: for one machine only.
         self.router = Path(cfg["router_bundles"]) if cfg.get("router_bundles") else None
+        self.kernels = "libtorch"
 
     def learner_output(self, *args: str) -> str:
         return subprocess.run([str(self.bin / "autombpo-learner"), *args], capture_output=True, text=True,
                               check=True).stdout
 
     def check_protocol(self, protocol: str) -> None:
-        """A protocol names its preset's resolved config by hash: a different one is another study."""
+        """A protocol names its preset's resolved config by hash: a different one is another study.
+        Every unit of a protocol starts here, and its runs then use the protocol's kernels."""
+        self.kernels = self.study.protocols[protocol].kernels
         want = (self.study.docs(protocol) / "config.sha256").read_text().split()[0]
         got = hashlib.sha256(self.resolved.encode()).hexdigest()
         if want != got:
@@ -102,7 +105,7 @@ class Runner:
 
         env_server = [str(Path(sys.prefix) / "bin" / "autombpo-env-server"), "--id", f"{run}-env", "--max-envs", str(envs)]
         worker = [str(self.bin / "autombpo-worker"), "--run", run, "--id", f"{run}-worker", "--slots", str(slots),
-                  "--threads", str(slots)]
+                  "--threads", str(slots), *(["--kernels", self.kernels] if self.kernels != "libtorch" else [])]
         monitor = [str(self.bin / "autombpo-monitor"), "--run", run, "--until-learner-exits"]
         sockets = None
         try:
@@ -271,7 +274,7 @@ def phase(runner: Runner, pc: PhaseChunk) -> None:
         else:
             done[c.unit] = runner.pbt(tag, c, run)
         write_atomic(done_path, json.dumps(done) + "\n")
-    landed = {"unit": pc.unit, "machine": here, "commit": code_commit()}
+    landed = {"unit": pc.unit, "machine": here, "commit": code_commit(), "kernels": runner.kernels}
     for c in pc.chunks:
         made = out / c.arm / f"c{c.k}" / {"fixed": "baseline.json", "controller": "eval.json", "pbt": "pbt.json"}[c.kind]
         sets = pbt_sets(c) if c.kind == "pbt" else c.spec.get("set", [])

@@ -7,7 +7,8 @@ A protocol file: `runs` (its run dirs under the study's `out`), `chunk` (seeds a
 unit), `training` (run -> learner seed and --set options), `arms` (arm -> first seed and count,
 and either --set options for a fixed schedule, a `controller` as PROTOCOL/RUN/CHECKPOINT with its
 `act`, or a PBT `population`; an arm's own `chunk` where it differs, PBT's `member_seeds` where
-its members do not run the learner seed + m), `reeval` (the arms make study-eval evaluates
+its members do not run the learner seed + m), `kernels` (the workers' `--kernels`, libtorch by
+default), `reeval` (the arms make study-eval evaluates
 again), `tables` (the names a unit's machine and cost have in the derived machines.tsv and
 durations.tsv: the machine tag rule) and `report` (the module of autombpo_study that writes its tables and plots).
 
@@ -88,6 +89,9 @@ class Protocol:
     tables: dict
     report: str
     phases: dict = field(default_factory=dict)
+    # Whose kernels the workers run (autombpo-worker --kernels): protocols 1 and 2 ran libtorch's,
+    # protocol 3 runs the worker's own (BENCHMARKS.md, "The worker's own kernels").
+    kernels: str = "libtorch"
 
     def chunks(self, max_seeds: int | None = None) -> list[Chunk]:
         out = []
@@ -134,7 +138,7 @@ def load_protocol(path: Path) -> Protocol:
     data = yaml.safe_load(Path(path).read_text())
     p = Protocol(name=data["name"], runs=data["runs"], chunk=data["chunk"], training=data.get("training", {}),
                  arms=data.get("arms", {}), reeval=data.get("reeval", []), tables=data["tables"], report=data["report"],
-                 phases=data.get("phases", {}))
+                 phases=data.get("phases", {}), kernels=data.get("kernels", "libtorch"))
     if p.phases:
         check_phases(p, path)
     return p

@@ -166,6 +166,8 @@ def test_protocol_3_is_its_training_runs_and_phase_chunks_of_8_seeds_every_arm()
     assert {"pbt.resample_probability=0.25", "pbt.redraw_after_copy=true", "pbt.perturb_probability=1.0",
             "pbt.start_real_ratio=[0.025, 0.1]", "pbt.start_policy_updates=[16, 20]",
             "pbt.start_model_train_every=[25, 50, 100]"} == set(sets[:-1])
+    # Protocol 3 runs on the worker's own kernels, protocols 1 and 2 on libtorch's, as they did.
+    assert [s.protocols[n].kernels for n in ("protocol-1", "protocol-2", "protocol-3")] == ["libtorch", "libtorch", "own"]
     # Protocol 1's population keeps its command: no member seeds, no rules of protocol 3's.
     assert unit.pbt_sets(study().chunk("protocol-1", "pbt", 0)) == []
     # The phases' order, training with its phase: A first.
@@ -214,9 +216,10 @@ class FakeRunner:
 
     def __init__(self, s: Study, here: str, fail_at: str | None = None):
         self.study, self.preset, self.here, self.fail_at, self.ran = s, "study-pendulum", here, fail_at, []
+        self.kernels = "libtorch"
 
     def check_protocol(self, protocol: str) -> None:
-        pass
+        self.kernels = self.study.protocols[protocol].kernels
 
     def machine(self) -> str:
         return self.here
@@ -274,7 +277,7 @@ def test_a_phase_chunk_runs_every_arm_on_one_machine_and_lands_them_naming_it(tm
     for arm, result in results.items():
         assert sorted(runs_of(result)) == list(range(6016, 6024))
         assert result["landed"]["unit"] == "primary/c2" and result["landed"]["machine"] == "m1"
-        assert result["landed"]["commit"] == unit.code_commit()
+        assert result["landed"]["commit"] == unit.code_commit() and result["landed"]["kernels"] == "own"
     hashes = {arm: r["landed"]["config_sha256"] for arm, r in results.items()}
     assert hashes["best-fixed"] != hashes["mbpo"] == hashes["autombpo-s1"]
     assert json.loads(s.record("protocol-3", "primary/c2").read_text()) == {"machines": ["m1"], "seconds": [2 * 10 + 5 * 20]}

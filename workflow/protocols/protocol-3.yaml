@@ -6,6 +6,8 @@ name: protocol-3
 report: protocol3
 runs: p3
 chunk: 8
+# Every run of it on the worker's own kernels (issue 46), training and evaluation alike.
+kernels: own
 training:
   # Phase A: PPO seeds 4 and 5 (seeds 1-3 are protocol 1's, shipped).
   train-s4: {seed: 50000}

@@ -1,9 +1,10 @@
-//! The state every handler of a learner process shares (`mod.rs` builds it): its settings, run
+//! The state the handlers of a learner process share (`mod.rs` builds it): its settings, run
 //! dir and keys, the coordinator and run state under one lock, the snapshot store under another,
-//! the way to the policy thread.
+//! the way to the policy thread. A handler takes the parts it uses; only the two that can end a
+//! stage or the run (submit, failure) take the whole.
 
 use std::collections::BTreeSet;
-use std::sync::{mpsc, Mutex};
+use std::sync::{mpsc, Mutex, MutexGuard};
 
 use autombpo_proto::keys::RunKeys;
 use tokio_util::sync::CancellationToken;
@@ -45,10 +46,15 @@ pub(super) struct Ctx {
     pub(super) done: CancellationToken,
 }
 
-pub(super) fn lock(ctx: &Ctx) -> std::sync::MutexGuard<'_, Shared> {
-    ctx.shared.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+pub(super) fn lock(ctx: &Ctx) -> MutexGuard<'_, Shared> {
+    lock_shared(&ctx.shared)
 }
 
-pub(super) fn lock_snapshots(ctx: &Ctx) -> std::sync::MutexGuard<'_, SnapshotStore> {
-    ctx.snapshots.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+/// The run's state, for a handler given only it (most take only the parts of [`Ctx`] they use).
+pub(super) fn lock_shared(shared: &Mutex<Shared>) -> MutexGuard<'_, Shared> {
+    shared.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+pub(super) fn lock_snapshots(snapshots: &Mutex<SnapshotStore>) -> MutexGuard<'_, SnapshotStore> {
+    snapshots.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }

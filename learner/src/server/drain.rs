@@ -3,16 +3,18 @@
 //! the learner stops once none is left and no stage end is under way. What was handed in stays
 //! in the run dir, so the resumed run goes on from it and runs no finished episode again.
 
-use std::sync::Arc;
+use std::path::Path;
+use std::sync::Mutex;
 
+use tokio_util::sync::CancellationToken;
 use tracing::info;
 
-use super::ctx::{lock, Ctx};
+use super::ctx::{lock_shared, Shared};
 
 /// Whether the drain file is there; said once, with the episodes still to come in.
-pub(super) fn check_drain(ctx: &Arc<Ctx>) {
-    let Some(file) = &ctx.settings.drain_file else { return };
-    let mut shared = lock(ctx);
+pub(super) fn check_drain(shared: &Mutex<Shared>, drain_file: Option<&Path>) {
+    let Some(file) = drain_file else { return };
+    let mut shared = lock_shared(shared);
     if shared.draining || !file.exists() {
         return;
     }
@@ -27,8 +29,8 @@ pub(super) fn check_drain(ctx: &Arc<Ctx>) {
 
 /// Ends the serve loop once a drain has nothing left to wait for. A finished run ends as
 /// usual (its linger), not as a drained one.
-pub(super) fn maybe_drained(ctx: &Arc<Ctx>) {
-    let mut shared = lock(ctx);
+pub(super) fn maybe_drained(shared: &Mutex<Shared>, serve_loop: &CancellationToken) {
+    let mut shared = lock_shared(shared);
     if !shared.draining || shared.drained || shared.coordinator.is_finished() {
         return;
     }
@@ -39,5 +41,5 @@ pub(super) fn maybe_drained(ctx: &Arc<Ctx>) {
     let (pending, _, done) = shared.coordinator.counts();
     info!(stage = shared.coordinator.stage(), pending, done, "drained: nothing in flight; stopping for the requeue");
     drop(shared);
-    ctx.done.cancel();
+    serve_loop.cancel();
 }

@@ -1,33 +1,35 @@
 //! The query handlers (assign, act, submit, failure, pbt, snapshot) and worker liveliness.
 
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{mpsc, Arc, Mutex};
 use std::time::Duration;
 
 use autombpo_proto::codec;
-use autombpo_proto::keys::{self, Role};
+use autombpo_proto::keys::{self, Role, RunKeys};
 use autombpo_proto::*;
 use tracing::{error, info, warn};
 use zenoh::query::Query;
 use zenoh::sample::SampleKind;
 
-use super::ctx::{lock, lock_snapshots, Ctx};
+use super::ctx::{lock, lock_shared, lock_snapshots, Ctx, Shared};
 use super::policy::PolicyMsg;
 use super::stage::{maybe_finish_stage, publish, start_linger};
 use super::wire::{decode_payload, decode_query, payload_of, reply_error, reply_frame};
 use crate::controller::DrawKey;
 use crate::coordinator::{FailureVerdict, Verdict, TOKEN_GRACE};
-use crate::pbt::ChunkError;
+use crate::pbt::{ChunkError, SnapshotStore};
 use crate::store::{write_atomic, RunDir, RunFailure};
 
-pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
-    let Some(request) = decode_query::<AssignRequest>(ctx.settings.max_payload, &query) else { return };
+/// `next_phase`: a phase follows this one on the same session (launch), so a finished run
+/// tells its workers to wait rather than stop.
+pub(super) fn handle_assign(shared: &Mutex<Shared>, dir: &RunDir, max_payload: usize, next_phase: bool, query: Query) {
+    let Some(request) = decode_query::<AssignRequest>(max_payload, &query) else { return };
     if let Err(e) = keys::validate_chunk("worker id", &request.worker) {
         return reply_error(&query, ErrorCode::InvalidArgument, e.to_string());
     }
     let slot = format!("{}/{}", request.worker, request.slot);
     let (released, reply) = {
-        let mut guard = lock(ctx);
+        let mut guard = lock_shared(shared);
         let shared = &mut *guard;
         if let Some(failure) = shared.coordinator.failure() {
             let message = format!("the run stopped: {failure}");
@@ -41,7 +43,7 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
             AssignReply::Wait { retry_after_ms: 1000 }
         } else {
             match shared.coordinator.assign(&slot, &shared.workers) {
-                AssignReply::Finished if ctx.settings.next_phase => AssignReply::Wait { retry_after_ms: 1000 },
+                AssignReply::Finished if next_phase => AssignReply::Wait { retry_after_ms: 1000 },
                 reply => reply,
             }
         };
@@ -51,7 +53,7 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
         warn!(worker = %slot, episodes = ?released, "a worker slot asked again without submitting; its episodes run again");
     }
     if let AssignReply::Assigned(a) = &reply {
-        if let Err(e) = ctx.dir.append_assignment(a.episode, a.attempt, &slot) {
+        if let Err(e) = dir.append_assignment(a.episode, a.attempt, &slot) {
             warn!(error = %e, "could not record the assignment; a resumed learner would not know it");
         }
         info!(episode = a.episode, worker = %request.worker, mode = ?a.mode, seed = a.seed, "assigned");
@@ -59,10 +61,10 @@ pub(super) async fn handle_assign(ctx: &Arc<Ctx>, query: Query) {
     reply_frame(&query, codec::encode(&reply));
 }
 
-pub(super) async fn handle_act(ctx: &Arc<Ctx>, query: Query) {
-    let Some(request) = decode_query::<ActRequest>(ctx.settings.max_payload, &query) else { return };
+pub(super) fn handle_act(shared: &Mutex<Shared>, policy: &mpsc::Sender<PolicyMsg>, max_payload: usize, query: Query) {
+    let Some(request) = decode_query::<ActRequest>(max_payload, &query) else { return };
     let (epsilon, draw) = {
-        let mut shared = lock(ctx);
+        let mut shared = lock_shared(shared);
         let live = shared.coordinator.is_live(request.episode, request.attempt);
         let Some(run_seed) = shared.coordinator.seed_of(request.episode).filter(|_| live) else {
             drop(shared);
@@ -77,7 +79,7 @@ pub(super) async fn handle_act(ctx: &Arc<Ctx>, query: Query) {
         let draw = DrawKey { run_seed, hyper_step: request.hyper_step };
         (shared.coordinator.epsilon_of(request.episode), draw)
     };
-    if ctx.policy.send(PolicyMsg::Act { query, request, epsilon, draw }).is_err() {
+    if policy.send(PolicyMsg::Act { query, request, epsilon, draw }).is_err() {
         warn!("policy thread is gone");
     }
 }
@@ -121,7 +123,7 @@ pub(super) async fn handle_submit(ctx: &Arc<Ctx>, query: Query) {
             let verdict = shared.coordinator.verdict(&trajectory);
             // A PBT member's snapshots stay: another member may still be copying one.
             if verdict == Verdict::Count && shared.population.is_none() {
-                lock_snapshots(ctx).remove_member(trajectory.episode);
+                lock_snapshots(&ctx.snapshots).remove_member(trajectory.episode);
             }
             shared.coordinator.record(trajectory.clone(), verdict);
             match verdict {
@@ -224,10 +226,10 @@ fn not_pbt(query: &Query) {
     reply_error(query, ErrorCode::NotAssigned, "this run is not a PBT run".into());
 }
 
-pub(super) async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
-    let Some(report) = decode_query::<PbtReport>(ctx.settings.max_payload, &query) else { return };
+pub(super) fn handle_pbt(shared: &Mutex<Shared>, dir: &RunDir, max_payload: usize, query: Query) {
+    let Some(report) = decode_query::<PbtReport>(max_payload, &query) else { return };
     let outcome = {
-        let mut guard = lock(ctx);
+        let mut guard = lock_shared(shared);
         let shared = &mut *guard;
         if !shared.coordinator.is_live(report.episode, report.attempt) {
             drop(guard);
@@ -255,7 +257,7 @@ pub(super) async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
         Ok((reply, Ok(state))) => {
             if let Some(state) = state {
                 // Decisions are persisted before any member acts on them.
-                if let Err(e) = write_atomic(&pbt_state_path(&ctx.dir), state.as_bytes()) {
+                if let Err(e) = write_atomic(&pbt_state_path(dir), state.as_bytes()) {
                     return reply_error(&query, ErrorCode::Unavailable, format!("could not persist the decision: {e}"));
                 }
             }
@@ -267,15 +269,15 @@ pub(super) async fn handle_pbt(ctx: &Arc<Ctx>, query: Query) {
 
 /// Snapshot chunks go to and from disk on a blocking thread, under the store's own lock: the
 /// select loop goes on serving assign, act and submit meanwhile.
-pub(super) async fn handle_snapshot(ctx: &Arc<Ctx>, query: Query) {
+pub(super) fn handle_snapshot(ctx: &Arc<Ctx>, query: Query) {
     let ctx = ctx.clone();
-    tokio::task::spawn_blocking(move || serve_snapshot(&ctx, &query));
+    tokio::task::spawn_blocking(move || serve_snapshot(&ctx.shared, &ctx.snapshots, ctx.settings.max_payload, &query));
 }
 
-fn serve_snapshot(ctx: &Ctx, query: &Query) {
-    let Some(request) = decode_query::<SnapshotRequest>(ctx.settings.max_payload, query) else { return };
+fn serve_snapshot(shared: &Mutex<Shared>, snapshots: &Mutex<SnapshotStore>, max_payload: usize, query: &Query) {
+    let Some(request) = decode_query::<SnapshotRequest>(max_payload, query) else { return };
     if let SnapshotRequest::Put { attempt, chunk } = &request {
-        if !lock(ctx).coordinator.is_live(chunk.id.episode, *attempt) {
+        if !lock_shared(shared).coordinator.is_live(chunk.id.episode, *attempt) {
             return reply_error(
                 query,
                 ErrorCode::NotAssigned,
@@ -283,7 +285,7 @@ fn serve_snapshot(ctx: &Ctx, query: &Query) {
             );
         }
     }
-    let mut store = lock_snapshots(ctx);
+    let mut store = lock_snapshots(snapshots);
     let reply = match request {
         SnapshotRequest::Put { chunk, .. } => match store.put(chunk) {
             Ok(complete) => Ok(SnapshotReply::Stored { complete }),
@@ -307,9 +309,9 @@ fn serve_snapshot(ctx: &Ctx, query: &Query) {
     }
 }
 
-pub(super) fn handle_liveliness(ctx: &Arc<Ctx>, key: &str, kind: SampleKind) {
-    let Some(id) = ctx.keys.id_from_alive(Role::Worker, key) else { return };
-    let mut shared = lock(ctx);
+pub(super) fn handle_liveliness(shared: &Mutex<Shared>, keys: &RunKeys, key: &str, kind: SampleKind) {
+    let Some(id) = keys.id_from_alive(Role::Worker, key) else { return };
+    let mut shared = lock_shared(shared);
     match kind {
         SampleKind::Put => {
             shared.workers.insert(id.to_string());
@@ -323,8 +325,8 @@ pub(super) fn handle_liveliness(ctx: &Arc<Ctx>, key: &str, kind: SampleKind) {
     }
 }
 
-pub(super) fn requeue_ghosts(ctx: &Ctx) {
-    let mut shared = lock(ctx);
+pub(super) fn requeue_ghosts(shared: &Mutex<Shared>) {
+    let mut shared = lock_shared(shared);
     let alive = shared.workers.clone();
     let lost = shared.coordinator.requeue_unseen(&alive, TOKEN_GRACE);
     if !lost.is_empty() {

@@ -320,11 +320,11 @@ async fn answer_queries(
             _ = shutdown.cancelled() => return Ok(()),
             _ = ctx.done.cancelled() => return Ok(()),
             query = assign.recv_async() => match query {
-                Ok(query) => handle_assign(ctx, query).await,
+                Ok(query) => handle_assign(&ctx.shared, &ctx.dir, ctx.settings.max_payload, ctx.settings.next_phase, query),
                 Err(e) => return Err(Error::zenoh(e)),
             },
             query = act.recv_async() => match query {
-                Ok(query) => handle_act(ctx, query).await,
+                Ok(query) => handle_act(&ctx.shared, &ctx.policy, ctx.settings.max_payload, query),
                 Err(e) => return Err(Error::zenoh(e)),
             },
             query = submit.recv_async() => match query {
@@ -336,21 +336,21 @@ async fn answer_queries(
                 Err(e) => return Err(Error::zenoh(e)),
             },
             query = pbt.recv_async() => match query {
-                Ok(query) => handle_pbt(ctx, query).await,
+                Ok(query) => handle_pbt(&ctx.shared, &ctx.dir, ctx.settings.max_payload, query),
                 Err(e) => return Err(Error::zenoh(e)),
             },
             query = snapshot.recv_async() => match query {
-                Ok(query) => handle_snapshot(ctx, query).await,
+                Ok(query) => handle_snapshot(ctx, query),
                 Err(e) => return Err(Error::zenoh(e)),
             },
             sample = workers.recv_async() => match sample {
-                Ok(sample) => handle_liveliness(ctx, sample.key_expr().as_str(), sample.kind()),
+                Ok(sample) => handle_liveliness(&ctx.shared, &ctx.keys, sample.key_expr().as_str(), sample.kind()),
                 Err(e) => return Err(Error::zenoh(e)),
             },
             _ = status.tick() => {
-                requeue_ghosts(ctx);
-                check_drain(ctx);
-                maybe_drained(ctx);
+                requeue_ghosts(&ctx.shared);
+                check_drain(&ctx.shared, ctx.settings.drain_file.as_deref());
+                maybe_drained(&ctx.shared, &ctx.done);
                 publish_status(ctx).await;
             }
         }

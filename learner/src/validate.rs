@@ -30,8 +30,8 @@ pub fn check_trajectory(config: &RunConfig, t: &Trajectory) -> Result<(), String
         if !s.reward.is_finite() || s.reward.abs() > MAX_ABS_REWARD {
             return bad(format!("reward {} is not finite or beyond ±{MAX_ABS_REWARD}", s.reward));
         }
-        if !(s.real_ratio.is_finite() && (0.0..=1.0).contains(&s.real_ratio)) {
-            return bad(format!("real ratio {} is outside [0, 1]", s.real_ratio));
+        if !(s.knobs.real_ratio.is_finite() && (0.0..=1.0).contains(&s.knobs.real_ratio)) {
+            return bad(format!("real ratio {} is outside [0, 1]", s.knobs.real_ratio));
         }
         if s.actions.len() != controllers.len() || s.states.len() != controllers.len() {
             return bad(format!(
@@ -72,7 +72,7 @@ pub fn check_trajectory(config: &RunConfig, t: &Trajectory) -> Result<(), String
 #[cfg(test)]
 mod tests {
     use autombpo_proto::messages::ControllerAction;
-    use autombpo_proto::{F32s, HyperStep};
+    use autombpo_proto::{F32s, HyperStep, Knobs};
 
     use super::*;
 
@@ -85,9 +85,7 @@ mod tests {
             answered: true,
             policy_version: 0,
             reward: 0.1,
-            real_ratio: 0.05,
-            policy_updates: 20,
-            rollout_length: 1,
+            knobs: Knobs { real_ratio: 0.05, policy_updates: 20, rollout_length: 1 },
             model_trained: true,
         };
         Trajectory {
@@ -124,7 +122,7 @@ mod tests {
             ("state", |t| t.steps[0].states[0].0[0] = f32::INFINITY),
             ("state", |t| t.steps[0].states[0].0.push(0.0)),
             ("controllers", |t| t.steps[0].states.clear()),
-            ("real ratio", |t| t.steps[0].real_ratio = 1.5),
+            ("real ratio", |t| t.steps[0].knobs.real_ratio = 1.5),
             ("return", |t| t.epoch_returns.0[0] = f32::NAN),
             ("epoch returns", |t| t.epoch_returns.0 = vec![0.0; 50]),
             ("model error", |t| t.model_errors.0[0] = -1.0),

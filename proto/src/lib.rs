@@ -14,7 +14,7 @@ pub mod metrics;
 pub mod usage;
 
 pub use codec::{decode, decode_reply, encode, Message, FORMAT_VERSION};
-pub use config::{Knob, RunConfig};
+pub use config::{Knob, Knobs, RunConfig};
 pub use error::{ConfigError, DecodeError};
 pub use messages::*;
 pub use metrics::MetricsRecord;

@@ -49,9 +49,7 @@ fn hyper_step() -> impl Strategy<Value = HyperStep> {
             answered,
             policy_version,
             reward,
-            real_ratio: 0.05,
-            policy_updates: 10,
-            rollout_length: 1,
+            knobs: Knobs { real_ratio: 0.05, policy_updates: 10, rollout_length: 1 },
             model_trained: answered,
         })
 }

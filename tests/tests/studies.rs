@@ -254,10 +254,10 @@ fn an_ablation_schedules_one_knob_on_a_reduced_state() {
         assert_eq!(step.states[0].len(), 4, "the reduced hyper-state");
         assert_eq!(step.actions[0].heads.len(), 1, "one head: G");
         // β, which no controller schedules here, stays at the preset's initial value.
-        assert_eq!(step.real_ratio, 0.5);
+        assert_eq!(step.knobs.real_ratio, 0.5);
     }
     // The first action moves G by at most one from its initial 3.
-    assert!((2..=4).contains(&t.steps[0].policy_updates), "{:?}", t.steps[0]);
+    assert!((2..=4).contains(&t.steps[0].knobs.policy_updates), "{:?}", t.steps[0]);
 }
 
 #[test]

@@ -264,8 +264,8 @@ fn worker_runs_a_hyper_episode_and_applies_the_actions() {
         if i % per_epoch == 0 {
             k = (k + 1).min(hyper.rollout_max);
         }
-        assert!((step.real_ratio - beta).abs() < 1e-6, "β at step {i}: {} vs {beta}", step.real_ratio);
-        assert_eq!((step.policy_updates, step.rollout_length), (g, k), "G, k at step {i}");
+        assert!((step.knobs.real_ratio - beta).abs() < 1e-6, "β at step {i}: {} vs {beta}", step.knobs.real_ratio);
+        assert_eq!((step.knobs.policy_updates, step.knobs.rollout_length), (g, k), "G, k at step {i}");
         let train = i % 2 == 1;
         assert_eq!(step.model_trained, train, "model decision at step {i}");
         let mut reward = if train { -hyper.model_decision_bonus } else { hyper.model_decision_bonus };
@@ -284,7 +284,7 @@ fn worker_runs_a_hyper_episode_and_applies_the_actions() {
         .filter(|r| r.event == "hyper_step")
         .filter_map(|r| r.values.get("charts/real_ratio").copied())
         .collect();
-    let recorded: Vec<f64> = t.steps.iter().map(|s| s.real_ratio as f64).collect();
+    let recorded: Vec<f64> = t.steps.iter().map(|s| s.knobs.real_ratio as f64).collect();
     assert_eq!(applied.len(), recorded.len(), "one metrics record per hyper-step");
     for (a, r) in applied.iter().zip(&recorded) {
         assert!((a - r).abs() < 1e-6, "metrics show the applied β");

@@ -79,7 +79,7 @@ fn fixed_schedule_ramps_k_and_the_driver_resizes_the_pool() {
     let summary =
         driver::run(&mut a, &mut Pendulum::new(), &mut eval_set(), &mut scheduler, 6, &AtomicBool::new(false)).unwrap();
     assert!(summary.complete);
-    assert_eq!(summary.epochs.iter().map(|e| e.rollout_length).collect::<Vec<_>>(), ks);
+    assert_eq!(summary.epochs.iter().map(|e| e.knobs.rollout_length).collect::<Vec<_>>(), ks);
     assert!(summary.epochs.iter().all(|e| e.model_trainings == 1 && e.model_epochs >= 1 && e.rollout_transitions > 0));
     assert_eq!(a.model_pool().capacity(), pool_capacity(&config, 4));
     assert_eq!(pool_capacity(&config, 4), 50 * 4 * 2);

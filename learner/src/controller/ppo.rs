@@ -190,7 +190,7 @@ fn head_log_probs(net: &ControllerNet, states: &Tensor, actions: &Tensor) -> Ten
 mod tests {
     use super::*;
     use crate::controller::{DrawKey, HyperController};
-    use autombpo_proto::{ControllerAction, F32s, HyperStep, Knob, RunConfig, RunMode};
+    use autombpo_proto::{ControllerAction, F32s, HyperStep, Knob, Knobs, RunConfig, RunMode};
 
     fn floats(v: &serde_json::Value) -> Vec<f32> {
         v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
@@ -320,9 +320,7 @@ mod tests {
             answered,
             policy_version: 0,
             reward,
-            real_ratio: 0.05,
-            policy_updates: 10,
-            rollout_length: 1,
+            knobs: Knobs { real_ratio: 0.05, policy_updates: 10, rollout_length: 1 },
             model_trained: false,
         }
     }

@@ -185,7 +185,7 @@ mod tests {
     use super::*;
     use crate::controller::{DrawKey, HyperController};
     use autombpo_proto::config::{Algorithm, Knob};
-    use autombpo_proto::{ControllerAction, F32s, HyperStep, RunConfig, RunMode, Trajectory};
+    use autombpo_proto::{ControllerAction, F32s, HyperStep, Knobs, RunConfig, RunMode, Trajectory};
 
     fn ror_config() -> RunConfig {
         let mut config = RunConfig::preset("paper-hopperbullet").unwrap();
@@ -223,9 +223,7 @@ mod tests {
                     answered: true,
                     policy_version: 0,
                     reward,
-                    real_ratio: 0.05,
-                    policy_updates: 20,
-                    rollout_length: 1,
+                    knobs: Knobs { real_ratio: 0.05, policy_updates: 20, rollout_length: 1 },
                     model_trained: false,
                 });
             }
@@ -272,9 +270,7 @@ mod tests {
             answered,
             policy_version: 0,
             reward,
-            real_ratio: 0.1,
-            policy_updates: 1,
-            rollout_length: 1,
+            knobs: Knobs { real_ratio: 0.1, policy_updates: 1, rollout_length: 1 },
             model_trained: false,
         };
         let t = trajectory(vec![step(true, 1.0, 0.0), step(false, 2.0, 1.0), step(true, 4.0, 2.0)]);

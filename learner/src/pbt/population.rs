@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 
 use autombpo_proto::config::{Knob, RunConfig};
-use autombpo_proto::{PbtAction, PbtKnobs, PbtReply, PbtReport};
+use autombpo_proto::{Knobs, PbtAction, PbtKnobs, PbtReply, PbtReport};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -243,32 +243,29 @@ impl Population {
 /// the knob, from the `pbt.start_*` set where one is given, else over the knob's whole range;
 /// the preset's where no controller schedules it.
 pub fn draw_knobs(config: &RunConfig, rng: &mut StdRng) -> PbtKnobs {
-    let (p, h, fixed) = (&config.pbt, &config.hyper, &config.mbpo.fixed);
-    let real_ratio = if h.scheduled(Knob::Ratio) {
+    let (p, h) = (&config.pbt, &config.hyper);
+    // The knobs no controller schedules are not drawn: they follow plain MBPO's schedule.
+    let mut knobs = Knobs::initial(h);
+    if h.scheduled(Knob::Ratio) {
         let range = p.start_real_ratio.unwrap_or(p.real_ratio_range);
         let [lo, hi] = range.map(f32::ln);
-        (lo + (hi - lo) * rng.random::<f32>()).exp().clamp(range[0], range[1])
-    } else {
-        fixed.real_ratio
-    };
-    let policy_updates = if h.scheduled(Knob::Policy) {
+        knobs.real_ratio = (lo + (hi - lo) * rng.random::<f32>()).exp().clamp(range[0], range[1]);
+    }
+    if h.scheduled(Knob::Policy) {
         let [lo, hi] = p.start_policy_updates.unwrap_or(p.policy_updates_range);
-        rng.random_range(lo..=hi)
-    } else {
-        fixed.policy_updates
-    };
-    let rollout_length = if h.scheduled(Knob::Rollout) {
-        rng.random_range(p.rollout_range[0]..=p.rollout_range[1])
-    } else {
-        fixed.rollout_min
-    };
+        knobs.policy_updates = rng.random_range(lo..=hi);
+    }
+    if h.scheduled(Knob::Rollout) {
+        knobs.rollout_length = rng.random_range(p.rollout_range[0]..=p.rollout_range[1]);
+    }
+    knobs.follow_fixed(&config.mbpo.fixed, 0, |knob| h.scheduled(knob));
     let model_train_every = if h.scheduled(Knob::Model) {
         let list = p.start_model_train_every.as_ref().unwrap_or(&p.model_train_every);
         list[rng.random_range(0..list.len())]
     } else {
         config.mbpo.fixed_model_train_every
     };
-    PbtKnobs { real_ratio, policy_updates, rollout_length, model_train_every }
+    PbtKnobs { knobs, model_train_every }
 }
 
 /// A copy of `knobs` perturbed as Jaderberg et al. do (`pbt.perturb_probability`): each knob a
@@ -276,7 +273,8 @@ pub fn draw_knobs(config: &RunConfig, rng: &mut StdRng) -> PbtKnobs {
 /// interval one step down or up `pbt.model_train_every`), clamped to its range.
 pub fn perturbed(config: &RunConfig, knobs: &PbtKnobs, rng: &mut StdRng) -> PbtKnobs {
     let (p, h) = (&config.pbt, &config.hyper);
-    let mut k = *knobs;
+    let mut all = *knobs;
+    let k = &mut all.knobs;
     let factor = |rng: &mut StdRng| p.perturb_factors[rng.random_range(0..2)];
     if h.scheduled(Knob::Ratio) {
         k.real_ratio = (k.real_ratio * factor(rng)).clamp(p.real_ratio_range[0], p.real_ratio_range[1]);
@@ -289,22 +287,19 @@ pub fn perturbed(config: &RunConfig, knobs: &PbtKnobs, rng: &mut StdRng) -> PbtK
         k.rollout_length = scaled(k.rollout_length, factor(rng), p.rollout_range);
     }
     if h.scheduled(Knob::Model) {
-        if let Some(at) = p.model_train_every.iter().position(|&n| n == k.model_train_every) {
+        if let Some(at) = p.model_train_every.iter().position(|&n| n == all.model_train_every) {
             let step = if rng.random::<bool>() { at + 1 } else { at.saturating_sub(1) };
-            k.model_train_every = p.model_train_every[step.min(p.model_train_every.len() - 1)];
+            all.model_train_every = p.model_train_every[step.min(p.model_train_every.len() - 1)];
         }
     }
-    k
+    all
 }
 
 /// The config a member is assigned: the run's, with the member's knobs as its fixed schedule
 /// (the worker reads them back with `autombpo_worker::schedulers::pbt::assigned_knobs`).
 pub fn member_config(base: &RunConfig, knobs: &PbtKnobs) -> RunConfig {
     let mut c = base.clone();
-    c.mbpo.fixed.real_ratio = knobs.real_ratio;
-    c.mbpo.fixed.policy_updates = knobs.policy_updates;
-    c.mbpo.fixed.rollout_min = knobs.rollout_length;
-    c.mbpo.fixed.rollout_max = knobs.rollout_length;
+    knobs.knobs.hold(&mut c.mbpo.fixed);
     c.mbpo.fixed_model_train_every = knobs.model_train_every;
     c
 }
@@ -411,10 +406,10 @@ mod tests {
         let c = protocol_three();
         c.validate().unwrap();
         let near = |k: &PbtKnobs| {
-            (0.025..=0.1).contains(&k.real_ratio)
-                && (16..=20).contains(&k.policy_updates)
+            (0.025..=0.1).contains(&k.knobs.real_ratio)
+                && (16..=20).contains(&k.knobs.policy_updates)
                 && [25, 50, 100].contains(&k.model_train_every)
-                && k.rollout_length == 1
+                && k.knobs.rollout_length == 1
         };
         let (mut perturbed, mut redrawn) = (0, 0);
         for seed in 0..40 {
@@ -438,20 +433,20 @@ mod tests {
                     continue;
                 }
                 perturbed += 1;
-                let ratio = e.knobs.real_ratio / top.real_ratio;
+                let ratio = e.knobs.knobs.real_ratio / top.knobs.real_ratio;
                 assert!((ratio - 0.8).abs() < 1e-5 || (ratio - 1.2).abs() < 1e-5, "β × 0.8 or 1.2: {ratio}");
-                let g = [0.8f32, 1.2].map(|f| ((top.policy_updates as f32 * f).round() as u32).clamp(1, 20));
+                let g = [0.8f32, 1.2].map(|f| ((top.knobs.policy_updates as f32 * f).round() as u32).clamp(1, 20));
                 assert!(
-                    g.contains(&e.knobs.policy_updates),
+                    g.contains(&e.knobs.knobs.policy_updates),
                     "G {} from {}",
-                    e.knobs.policy_updates,
-                    top.policy_updates
+                    e.knobs.knobs.policy_updates,
+                    top.knobs.policy_updates
                 );
                 let list = [25, 50, 100, 200];
                 let at = list.iter().position(|&n| n == top.model_train_every).unwrap();
                 let step = list.iter().position(|&n| n == e.knobs.model_train_every).unwrap();
                 assert!(step.abs_diff(at) == 1 || (at == 0 && step == 0), "one step along the intervals");
-                assert_eq!(e.knobs.rollout_length, 1, "k is not searched");
+                assert_eq!(e.knobs.knobs.rollout_length, 1, "k is not searched");
             }
         }
         // 80 copies at 0.25: both kinds happen (the chance of either count being 0 is < 1e-9).
@@ -491,14 +486,14 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(3);
         for _ in 0..200 {
             let k = draw_knobs(&c, &mut rng);
-            assert!((0.01..=1.0).contains(&k.real_ratio));
-            assert!((1..=20).contains(&k.policy_updates) && (1..=15).contains(&k.rollout_length));
+            assert!((0.01..=1.0).contains(&k.knobs.real_ratio));
+            assert!((1..=20).contains(&k.knobs.policy_updates) && (1..=15).contains(&k.knobs.rollout_length));
             assert!(c.pbt.model_train_every.contains(&k.model_train_every));
         }
         c.hyper.controllers = vec![vec![Knob::Policy]];
         let k = draw_knobs(&c, &mut rng);
-        assert_eq!((k.real_ratio, k.rollout_length, k.model_train_every), (0.05, 1, 250));
+        assert_eq!((k.knobs.real_ratio, k.knobs.rollout_length, k.model_train_every), (0.05, 1, 250));
         let mc = member_config(&c, &k);
-        assert_eq!((mc.mbpo.fixed.policy_updates, mc.mbpo.fixed.rollout_max), (k.policy_updates, 1));
+        assert_eq!((mc.mbpo.fixed.policy_updates, mc.mbpo.fixed.rollout_max), (k.knobs.policy_updates, 1));
     }
 }

@@ -164,8 +164,8 @@ fn write_eval(ctx: &Ctx, trajectories: &[&Trajectory]) -> Result<()> {
                     "returns": t.epoch_returns.0,
                     "schedule": {
                         "model_trained": t.steps.iter().map(|s| s.model_trained).collect::<Vec<_>>(),
-                        "real_ratio": t.steps.iter().map(|s| s.real_ratio).collect::<Vec<_>>(),
-                        "policy_updates": t.steps.iter().map(|s| s.policy_updates).collect::<Vec<_>>(),
+                        "real_ratio": t.steps.iter().map(|s| s.knobs.real_ratio).collect::<Vec<_>>(),
+                        "policy_updates": t.steps.iter().map(|s| s.knobs.policy_updates).collect::<Vec<_>>(),
                     },
                 })
             })

@@ -5,8 +5,22 @@
 use serde::{Deserialize, Serialize};
 
 use super::validate::{in_ratio, require};
-use super::Knob;
 use crate::error::Result;
+
+/// Hyperparameters the hyper-controller can schedule (docs/ARCHITECTURE.md §1); what each one
+/// is and does is the knob table, `knob.rs`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Knob {
+    /// Train the dynamics model now or skip.
+    Model,
+    /// Real ratio β.
+    Ratio,
+    /// SAC updates per real step G.
+    Policy,
+    /// Rollout length k.
+    Rollout,
+}
 
 /// Hyper-MDP (docs/ARCHITECTURE.md §5): state features, their scaling, actions, rewards.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -152,7 +166,7 @@ impl HyperConfig {
     /// order: controller 0's, then, for a later controller, its own (the authors' `runner.py`
     /// and `mbpo.py` state layout). The model decision has no value to show.
     pub fn state_knobs(&self, c: usize) -> Vec<Knob> {
-        let valued = |knobs: &[Knob]| knobs.iter().copied().filter(|k| *k != Knob::Model).collect::<Vec<_>>();
+        let valued = |knobs: &[Knob]| knobs.iter().copied().filter(|k| k.valued()).collect::<Vec<_>>();
         let mut knobs = self.controllers.first().map(|k| valued(k)).unwrap_or_default();
         if c > 0 {
             knobs.extend(self.controllers.get(c).map(|k| valued(k)).unwrap_or_default());

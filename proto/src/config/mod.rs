@@ -3,7 +3,8 @@
 //! One serde struct per section, each in its own file with its fields' docs, its `Default`
 //! (the `paper-hopper` numbers) and its range checks together: `env.rs`, `mbpo.rs`, `sac.rs`,
 //! `model.rs`, `hyper.rs`, `learner.rs`, `pbt.rs`. `run.rs` is `RunConfig`, the sections
-//! together, and its checks across sections; `knob.rs` the scheduled hyperparameters;
+//! together, and its checks across sections; `knob.rs` the knob table (every fact of each scheduled
+//! hyperparameter) and `Knobs`, their values;
 //! `presets.rs` holds one constructor per published setting, `overrides.rs` the TOML and
 //! `key=value` layering, `validate.rs` the range helpers every section's check uses (a leaf:
 //! it knows no section), `termination.rs` the model rollouts' termination rules. The learner
@@ -12,7 +13,7 @@
 
 mod env;
 mod hyper;
-mod knob;
+pub(crate) mod knob;
 mod learner;
 mod mbpo;
 mod model;
@@ -25,8 +26,8 @@ pub mod termination;
 mod validate;
 
 pub use env::EnvConfig;
-pub use hyper::HyperConfig;
-pub use knob::Knob;
+pub use hyper::{HyperConfig, Knob};
+pub use knob::Knobs;
 pub use learner::{Algorithm, ControllerInit, LearnerConfig};
 pub use mbpo::{FixedSchedule, MbpoConfig};
 pub use model::ModelConfig;

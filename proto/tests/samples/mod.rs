@@ -41,9 +41,7 @@ fn hyper_step(answered: bool) -> HyperStep {
         answered,
         policy_version: 4,
         reward: 0.05,
-        real_ratio: 0.06,
-        policy_updates: 11,
-        rollout_length: 2,
+        knobs: Knobs { real_ratio: 0.06, policy_updates: 11, rollout_length: 2 },
         model_trained: answered,
     }
 }
@@ -130,7 +128,10 @@ pub fn all() -> Vec<Sample> {
             PbtReply::Go {
                 epoch: 4,
                 action: PbtAction::Exploit { from: 1 },
-                knobs: PbtKnobs { real_ratio: 0.1, policy_updates: 12, rollout_length: 3, model_train_every: 250 },
+                knobs: PbtKnobs {
+                    knobs: Knobs { real_ratio: 0.1, policy_updates: 12, rollout_length: 3 },
+                    model_train_every: 250,
+                },
             },
         ),
         sample(

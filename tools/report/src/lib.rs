@@ -104,17 +104,17 @@ fn knobs(runs: &[&Trajectory], config: Option<&RunConfig>) -> Vec<Knob> {
     vec![
         Knob {
             name: "real ratio β",
-            runs: points(|s| s.real_ratio as f64),
+            runs: points(|s| s.knobs.real_ratio as f64),
             fixed: fixed(&|c, _| c.mbpo.fixed.real_ratio as f64),
         },
         Knob {
             name: "policy updates G",
-            runs: points(|s| s.policy_updates as f64),
+            runs: points(|s| s.knobs.policy_updates as f64),
             fixed: fixed(&|c, _| c.mbpo.fixed.policy_updates as f64),
         },
         Knob {
             name: "rollout length k",
-            runs: points(|s| s.rollout_length as f64),
+            runs: points(|s| s.knobs.rollout_length as f64),
             fixed: fixed(&|c, e| c.mbpo.fixed.rollout_length(e) as f64),
         },
         Knob {
@@ -386,7 +386,7 @@ fn fifth_rows(parts: &[Curves]) -> Vec<serde_json::Value> {
 
 #[cfg(test)]
 mod tests {
-    use autombpo_proto::{codec, F32s, HyperStep, SubmitRequest};
+    use autombpo_proto::{codec, F32s, HyperStep, Knobs, SubmitRequest};
 
     use autombpo_learner::store::StageRecord;
 
@@ -403,9 +403,7 @@ mod tests {
                 answered: true,
                 policy_version: 0,
                 reward: 0.0,
-                real_ratio: beta,
-                policy_updates: 5 + i,
-                rollout_length: 1,
+                knobs: Knobs { real_ratio: beta, policy_updates: 5 + i, rollout_length: 1 },
                 model_trained: i % 2 == 0,
             })
             .collect();

@@ -17,8 +17,8 @@ fn stage_schedule(runs: &[Trajectory], episodes: &[u64], hyper_step: u32) -> Opt
     let mean = |get: &dyn Fn(&autombpo_proto::HyperStep) -> f64| steps.iter().map(|s| get(s)).sum::<f64>() / n;
     let trained = mean(&|s| s.model_trained as u8 as f64);
     Some((
-        mean(&|s| s.real_ratio as f64),
-        mean(&|s| s.policy_updates as f64),
+        mean(&|s| s.knobs.real_ratio as f64),
+        mean(&|s| s.knobs.policy_updates as f64),
         trained * 1000.0 / hyper_step.max(1) as f64,
     ))
 }

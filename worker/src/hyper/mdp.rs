@@ -6,7 +6,8 @@
 //!
 //! State features, in order: training progress N_real (optional), model loss (optional), value
 //! loss, policy-shift error, latest evaluation return, then the current values of the knobs the
-//! controller sees ([`HyperConfig::state_knobs`]: β raw, G / G_max, k / k_max, in head order).
+//! controller sees ([`HyperConfig::state_knobs`], each its [`Knob::feature`]: β raw, G / G_max,
+//! k / k_max, in head order).
 //! The four measured features are min-max scaled by the env's ranges, (x − lo) / (hi − lo), and
 //! clipped to [−1, 1].
 //!
@@ -14,8 +15,9 @@
 //! +bonus for skipping (the authors' `mbpo.py`); at an epoch's end, (eval_return −
 //! baseline[epoch]) / reward_scale, added to that epoch's last hyper-step.
 //!
-//! Knobs that no controller schedules follow plain MBPO's schedule: β and G stay at its values,
-//! k follows its ramp, and the model is trained every `fixed_model_train_every` steps.
+//! Knobs that no controller schedules follow plain MBPO's schedule ([`Knobs::follow_fixed`]): β
+//! and G stay at its values, k follows its ramp, and the model is trained every
+//! `fixed_model_train_every` steps.
 
 use autombpo_proto::config::HyperConfig;
 use autombpo_proto::{ControllerAction, Knob};
@@ -53,14 +55,7 @@ pub fn hyper_state(hyper: &HyperConfig, c: usize, m: &Measurements, knobs: &Knob
     state.push(scale(m.value_loss, hyper.value_loss_range));
     state.push(scale(m.policy_shift, hyper.policy_shift_range));
     state.push(scale(m.eval_return, hyper.return_range));
-    for knob in hyper.state_knobs(c) {
-        state.push(match knob {
-            Knob::Ratio => knobs.real_ratio,
-            Knob::Policy => knobs.policy_updates as f32 / hyper.policy_updates_max as f32,
-            Knob::Rollout => knobs.rollout_length as f32 / hyper.rollout_max as f32,
-            Knob::Model => continue,
-        });
-    }
+    state.extend(hyper.state_knobs(c).into_iter().filter_map(|knob| knob.feature(hyper, knobs)));
     state
 }
 
@@ -79,39 +74,17 @@ pub fn is_hyper_step(hyper: &HyperConfig, ctx: &StepContext) -> bool {
 /// the others at plain MBPO's (`fixed`).
 pub fn initial_knobs(hyper: &HyperConfig, fixed: &FixedScheduler) -> Knobs {
     // The authors start G at 10 only when a controller schedules it (`mbpo.py`).
-    let initial = Knobs {
-        real_ratio: hyper.initial_real_ratio,
-        policy_updates: hyper.initial_policy_updates,
-        rollout_length: hyper.initial_rollout_length,
-    };
-    fixed.start(initial, |knob| hyper.scheduled(knob))
+    fixed.start(Knobs::initial(hyper), |knob| hyper.scheduled(knob))
 }
 
-/// Applies one head's action to the knobs; returns whether the model is to be trained.
-/// Action indices: model 0 = skip, 1 = train; the others 0 = down, 1 = keep, 2 = up.
-/// k changes only at an epoch's start (`apply_rollout`), where MBPO reads it.
-pub fn apply_head(hyper: &HyperConfig, knob: Knob, action: u32, knobs: &mut Knobs, apply_rollout: bool) -> bool {
-    let step = |value: u32| match action {
-        0 => value.saturating_sub(1),
-        2 => value + 1,
-        _ => value,
-    };
-    match knob {
-        Knob::Model => return action == 1,
-        Knob::Ratio => {
-            knobs.real_ratio = match action {
-                0 => knobs.real_ratio / hyper.ratio_factor,
-                2 => (knobs.real_ratio * hyper.ratio_factor).min(1.0),
-                _ => knobs.real_ratio,
-            }
-        }
-        Knob::Policy => {
-            knobs.policy_updates = step(knobs.policy_updates).clamp(hyper.policy_updates_min, hyper.policy_updates_max)
-        }
-        Knob::Rollout if apply_rollout => knobs.rollout_length = step(knobs.rollout_length).clamp(1, hyper.rollout_max),
-        Knob::Rollout => {}
+/// Applies one head's action to the knobs ([`Knob::apply`]); returns whether the model is to be
+/// trained. A per-epoch knob (k) changes only at an epoch's start (`epoch_start`), where MBPO
+/// reads it.
+pub fn apply_head(hyper: &HyperConfig, knob: Knob, action: u32, knobs: &mut Knobs, epoch_start: bool) -> bool {
+    if knob.per_epoch() && !epoch_start {
+        return false;
     }
-    false
+    knob.apply(hyper, action, knobs)
 }
 
 /// The reward of one model-training decision: training costs the bonus, skipping earns it.
@@ -169,8 +142,9 @@ pub fn apply_actions(
                 applied.reward += model_decision_reward(hyper, train);
             }
         }
-        // A rollout-only controller acts once per epoch; elsewhere its action has no effect.
-        let inert = !epoch_start && knobs_of.iter().all(|k| *k == Knob::Rollout);
+        // A controller of per-epoch knobs only (k) acts once per epoch; elsewhere its action has
+        // no effect.
+        let inert = !epoch_start && knobs_of.iter().all(|k| k.per_epoch());
         applied.actions.push(if inert { ControllerAction { heads: vec![], logps: vec![] } } else { action });
     }
     Ok(applied)

@@ -14,7 +14,8 @@ use crate::mbpo::{Agent, EpochStats, Knobs, Result, Scheduler, StepContext, Step
 /// Plain MBPO: constant β and G, k from [`FixedSchedule::rollout_length`] at each epoch's
 /// start, the model trained every `fixed_model_train_every` real steps (counted from the first
 /// epoch's first step). It is also the rule for every knob no controller schedules: such a
-/// knob follows `mbpo.fixed` ([`FixedScheduler::start`], [`FixedScheduler::follow`]).
+/// knob follows `mbpo.fixed` ([`Knobs::follow_fixed`] through [`FixedScheduler::start`] and
+/// [`FixedScheduler::follow`], and the model's cadence).
 #[derive(Debug, Clone)]
 pub struct FixedScheduler {
     schedule: FixedSchedule,
@@ -26,24 +27,11 @@ impl FixedScheduler {
         FixedScheduler { schedule: config.fixed.clone(), train_every: config.fixed_model_train_every.max(1) }
     }
 
-    /// Plain MBPO's knobs in `epoch`.
-    pub fn knobs(&self, epoch: u32) -> Knobs {
-        Knobs {
-            real_ratio: self.schedule.real_ratio,
-            policy_updates: self.schedule.policy_updates,
-            rollout_length: self.schedule.rollout_length(epoch),
-        }
-    }
-
     /// The knobs at a run's start: those `scheduled` names at `initial`'s values, the others at
     /// plain MBPO's.
-    pub fn start(&self, initial: Knobs, scheduled: impl Fn(Knob) -> bool) -> Knobs {
-        let fixed = self.knobs(0);
-        Knobs {
-            real_ratio: if scheduled(Knob::Ratio) { initial.real_ratio } else { fixed.real_ratio },
-            policy_updates: if scheduled(Knob::Policy) { initial.policy_updates } else { fixed.policy_updates },
-            rollout_length: if scheduled(Knob::Rollout) { initial.rollout_length } else { fixed.rollout_length },
-        }
+    pub fn start(&self, mut initial: Knobs, scheduled: impl Fn(Knob) -> bool) -> Knobs {
+        initial.follow_fixed(&self.schedule, 0, scheduled);
+        initial
     }
 
     /// Whether plain MBPO trains the model before this step.
@@ -52,12 +40,12 @@ impl FixedScheduler {
         step.is_multiple_of(self.train_every as u64)
     }
 
-    /// Plain MBPO's step for the knobs `scheduled` leaves out: k at an epoch's start (where MBPO
-    /// reads it; β and G are constant, set by [`FixedScheduler::start`]). Returns whether the
-    /// model is trained now on plain MBPO's cadence, false when a controller schedules that.
+    /// Plain MBPO's step for the knobs `scheduled` leaves out: their values at an epoch's start
+    /// (where MBPO reads k). Returns whether the model is trained now on plain MBPO's cadence,
+    /// false when a controller schedules that.
     pub fn follow(&self, ctx: &StepContext, knobs: &mut Knobs, scheduled: impl Fn(Knob) -> bool) -> bool {
-        if ctx.step_in_epoch == 0 && !scheduled(Knob::Rollout) {
-            knobs.rollout_length = self.knobs(ctx.epoch).rollout_length;
+        if ctx.step_in_epoch == 0 {
+            knobs.follow_fixed(&self.schedule, ctx.epoch, &scheduled);
         }
         !scheduled(Knob::Model) && self.trains(ctx)
     }
@@ -65,7 +53,7 @@ impl FixedScheduler {
 
 impl Scheduler for FixedScheduler {
     fn initial_knobs(&self) -> Knobs {
-        self.knobs(0)
+        Knobs::fixed(&self.schedule, 0)
     }
 
     fn before_step(&mut self, ctx: &StepContext, _: &mut Agent, knobs: &mut Knobs) -> Result<StepDecision> {

@@ -27,18 +27,16 @@ const SNAPSHOT_WAIT: Duration = Duration::from_secs(300);
 pub fn assigned_knobs(config: &RunConfig) -> PbtKnobs {
     let fixed = &config.mbpo.fixed;
     PbtKnobs {
-        real_ratio: fixed.real_ratio,
-        policy_updates: fixed.policy_updates,
-        rollout_length: fixed.rollout_max,
+        knobs: Knobs { rollout_length: fixed.rollout_max, ..Knobs::fixed(fixed, 0) },
         model_train_every: config.mbpo.fixed_model_train_every,
     }
 }
 
 /// Knobs stored inside a snapshot, so that a resumed member goes on with them.
 pub fn put_knobs(state: &mut AgentState, knobs: &PbtKnobs) {
-    state.put_float("pbt.real_ratio".into(), knobs.real_ratio as f64);
-    state.put_int("pbt.policy_updates".into(), knobs.policy_updates as i64);
-    state.put_int("pbt.rollout_length".into(), knobs.rollout_length as i64);
+    state.put_float("pbt.real_ratio".into(), knobs.knobs.real_ratio as f64);
+    state.put_int("pbt.policy_updates".into(), knobs.knobs.policy_updates as i64);
+    state.put_int("pbt.rollout_length".into(), knobs.knobs.rollout_length as i64);
     state.put_int("pbt.model_train_every".into(), knobs.model_train_every as i64);
 }
 
@@ -51,9 +49,11 @@ pub fn knobs_of(state: &AgentState) -> mbpo::Result<PbtKnobs> {
             .ok_or_else(|| mbpo::Error::invalid(name, format!("{v} in the snapshot")))
     };
     Ok(PbtKnobs {
-        real_ratio: state.float("pbt.real_ratio")? as f32,
-        policy_updates: small("pbt.policy_updates")?,
-        rollout_length: small("pbt.rollout_length")?,
+        knobs: Knobs {
+            real_ratio: state.float("pbt.real_ratio")? as f32,
+            policy_updates: small("pbt.policy_updates")?,
+            rollout_length: small("pbt.rollout_length")?,
+        },
         model_train_every: small("pbt.model_train_every")?,
     })
 }
@@ -148,11 +148,7 @@ impl PbtScheduler {
 
 impl Scheduler for PbtScheduler {
     fn initial_knobs(&self) -> Knobs {
-        Knobs {
-            real_ratio: self.knobs.real_ratio,
-            policy_updates: self.knobs.policy_updates,
-            rollout_length: self.knobs.rollout_length,
-        }
+        self.knobs.knobs
     }
 
     fn before_step(&mut self, ctx: &StepContext, agent: &mut Agent, _: &mut Knobs) -> mbpo::Result<StepDecision> {
@@ -220,11 +216,7 @@ impl Scheduler for PbtScheduler {
             PbtAction::Explore => self.log.explores += 1,
         }
         self.knobs = next;
-        *knobs = Knobs {
-            real_ratio: next.real_ratio,
-            policy_updates: next.policy_updates,
-            rollout_length: next.rollout_length,
-        };
+        *knobs = next.knobs;
         Ok(())
     }
 }

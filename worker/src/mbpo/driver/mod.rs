@@ -19,7 +19,7 @@
 //! A lost env ([`Error::EnvLost`]) ends the path as truncated — its transitions are stored —
 //! counts a failover, and the run goes on after a reset (which re-makes the env).
 //!
-//! This module holds the run loop; `schedule.rs` the knobs and the [`Scheduler`] interface,
+//! This module holds the run loop; `schedule.rs` the [`Scheduler`] interface,
 //! `stats.rs` the epoch and run summaries, `real.rs` real-env stepping, `eval.rs` evaluation.
 
 mod eval;
@@ -37,7 +37,8 @@ use eval::evaluate;
 pub use real::MAX_PATH_LENGTH;
 use real::{Episode, Real};
 
-pub use schedule::{Knobs, Scheduler, StepContext, StepDecision};
+pub use autombpo_proto::Knobs;
+pub use schedule::{Scheduler, StepContext, StepDecision};
 use stats::Tally;
 pub use stats::{EpochStats, EpochTime, RunSummary};
 
@@ -113,7 +114,7 @@ pub fn run_from(
     }
 
     let mut knobs = scheduler.initial_knobs();
-    knobs.check()?;
+    schedule::check(&knobs)?;
     for epoch in start.epoch..n_epochs {
         let epoch_start = Instant::now();
         tally = Tally::default();
@@ -145,9 +146,7 @@ pub fn run_from(
             epoch,
             env_steps: real.steps,
             eval_return,
-            real_ratio: knobs.real_ratio,
-            policy_updates: knobs.policy_updates,
-            rollout_length: agent.rollout_length(),
+            knobs: Knobs { rollout_length: agent.rollout_length(), ..knobs },
             model_loss: agent.model_loss(),
             env_steps_per_sec: mbpo.epoch_length as f64 / train_secs.max(1e-9),
             seconds: epoch_start.elapsed().as_secs_f64(),
@@ -157,7 +156,7 @@ pub fn run_from(
         scheduler.after_epoch(epoch, eval_return, &stats)?;
         if epoch + 1 < n_epochs {
             scheduler.between_epochs(&stats, agent, &mut knobs)?;
-            knobs.check()?;
+            schedule::check(&knobs)?;
         }
         summary.epochs.push(stats);
     }
@@ -227,7 +226,7 @@ fn train_step(
         clock = now;
     };
     let decision = scheduler.before_step(ctx, agent, knobs)?;
-    knobs.check()?;
+    schedule::check(knobs)?;
     if ctx.step_in_epoch == 0 {
         agent.set_rollout_length(knobs.rollout_length)?;
     }
@@ -269,9 +268,9 @@ fn log_epoch(stats: &EpochStats) {
         env_steps = stats.env_steps,
         eval_return = stats.eval_return,
         train_return = stats.train_return,
-        real_ratio = stats.real_ratio,
-        policy_updates = stats.policy_updates,
-        rollout_length = stats.rollout_length,
+        real_ratio = stats.knobs.real_ratio,
+        policy_updates = stats.knobs.policy_updates,
+        rollout_length = stats.knobs.rollout_length,
         model_loss = stats.model_loss,
         model_epochs = stats.model_epochs,
         q_loss = stats.q_loss,

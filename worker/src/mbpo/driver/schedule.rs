@@ -1,32 +1,22 @@
-//! The knobs a scheduler sets and the [`Scheduler`] interface the driver calls; the schedulers
-//! themselves (plain MBPO's among them) are the worker's `schedulers` module.
+//! The [`Scheduler`] interface the driver calls, which sets the knobs (proto's [`Knobs`],
+//! docs/ARCHITECTURE.md §1); the schedulers themselves (plain MBPO's among them) are the
+//! worker's `schedulers` module.
+
+use autombpo_proto::Knobs;
 
 use super::EpochStats;
 use crate::mbpo::agent::Agent;
 use crate::mbpo::error::{Error, Result};
 
-/// The knobs a scheduler sets (docs/ARCHITECTURE.md §1).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Knobs {
-    /// β: share of real transitions in each SAC batch, in (0, 1].
-    pub real_ratio: f32,
-    /// G: SAC updates per real step, at least 1.
-    pub policy_updates: u32,
-    /// k: model rollout length, at least 1. Read at step 0 of each epoch (after
-    /// [`Scheduler::before_step`]) and held for the epoch.
-    pub rollout_length: u32,
-}
-
-impl Knobs {
-    pub(super) fn check(&self) -> Result<()> {
-        if !(self.real_ratio > 0.0 && self.real_ratio <= 1.0) {
-            return Err(Error::invalid("knobs.real_ratio", format!("{} is not in (0, 1]", self.real_ratio)));
-        }
-        if self.policy_updates == 0 || self.rollout_length == 0 {
-            return Err(Error::invalid("knobs", "policy_updates and rollout_length must be at least 1"));
-        }
-        Ok(())
+/// Refuses knobs out of their ranges before MBPO reads them.
+pub(super) fn check(knobs: &Knobs) -> Result<()> {
+    if !(knobs.real_ratio > 0.0 && knobs.real_ratio <= 1.0) {
+        return Err(Error::invalid("knobs.real_ratio", format!("{} is not in (0, 1]", knobs.real_ratio)));
     }
+    if knobs.policy_updates == 0 || knobs.rollout_length == 0 {
+        return Err(Error::invalid("knobs", "policy_updates and rollout_length must be at least 1"));
+    }
+    Ok(())
 }
 
 /// Where the run is when [`Scheduler::before_step`] is called.

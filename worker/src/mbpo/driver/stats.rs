@@ -1,5 +1,7 @@
 //! What a run reports: per-epoch statistics and timings, and the run's summary.
 
+use autombpo_proto::Knobs;
+
 /// Summary of one epoch, passed to [`Scheduler::after_epoch`](super::Scheduler::after_epoch).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct EpochStats {
@@ -9,9 +11,7 @@ pub struct EpochStats {
     /// Mean return of the deterministic evaluation episodes.
     pub eval_return: f64,
     /// Knobs at the end of the epoch (k: the one used during it).
-    pub real_ratio: f32,
-    pub policy_updates: u32,
-    pub rollout_length: u32,
+    pub knobs: Knobs,
     /// Model trainings during this epoch.
     pub model_trainings: u32,
     /// Passes over the model's training data those trainings took together (each stops at

@@ -177,8 +177,8 @@ fn bad_inputs_are_typed_errors() {
     assert!(matches!(a.act(&[0.0, 1.0]), Err(Error::Dim { .. })));
     assert!(matches!(a.act(&[0.0, f32::NAN, 1.0]), Err(Error::NonFinite { .. })));
     assert!(matches!(a.store(&[0.0; 3], &[0.0, 0.0], 0.0, &[0.0; 3], false, 0.0), Err(Error::Dim { .. })));
-    assert!(matches!(a.rollout(), Err(Error::Invalid { .. })));
-    assert!(matches!(a.set_rollout_length(0), Err(Error::Invalid { .. })));
+    assert!(matches!(a.rollout(1), Err(Error::Invalid { .. })));
+    assert!(matches!(a.rollout(0), Err(Error::Invalid { .. })));
     assert!(matches!(a.update_policy(0.5), Err(Error::NotEnoughData { .. })));
     assert!(matches!(Agent::new(&config, 3, 1, "CartPole-v1", Compute::cpu(1), 0), Err(Error::UnknownEnv(_))));
     let mut declared = config.clone();
@@ -242,7 +242,7 @@ fn hyper_state_measurements() {
     assert_eq!(stats.train_samples + stats.holdout_samples, 270);
     let before = a.value_loss(0.5).unwrap();
     assert!(before.is_finite() && before >= 0.0);
-    a.rollout().unwrap();
+    a.rollout(1).unwrap();
     let mixed = a.value_loss(0.05).unwrap();
     assert!(mixed.is_finite() && mixed >= 0.0);
 }

@@ -37,10 +37,9 @@ fn paper_hopper_peak_rss_with_a_full_pool() {
     let rss_data = peak_rss_mib();
     agent.train_model().unwrap();
     let rss_train = peak_rss_mib();
-    agent.set_rollout_length(15).unwrap();
     let mut transitions = 0;
     for _ in 0..8 {
-        transitions += agent.rollout().unwrap().transitions;
+        transitions += agent.rollout(15).unwrap().transitions;
     }
     assert_eq!(agent.model_pool().capacity(), pool_capacity(&config, 15));
     let rss_pool = peak_rss_mib();

@@ -34,8 +34,7 @@ fn rollouts_follow_the_true_dynamics() {
         obs = if t.done() { env.reset(None).unwrap() } else { t.obs };
     }
     agent.train_model().unwrap();
-    agent.set_rollout_length(3).unwrap();
-    let stats = agent.rollout().unwrap();
+    let stats = agent.rollout(3).unwrap();
     assert_eq!((stats.start_states, stats.transitions, stats.steps, stats.non_finite), (2000, 6000, 3, 0));
 
     let pool = agent.model_pool().stored();

@@ -30,10 +30,9 @@ fn trained(config: &RunConfig, seed: u64) -> Agent {
         obs = if t.done() { env.reset(None).unwrap() } else { t.obs };
         if step == 150 {
             a.train_model().unwrap();
-            a.set_rollout_length(2).unwrap();
         }
         if step > 150 && step % 50 == 0 {
-            a.rollout().unwrap();
+            a.rollout(2).unwrap();
         }
         if step >= 100 {
             a.update_policy(0.5).unwrap();
@@ -48,9 +47,9 @@ fn next_steps(a: &mut Agent) -> (Vec<String>, Vec<f32>) {
     for _ in 0..3 {
         log.push(format!("{:?}", a.update_policy(0.5).unwrap()));
     }
-    log.push(format!("{:?}", a.rollout().unwrap().transitions));
+    log.push(format!("{:?}", a.rollout(2).unwrap().transitions));
     log.push(format!("{:?}", a.model_loss()));
-    log.push(format!("{} {} {}", a.sac_updates(), a.model_trainings(), a.rollout_length()));
+    log.push(format!("{} {} {}", a.sac_updates(), a.model_trainings(), a.model_pool().capacity()));
     let (action, _) = a.act(&[0.3, -0.2, 0.9]).unwrap();
     (log, action)
 }

@@ -43,7 +43,6 @@ pub struct Agent {
     termination: Termination,
     real: ReplayBuffer,
     pool: ReplayBuffer,
-    rollout_length: u32,
     last_training: Option<TrainStats>,
     model_trainings: u64,
     sac_updates: u64,
@@ -70,8 +69,7 @@ impl Agent {
         let (sac, model) = networks(config, obs_dim, act_dim, &mut rng, compute)?;
         let layout = Layout { obs_dim, act_dim };
         let real = ReplayBuffer::new(config.mbpo.real_buffer_capacity as usize, layout, true, device)?;
-        let rollout_length = 1;
-        let pool = ReplayBuffer::new(pool_capacity(config, rollout_length), layout, false, device)?;
+        let pool = ReplayBuffer::new(pool_capacity(config, 1), layout, false, device)?;
         tracing::info!(env = env_name, obs_dim, act_dim, %compute, seed, "mbpo agent created");
         Ok(Agent {
             config: config.clone(),
@@ -87,7 +85,6 @@ impl Agent {
             termination,
             real,
             pool,
-            rollout_length,
             last_training: None,
             model_trainings: 0,
             sac_updates: 0,
@@ -185,7 +182,6 @@ impl Agent {
         s.put_int("agent.obs_dim".into(), self.obs_dim as i64);
         s.put_int("agent.act_dim".into(), self.act_dim as i64);
         s.put_int("agent.seed".into(), self.seed as i64);
-        s.put_int("agent.rollout_length".into(), self.rollout_length as i64);
         s.put_int("agent.model_trainings".into(), self.model_trainings as i64);
         s.put_int("agent.sac_updates".into(), self.sac_updates as i64);
         s.put_words("agent.rng".into(), self.rng.state());
@@ -214,10 +210,6 @@ impl Agent {
         Error::check_dim("snapshot act_dim", self.act_dim, to_usize("act_dim", state.int("agent.act_dim")?)?)?;
         let rng =
             Rng::from_state(state.words("agent.rng")?).ok_or_else(|| Error::invalid("snapshot", "bad rng state"))?;
-        let rollout_length = u32::try_from(state.int("agent.rollout_length")?)
-            .ok()
-            .filter(|&k| k >= 1)
-            .ok_or_else(|| Error::invalid("snapshot", "bad rollout length"))?;
         let last_training = if state.integers.contains_key("training.epochs") {
             Some(TrainStats {
                 epochs: state.int("training.epochs")? as u32,
@@ -246,7 +238,6 @@ impl Agent {
         self.real = real;
         self.pool = pool;
         self.rng = rng;
-        self.rollout_length = rollout_length;
         self.last_training = last_training;
         self.model_trainings = model_trainings;
         self.sac_updates = sac_updates;
@@ -263,41 +254,23 @@ impl Agent {
         Ok(self.last_training.insert(stats))
     }
 
-    /// Current rollout length k.
-    pub fn rollout_length(&self) -> u32 {
-        self.rollout_length
-    }
-
-    /// Sets k; the model pool is reallocated to hold `model_pool_epochs` epochs of rollouts at
-    /// this k, keeping its newest samples (as MBPO).
-    pub fn set_rollout_length(&mut self, k: u32) -> Result<()> {
+    /// One model rollout of `rollout_batch_size` start states, `k` steps each. The model pool
+    /// first takes the size for `model_pool_epochs` epochs of rollouts at this k, keeping its
+    /// newest samples (as MBPO); k is the driver's, held for an epoch.
+    pub fn rollout(&mut self, k: u32) -> Result<RolloutStats> {
         if k == 0 {
             return Err(Error::invalid("rollout_length", "must be at least 1"));
         }
-        if k != self.rollout_length {
-            let capacity = pool_capacity(&self.config, k);
-            self.pool = self.pool.resized(capacity)?;
-            tracing::debug!(k, capacity, kept = self.pool.len(), "model pool resized");
-            self.rollout_length = k;
-        }
-        Ok(())
-    }
-
-    /// One model rollout of `rollout_batch_size` start states at the current k.
-    pub fn rollout(&mut self) -> Result<RolloutStats> {
         if !self.model_trained() {
             return Err(Error::invalid("rollout", "the model has not been trained yet"));
         }
+        let capacity = pool_capacity(&self.config, k);
+        if capacity != self.pool.capacity() {
+            self.pool = self.pool.resized(capacity)?;
+            tracing::debug!(k, capacity, kept = self.pool.len(), "model pool resized");
+        }
         let starts = self.real.sample(self.config.mbpo.rollout_batch_size as usize, &mut self.rng)?;
-        model_env::rollout(
-            &self.model,
-            &self.sac,
-            &self.termination,
-            &starts.obs(),
-            self.rollout_length,
-            &mut self.rng,
-            &mut self.pool,
-        )
+        model_env::rollout(&self.model, &self.sac, &self.termination, &starts.obs(), k, &mut self.rng, &mut self.pool)
     }
 
     /// One SAC update on a batch with a fraction `real_ratio` of real transitions.

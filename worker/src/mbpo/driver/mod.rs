@@ -118,6 +118,8 @@ pub fn run_from(
     for epoch in start.epoch..n_epochs {
         let epoch_start = Instant::now();
         tally = Tally::default();
+        // k as read at the epoch's first step, held for the epoch.
+        let mut rollout_length = knobs.rollout_length;
         for t in 0..mbpo.epoch_length {
             if stop.load(Ordering::Relaxed) {
                 tracing::info!(epoch, step = t, "stop requested");
@@ -130,7 +132,7 @@ pub fn run_from(
                 n_epochs,
                 epoch_length: mbpo.epoch_length,
             };
-            train_step(agent, &mut real, scheduler, &ctx, &mut knobs, &mut tally)?;
+            train_step(agent, &mut real, scheduler, &ctx, &mut knobs, &mut rollout_length, &mut tally)?;
         }
         tally.time.sac = tally.update_secs;
         let train_secs = epoch_start.elapsed().as_secs_f64();
@@ -146,7 +148,7 @@ pub fn run_from(
             epoch,
             env_steps: real.steps,
             eval_return,
-            knobs: Knobs { rollout_length: agent.rollout_length(), ..knobs },
+            knobs: Knobs { rollout_length, ..knobs },
             model_loss: agent.model_loss(),
             env_steps_per_sec: mbpo.epoch_length as f64 / train_secs.max(1e-9),
             seconds: epoch_start.elapsed().as_secs_f64(),
@@ -209,14 +211,16 @@ fn warm_start(
 }
 
 /// One real step of an epoch: the scheduler's decision, model training if decided, a rollout
-/// every `rollout_every` steps once the model exists, the step with the stochastic policy, then
-/// G SAC updates at β; each phase's time goes to its slot of the tally.
+/// every `rollout_every` steps once the model exists (at the epoch's k, `rollout_length`, taken
+/// from the knobs at its first step), the step with the stochastic policy, then G SAC updates
+/// at β; each phase's time goes to its slot of the tally.
 fn train_step(
     agent: &mut Agent,
     real: &mut Real<'_>,
     scheduler: &mut dyn Scheduler,
     ctx: &StepContext,
     knobs: &mut Knobs,
+    rollout_length: &mut u32,
     tally: &mut Tally,
 ) -> Result<()> {
     let mut clock = Instant::now();
@@ -228,7 +232,7 @@ fn train_step(
     let decision = scheduler.before_step(ctx, agent, knobs)?;
     schedule::check(knobs)?;
     if ctx.step_in_epoch == 0 {
-        agent.set_rollout_length(knobs.rollout_length)?;
+        *rollout_length = knobs.rollout_length;
     }
     lap(&mut tally.time.scheduler);
     if decision.train_model {
@@ -243,7 +247,7 @@ fn train_step(
         lap(&mut tally.time.model_training);
     }
     if ctx.step_in_epoch.is_multiple_of(agent.config().mbpo.rollout_every) && agent.model_trained() {
-        tally.rollout_transitions += agent.rollout()?.transitions as u64;
+        tally.rollout_transitions += agent.rollout(*rollout_length)?.transitions as u64;
         lap(&mut tally.time.rollouts);
     }
     let (action, logp) = agent.act(&real.episode.obs)?;

@@ -116,15 +116,6 @@ impl Knobs {
         }
     }
 
-    /// Each knob's value by its field name (`inline::FIELDS`), as records show them.
-    pub fn values(&self) -> [(&'static str, f64); 3] {
-        [
-            (inline::FIELDS[0], self.real_ratio as f64),
-            (inline::FIELDS[1], self.policy_updates as f64),
-            (inline::FIELDS[2], self.rollout_length as f64),
-        ]
-    }
-
     /// Makes `fixed` a schedule that holds these values throughout (a PBT member's); the
     /// rest of it stays.
     pub fn hold(&self, fixed: &mut FixedSchedule) {

@@ -14,9 +14,7 @@ use autombpo_proto::config::HyperConfig;
 use autombpo_proto::{ActReply, ActRequest, ControllerAction, F32s, HyperStep, MetricsRecord, RunConfig};
 
 use super::fixed::FixedScheduler;
-use super::record::{
-    epoch_record, knob_values, worker_record, EpisodeRecord, EpisodeScheduler, MetricsSink, Superseded,
-};
+use super::record::{epoch_record, worker_record, EpisodeRecord, EpisodeScheduler, MetricsSink, Superseded};
 use crate::hyper::mdp::{self, Measurements};
 use crate::mbpo::{Agent, EpochStats, Knobs, Scheduler, StepContext, StepDecision};
 
@@ -164,11 +162,12 @@ impl HyperScheduler {
     }
 
     fn hyper_step_record(&mut self, ctx: &StepContext, knobs: &Knobs, m: &Measurements, d: &Decision) -> MetricsRecord {
-        let record = self
-            .record("hyper_step")
+        self.record("hyper_step")
             .value("charts/epoch", ctx.epoch as f64)
-            .value("charts/env_steps", ctx.total_steps as f64);
-        knob_values(record, knobs)
+            .value("charts/env_steps", ctx.total_steps as f64)
+            .value("charts/real_ratio", knobs.real_ratio as f64)
+            .value("charts/policy_updates", knobs.policy_updates as f64)
+            .value("charts/rollout_length", knobs.rollout_length as f64)
             .value("charts/model_trained", f64::from(u8::from(d.train_model)))
             .value("charts/answered", f64::from(u8::from(d.answered)))
             .value("losses/model", m.model_loss as f64)

@@ -3,7 +3,7 @@
 //! one interface the worker runs an episode through.
 
 use autombpo_proto::keys::Role;
-use autombpo_proto::{HyperStep, Knobs, MetricsRecord};
+use autombpo_proto::{HyperStep, MetricsRecord};
 
 use crate::mbpo::{self, EpochStats, Scheduler};
 
@@ -41,18 +41,15 @@ pub fn worker_record(event: &str, tags: &[(String, String)]) -> MetricsRecord {
     tags.iter().fold(MetricsRecord::new("", Role::Worker.as_str(), "", event), |r, (k, v)| r.tag(k, v.clone()))
 }
 
-/// Every knob's value as `charts/<its field name>`.
-pub fn knob_values(record: MetricsRecord, knobs: &Knobs) -> MetricsRecord {
-    knobs.values().into_iter().fold(record, |r, (name, value)| r.value(&format!("charts/{name}"), value))
-}
-
 /// The per-epoch metrics of any mode.
 pub fn epoch_record(record: MetricsRecord, stats: &EpochStats) -> MetricsRecord {
-    let record = record
+    let mut record = record
         .value("charts/epoch", stats.epoch as f64)
         .value("charts/env_steps", stats.env_steps as f64)
-        .value("charts/eval_return", stats.eval_return);
-    let mut record = knob_values(record, &stats.knobs)
+        .value("charts/eval_return", stats.eval_return)
+        .value("charts/real_ratio", stats.knobs.real_ratio as f64)
+        .value("charts/policy_updates", stats.knobs.policy_updates as f64)
+        .value("charts/rollout_length", stats.knobs.rollout_length as f64)
         .value("charts/model_trainings", stats.model_trainings as f64)
         .value("charts/model_epochs", stats.model_epochs as f64)
         .value("losses/q", stats.q_loss)

@@ -228,7 +228,7 @@ pub struct ActReply {
 // ---- learner: trajectories ------------------------------------------------
 
 /// One hyper-step as the worker lived it. On the wire the knobs' fields stand among its own,
-/// after `reward` ([`inline`]).
+/// after `reward` (`config::knob::inline`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct HyperStep {
     pub epoch: u32,
@@ -415,7 +415,7 @@ pub struct FailureAck {
 // ---- learner: population-based training ---------------------------------
 
 /// The hyperparameters of one PBT member. On the wire, and in the population's state file, the
-/// knobs' fields stand first, as its own ([`inline`]).
+/// knobs' fields stand first, as its own (`config::knob::inline`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PbtKnobs {
     pub knobs: Knobs,

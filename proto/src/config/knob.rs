@@ -3,15 +3,13 @@
 //! at a run's start, plain MBPO's value for it, its state feature), and [`Knobs`], the values
 //! MBPO reads. A knob's steps, bounds and starting value are fields of `[hyper]`, its
 //! plain-MBPO value one of `[mbpo.fixed]`; the recipe for adding a knob is in
-//! docs/ARCHITECTURE.md §1.
-
-use serde::{Deserialize, Serialize};
+//! docs/ARCHITECTURE.md, "Where to change what".
 
 use super::{FixedSchedule, HyperConfig, Knob};
 
 /// The values of the knobs MBPO reads (the model decision has none): the driver's, a
-/// hyper-step's, a PBT member's and an epoch's.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+/// hyper-step's, a PBT member's and an epoch's. Messages carry their fields as their own (`inline`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Knobs {
     /// β: share of real transitions in each SAC batch, in (0, 1].
     pub real_ratio: f32,

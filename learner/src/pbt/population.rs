@@ -244,7 +244,8 @@ impl Population {
 /// the preset's where no controller schedules it.
 pub fn draw_knobs(config: &RunConfig, rng: &mut StdRng) -> PbtKnobs {
     let (p, h) = (&config.pbt, &config.hyper);
-    // The knobs no controller schedules are not drawn: they follow plain MBPO's schedule.
+    // A scheduled knob PBT does not search keeps its starting value; the knobs no controller
+    // schedules are not drawn: they follow plain MBPO's schedule.
     let mut knobs = Knobs::initial(h);
     if h.scheduled(Knob::Ratio) {
         let range = p.start_real_ratio.unwrap_or(p.real_ratio_range);

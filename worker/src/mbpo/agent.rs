@@ -69,6 +69,7 @@ impl Agent {
         let (sac, model) = networks(config, obs_dim, act_dim, &mut rng, compute)?;
         let layout = Layout { obs_dim, act_dim };
         let real = ReplayBuffer::new(config.mbpo.real_buffer_capacity as usize, layout, true, device)?;
+        // Sized for k = 1 until a rollout asks for another k.
         let pool = ReplayBuffer::new(pool_capacity(config, 1), layout, false, device)?;
         tracing::info!(env = env_name, obs_dim, act_dim, %compute, seed, "mbpo agent created");
         Ok(Agent {

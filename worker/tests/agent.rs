@@ -79,7 +79,7 @@ fn fixed_schedule_ramps_k_and_the_driver_resizes_the_pool() {
     let summary =
         driver::run(&mut a, &mut Pendulum::new(), &mut eval_set(), &mut scheduler, 6, &AtomicBool::new(false)).unwrap();
     assert!(summary.complete);
-    assert_eq!(summary.epochs.iter().map(|e| e.rollout_length).collect::<Vec<_>>(), ks);
+    assert_eq!(summary.epochs.iter().map(|e| e.knobs.rollout_length).collect::<Vec<_>>(), ks);
     assert!(summary.epochs.iter().all(|e| e.model_trainings == 1 && e.model_epochs >= 1 && e.rollout_transitions > 0));
     assert_eq!(a.model_pool().capacity(), pool_capacity(&config, 4));
     assert_eq!(pool_capacity(&config, 4), 50 * 4 * 2);
@@ -177,8 +177,8 @@ fn bad_inputs_are_typed_errors() {
     assert!(matches!(a.act(&[0.0, 1.0]), Err(Error::Dim { .. })));
     assert!(matches!(a.act(&[0.0, f32::NAN, 1.0]), Err(Error::NonFinite { .. })));
     assert!(matches!(a.store(&[0.0; 3], &[0.0, 0.0], 0.0, &[0.0; 3], false, 0.0), Err(Error::Dim { .. })));
-    assert!(matches!(a.rollout(), Err(Error::Invalid { .. })));
-    assert!(matches!(a.set_rollout_length(0), Err(Error::Invalid { .. })));
+    assert!(matches!(a.rollout(1), Err(Error::Invalid { .. })));
+    assert!(matches!(a.rollout(0), Err(Error::Invalid { .. })));
     assert!(matches!(a.update_policy(0.5), Err(Error::NotEnoughData { .. })));
     assert!(matches!(Agent::new(&config, 3, 1, "CartPole-v1", Compute::cpu(1), 0), Err(Error::UnknownEnv(_))));
     let mut declared = config.clone();
@@ -242,7 +242,7 @@ fn hyper_state_measurements() {
     assert_eq!(stats.train_samples + stats.holdout_samples, 270);
     let before = a.value_loss(0.5).unwrap();
     assert!(before.is_finite() && before >= 0.0);
-    a.rollout().unwrap();
+    a.rollout(1).unwrap();
     let mixed = a.value_loss(0.05).unwrap();
     assert!(mixed.is_finite() && mixed >= 0.0);
 }

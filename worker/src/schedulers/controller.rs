@@ -223,9 +223,7 @@ impl Scheduler for HyperScheduler {
             answered: decision.answered,
             policy_version: decision.policy_version,
             reward: decision.reward,
-            real_ratio: knobs.real_ratio,
-            policy_updates: knobs.policy_updates,
-            rollout_length: knobs.rollout_length,
+            knobs: *knobs,
             model_trained: train_model,
         });
         Ok(StepDecision { train_model })

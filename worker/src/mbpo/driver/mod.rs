@@ -19,7 +19,7 @@
 //! A lost env ([`Error::EnvLost`]) ends the path as truncated — its transitions are stored —
 //! counts a failover, and the run goes on after a reset (which re-makes the env).
 //!
-//! This module holds the run loop; `schedule.rs` the knobs and the [`Scheduler`] interface,
+//! This module holds the run loop; `schedule.rs` the [`Scheduler`] interface,
 //! `stats.rs` the epoch and run summaries, `real.rs` real-env stepping, `eval.rs` evaluation.
 
 mod eval;
@@ -37,7 +37,8 @@ use eval::evaluate;
 pub use real::MAX_PATH_LENGTH;
 use real::{Episode, Real};
 
-pub use schedule::{Knobs, Scheduler, StepContext, StepDecision};
+pub use autombpo_proto::Knobs;
+pub use schedule::{Scheduler, StepContext, StepDecision};
 use stats::Tally;
 pub use stats::{EpochStats, EpochTime, RunSummary};
 
@@ -113,10 +114,12 @@ pub fn run_from(
     }
 
     let mut knobs = scheduler.initial_knobs();
-    knobs.check()?;
+    schedule::check(&knobs)?;
     for epoch in start.epoch..n_epochs {
         let epoch_start = Instant::now();
         tally = Tally::default();
+        // k as read at the epoch's first step, held for the epoch.
+        let mut rollout_length = knobs.rollout_length;
         for t in 0..mbpo.epoch_length {
             if stop.load(Ordering::Relaxed) {
                 tracing::info!(epoch, step = t, "stop requested");
@@ -129,7 +132,7 @@ pub fn run_from(
                 n_epochs,
                 epoch_length: mbpo.epoch_length,
             };
-            train_step(agent, &mut real, scheduler, &ctx, &mut knobs, &mut tally)?;
+            train_step(agent, &mut real, scheduler, &ctx, &mut knobs, &mut rollout_length, &mut tally)?;
         }
         tally.time.sac = tally.update_secs;
         let train_secs = epoch_start.elapsed().as_secs_f64();
@@ -145,9 +148,7 @@ pub fn run_from(
             epoch,
             env_steps: real.steps,
             eval_return,
-            real_ratio: knobs.real_ratio,
-            policy_updates: knobs.policy_updates,
-            rollout_length: agent.rollout_length(),
+            knobs: Knobs { rollout_length, ..knobs },
             model_loss: agent.model_loss(),
             env_steps_per_sec: mbpo.epoch_length as f64 / train_secs.max(1e-9),
             seconds: epoch_start.elapsed().as_secs_f64(),
@@ -157,7 +158,7 @@ pub fn run_from(
         scheduler.after_epoch(epoch, eval_return, &stats)?;
         if epoch + 1 < n_epochs {
             scheduler.between_epochs(&stats, agent, &mut knobs)?;
-            knobs.check()?;
+            schedule::check(&knobs)?;
         }
         summary.epochs.push(stats);
     }
@@ -210,14 +211,16 @@ fn warm_start(
 }
 
 /// One real step of an epoch: the scheduler's decision, model training if decided, a rollout
-/// every `rollout_every` steps once the model exists, the step with the stochastic policy, then
-/// G SAC updates at β; each phase's time goes to its slot of the tally.
+/// every `rollout_every` steps once the model exists (at the epoch's k, `rollout_length`, taken
+/// from the knobs at its first step), the step with the stochastic policy, then G SAC updates
+/// at β; each phase's time goes to its slot of the tally.
 fn train_step(
     agent: &mut Agent,
     real: &mut Real<'_>,
     scheduler: &mut dyn Scheduler,
     ctx: &StepContext,
     knobs: &mut Knobs,
+    rollout_length: &mut u32,
     tally: &mut Tally,
 ) -> Result<()> {
     let mut clock = Instant::now();
@@ -227,9 +230,9 @@ fn train_step(
         clock = now;
     };
     let decision = scheduler.before_step(ctx, agent, knobs)?;
-    knobs.check()?;
+    schedule::check(knobs)?;
     if ctx.step_in_epoch == 0 {
-        agent.set_rollout_length(knobs.rollout_length)?;
+        *rollout_length = knobs.rollout_length;
     }
     lap(&mut tally.time.scheduler);
     if decision.train_model {
@@ -244,7 +247,7 @@ fn train_step(
         lap(&mut tally.time.model_training);
     }
     if ctx.step_in_epoch.is_multiple_of(agent.config().mbpo.rollout_every) && agent.model_trained() {
-        tally.rollout_transitions += agent.rollout()?.transitions as u64;
+        tally.rollout_transitions += agent.rollout(*rollout_length)?.transitions as u64;
         lap(&mut tally.time.rollouts);
     }
     let (action, logp) = agent.act(&real.episode.obs)?;
@@ -269,9 +272,9 @@ fn log_epoch(stats: &EpochStats) {
         env_steps = stats.env_steps,
         eval_return = stats.eval_return,
         train_return = stats.train_return,
-        real_ratio = stats.real_ratio,
-        policy_updates = stats.policy_updates,
-        rollout_length = stats.rollout_length,
+        real_ratio = stats.knobs.real_ratio,
+        policy_updates = stats.knobs.policy_updates,
+        rollout_length = stats.knobs.rollout_length,
         model_loss = stats.model_loss,
         model_epochs = stats.model_epochs,
         q_loss = stats.q_loss,

@@ -3,12 +3,11 @@
 //! The byte layout is specified in `proto/WIRE.md`; [`crate::codec`] frames
 //! these bodies. Numeric arrays are [`F32s`]: contiguous little-endian `f32`.
 
-use serde::de::{self, IgnoredAny, MapAccess, SeqAccess};
-use serde::ser::SerializeStruct;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-use crate::config::knob::inline;
 use crate::config::{Knobs, RunConfig};
+
+mod inline_knobs;
 
 /// A numeric array on the wire: `u64` byte length, then raw little-endian `f32`s.
 ///
@@ -228,7 +227,7 @@ pub struct ActReply {
 // ---- learner: trajectories ------------------------------------------------
 
 /// One hyper-step as the worker lived it. On the wire the knobs' fields stand among its own,
-/// after `reward` (`config::knob::inline`).
+/// after `reward` (`messages/inline_knobs.rs`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct HyperStep {
     pub epoch: u32,
@@ -243,99 +242,6 @@ pub struct HyperStep {
     /// Hyperparameters in force after the action was applied.
     pub knobs: Knobs,
     pub model_trained: bool,
-}
-
-const HYPER_STEP_OWN: [&str; 7] = ["epoch", "env_steps", "states", "actions", "answered", "policy_version", "reward"];
-const HYPER_STEP_FIELDS: [&str; HYPER_STEP_OWN.len() + inline::FIELDS.len() + 1] =
-    inline::fields(&HYPER_STEP_OWN, &["model_trained"]);
-
-impl Serialize for HyperStep {
-    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        let mut s = serializer.serialize_struct("HyperStep", HYPER_STEP_FIELDS.len())?;
-        s.serialize_field("epoch", &self.epoch)?;
-        s.serialize_field("env_steps", &self.env_steps)?;
-        s.serialize_field("states", &self.states)?;
-        s.serialize_field("actions", &self.actions)?;
-        s.serialize_field("answered", &self.answered)?;
-        s.serialize_field("policy_version", &self.policy_version)?;
-        s.serialize_field("reward", &self.reward)?;
-        inline::serialize(&self.knobs, &mut s)?;
-        s.serialize_field("model_trained", &self.model_trained)?;
-        s.end()
-    }
-}
-
-impl<'de> Deserialize<'de> for HyperStep {
-    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        struct Fields;
-        impl<'de> de::Visitor<'de> for Fields {
-            type Value = HyperStep;
-            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("struct HyperStep")
-            }
-            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<HyperStep, A::Error> {
-                let missing = |i| de::Error::invalid_length(i, &self);
-                Ok(HyperStep {
-                    epoch: seq.next_element()?.ok_or_else(|| missing(0))?,
-                    env_steps: seq.next_element()?.ok_or_else(|| missing(1))?,
-                    states: seq.next_element()?.ok_or_else(|| missing(2))?,
-                    actions: seq.next_element()?.ok_or_else(|| missing(3))?,
-                    answered: seq.next_element()?.ok_or_else(|| missing(4))?,
-                    policy_version: seq.next_element()?.ok_or_else(|| missing(5))?,
-                    reward: seq.next_element()?.ok_or_else(|| missing(6))?,
-                    knobs: inline::from_seq(&mut seq, HYPER_STEP_OWN.len(), &self)?,
-                    model_trained: seq.next_element()?.ok_or_else(|| missing(HYPER_STEP_FIELDS.len() - 1))?,
-                })
-            }
-            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<HyperStep, A::Error> {
-                let (mut epoch, mut env_steps, mut states, mut actions) = (None, None, None, None);
-                let (mut answered, mut policy_version, mut reward, mut model_trained) = (None, None, None, None);
-                let mut knobs = inline::Partial::default();
-                while let Some(key) = map.next_key::<String>()? {
-                    match key.as_str() {
-                        "epoch" => put(&mut epoch, "epoch", &mut map)?,
-                        "env_steps" => put(&mut env_steps, "env_steps", &mut map)?,
-                        "states" => put(&mut states, "states", &mut map)?,
-                        "actions" => put(&mut actions, "actions", &mut map)?,
-                        "answered" => put(&mut answered, "answered", &mut map)?,
-                        "policy_version" => put(&mut policy_version, "policy_version", &mut map)?,
-                        "reward" => put(&mut reward, "reward", &mut map)?,
-                        "model_trained" => put(&mut model_trained, "model_trained", &mut map)?,
-                        other => {
-                            if !knobs.read(other, &mut map)? {
-                                map.next_value::<IgnoredAny>()?;
-                            }
-                        }
-                    }
-                }
-                Ok(HyperStep {
-                    epoch: epoch.ok_or_else(|| de::Error::missing_field("epoch"))?,
-                    env_steps: env_steps.ok_or_else(|| de::Error::missing_field("env_steps"))?,
-                    states: states.ok_or_else(|| de::Error::missing_field("states"))?,
-                    actions: actions.ok_or_else(|| de::Error::missing_field("actions"))?,
-                    answered: answered.ok_or_else(|| de::Error::missing_field("answered"))?,
-                    policy_version: policy_version.ok_or_else(|| de::Error::missing_field("policy_version"))?,
-                    reward: reward.ok_or_else(|| de::Error::missing_field("reward"))?,
-                    knobs: knobs.finish()?,
-                    model_trained: model_trained.ok_or_else(|| de::Error::missing_field("model_trained"))?,
-                })
-            }
-        }
-        deserializer.deserialize_struct("HyperStep", &HYPER_STEP_FIELDS, Fields)
-    }
-}
-
-/// Takes a message field's value from a map, refusing a second one.
-fn put<'de, T: Deserialize<'de>, A: MapAccess<'de>>(
-    slot: &mut Option<T>,
-    key: &'static str,
-    map: &mut A,
-) -> Result<(), A::Error> {
-    if slot.is_some() {
-        return Err(de::Error::duplicate_field(key));
-    }
-    *slot = Some(map.next_value()?);
-    Ok(())
 }
 
 /// A finished (or, after SIGTERM, incomplete) hyper-episode.
@@ -415,63 +321,12 @@ pub struct FailureAck {
 // ---- learner: population-based training ---------------------------------
 
 /// The hyperparameters of one PBT member. On the wire, and in the population's state file, the
-/// knobs' fields stand first, as its own (`config::knob::inline`).
+/// knobs' fields stand first, as its own (`messages/inline_knobs.rs`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PbtKnobs {
     pub knobs: Knobs,
     /// Real steps between model trainings.
     pub model_train_every: u32,
-}
-
-const PBT_KNOBS_FIELDS: [&str; inline::FIELDS.len() + 1] = inline::fields(&[], &["model_train_every"]);
-
-impl Serialize for PbtKnobs {
-    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        let mut s = serializer.serialize_struct("PbtKnobs", PBT_KNOBS_FIELDS.len())?;
-        inline::serialize(&self.knobs, &mut s)?;
-        s.serialize_field("model_train_every", &self.model_train_every)?;
-        s.end()
-    }
-}
-
-impl<'de> Deserialize<'de> for PbtKnobs {
-    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        struct Fields;
-        impl<'de> de::Visitor<'de> for Fields {
-            type Value = PbtKnobs;
-            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("struct PbtKnobs")
-            }
-            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<PbtKnobs, A::Error> {
-                Ok(PbtKnobs {
-                    knobs: inline::from_seq(&mut seq, 0, &self)?,
-                    model_train_every: seq
-                        .next_element()?
-                        .ok_or_else(|| de::Error::invalid_length(PBT_KNOBS_FIELDS.len() - 1, &self))?,
-                })
-            }
-            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<PbtKnobs, A::Error> {
-                let mut model_train_every = None;
-                let mut knobs = inline::Partial::default();
-                while let Some(key) = map.next_key::<String>()? {
-                    match key.as_str() {
-                        "model_train_every" => put(&mut model_train_every, "model_train_every", &mut map)?,
-                        other => {
-                            if !knobs.read(other, &mut map)? {
-                                map.next_value::<IgnoredAny>()?;
-                            }
-                        }
-                    }
-                }
-                Ok(PbtKnobs {
-                    knobs: knobs.finish()?,
-                    model_train_every: model_train_every
-                        .ok_or_else(|| de::Error::missing_field("model_train_every"))?,
-                })
-            }
-        }
-        deserializer.deserialize_struct("PbtKnobs", &PBT_KNOBS_FIELDS, Fields)
-    }
 }
 
 /// A member (its episode) at the end of an epoch.

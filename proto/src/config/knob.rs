@@ -193,6 +193,19 @@ pub(crate) mod inline {
         })
     }
 
+    /// Takes a message field's value from a map, refusing a second one.
+    pub fn put<'de, T: de::Deserialize<'de>, A: MapAccess<'de>>(
+        slot: &mut Option<T>,
+        key: &'static str,
+        map: &mut A,
+    ) -> Result<(), A::Error> {
+        if slot.is_some() {
+            return Err(de::Error::duplicate_field(key));
+        }
+        *slot = Some(map.next_value()?);
+        Ok(())
+    }
+
     /// The knobs from a map, gathered as its keys come.
     #[derive(Default)]
     pub struct Partial {
@@ -204,23 +217,13 @@ pub(crate) mod inline {
     impl Partial {
         /// Takes the value of `key` when it names a knob; false when it does not.
         pub fn read<'de, A: MapAccess<'de>>(&mut self, key: &str, map: &mut A) -> Result<bool, A::Error> {
-            fn put<'de, T: de::Deserialize<'de>, A: MapAccess<'de>>(
-                slot: &mut Option<T>,
-                key: &'static str,
-                map: &mut A,
-            ) -> Result<bool, A::Error> {
-                if slot.is_some() {
-                    return Err(de::Error::duplicate_field(key));
-                }
-                *slot = Some(map.next_value()?);
-                Ok(true)
-            }
             match key {
-                "real_ratio" => put(&mut self.real_ratio, FIELDS[0], map),
-                "policy_updates" => put(&mut self.policy_updates, FIELDS[1], map),
-                "rollout_length" => put(&mut self.rollout_length, FIELDS[2], map),
-                _ => Ok(false),
+                "real_ratio" => put(&mut self.real_ratio, FIELDS[0], map)?,
+                "policy_updates" => put(&mut self.policy_updates, FIELDS[1], map)?,
+                "rollout_length" => put(&mut self.rollout_length, FIELDS[2], map)?,
+                _ => return Ok(false),
             }
+            Ok(true)
         }
 
         pub fn finish<E: de::Error>(self) -> Result<Knobs, E> {

@@ -187,18 +187,9 @@ class Runner:
 
     def chunk(self, c: Chunk) -> None:
         self.check_protocol(c.protocol)
-        spec, tag = c.spec, f"{c.protocol}-{c.arm}-c{c.k}"
         out = self.study.out / self.study.protocols[c.protocol].runs / "arms" / c.arm / f"c{c.k}"
-        if c.kind == "fixed":
-            seconds = self.fixed(tag, out, ["--runs", str(c.count), "--seed", str(c.first), *set_args(spec.get("set", []))])
-            made = out / "baseline.json"
-        elif c.kind == "pbt":
-            seconds = self.pbt(tag, c, out)
-            made = out / "pbt.json"
-        else:
-            seconds = self.evaluate(tag, c, out)
-            made = out / "eval.json"
-        copy_atomic(made, self.study.result(c))
+        seconds = run_arm(self, c, out)
+        copy_atomic(out / RESULT_FILE[c.kind], self.study.result(c))
         write_record(self.study.record(c.protocol, c.unit), [self.machine()], [seconds])
 
     def pbt(self, tag: str, c: Chunk, out: Path) -> int:
@@ -244,6 +235,20 @@ class Runner:
         return machine.machine(self.study.study / "machines")
 
 
+# The file an arm's run dir holds its result in, by the arm's kind.
+RESULT_FILE = {"fixed": "baseline.json", "controller": "eval.json", "pbt": "pbt.json"}
+
+
+def run_arm(runner: Runner, c: Chunk, out: Path) -> int:
+    """One arm's chunk in run dir `out` (its result: `out / RESULT_FILE[c.kind]`); its seconds."""
+    tag = f"{c.protocol}-{c.arm}-c{c.k}"
+    if c.kind == "fixed":
+        return runner.fixed(tag, out, ["--runs", str(c.count), "--seed", str(c.first), *set_args(c.spec.get("set", []))])
+    if c.kind == "pbt":
+        return runner.pbt(tag, c, out)
+    return runner.evaluate(tag, c, out)
+
+
 def phase(runner: Runner, pc: PhaseChunk) -> None:
     """A phase chunk: every arm's chunk on this machine, one after another, landing together with
     the unit's machine, code commit and each arm's config hash (PROTOCOL-3.md, "How it runs").
@@ -265,18 +270,11 @@ def phase(runner: Runner, pc: PhaseChunk) -> None:
     for c in pc.chunks:
         if c.unit in done:
             continue
-        tag, run = f"{c.protocol}-{c.arm}-c{c.k}", out / c.arm / f"c{c.k}"
-        if c.kind == "fixed":
-            done[c.unit] = runner.fixed(tag, run, ["--runs", str(c.count), "--seed", str(c.first),
-                                                   *set_args(c.spec.get("set", []))])
-        elif c.kind == "controller":
-            done[c.unit] = runner.evaluate(tag, c, run)
-        else:
-            done[c.unit] = runner.pbt(tag, c, run)
+        done[c.unit] = run_arm(runner, c, out / c.arm / f"c{c.k}")
         write_atomic(done_path, json.dumps(done) + "\n")
     landed = {"unit": pc.unit, "machine": here, "commit": code_commit(), "kernels": runner.kernels}
     for c in pc.chunks:
-        made = out / c.arm / f"c{c.k}" / {"fixed": "baseline.json", "controller": "eval.json", "pbt": "pbt.json"}[c.kind]
+        made = out / c.arm / f"c{c.k}" / RESULT_FILE[c.kind]
         sets = pbt_sets(c) if c.kind == "pbt" else c.spec.get("set", [])
         config = runner.learner_output("config", "--preset", runner.preset, *set_args(sets))
         result = json.loads(made.read_text())

@@ -72,7 +72,7 @@ pub fn check_trajectory(config: &RunConfig, t: &Trajectory) -> Result<(), String
 #[cfg(test)]
 mod tests {
     use autombpo_proto::messages::ControllerAction;
-    use autombpo_proto::{F32s, HyperStep, Knobs};
+    use autombpo_proto::{F32s, HyperStep, Knob, Knobs};
 
     use super::*;
 
@@ -85,7 +85,7 @@ mod tests {
             answered: true,
             policy_version: 0,
             reward: 0.1,
-            knobs: Knobs { real_ratio: 0.05, policy_updates: 20, rollout_length: 1 },
+            knobs: Knobs::with(&[(Knob::Ratio, 0.05), (Knob::Policy, 20.0), (Knob::Rollout, 1.0)]),
             model_trained: true,
         };
         Trajectory {

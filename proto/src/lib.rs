@@ -13,7 +13,7 @@ pub mod messages;
 pub mod metrics;
 pub mod usage;
 
-pub use codec::{decode, decode_reply, encode, Message, FORMAT_VERSION};
+pub use codec::{decode, decode_reply, encode, Message, ENV_FORMAT_VERSION, RUN_FORMAT_VERSION};
 pub use config::{Knob, Knobs, RunConfig};
 pub use error::{ConfigError, DecodeError};
 pub use messages::*;

@@ -49,7 +49,7 @@ fn hyper_step() -> impl Strategy<Value = HyperStep> {
             answered,
             policy_version,
             reward,
-            knobs: Knobs { real_ratio: 0.05, policy_updates: 10, rollout_length: 1 },
+            knobs: Knobs::with(&[(Knob::Ratio, 0.05), (Knob::Policy, 10.0), (Knob::Rollout, 1.0)]),
             model_trained: answered,
         })
 }
@@ -175,7 +175,7 @@ fn every_family_refuses_truncated_oversized_and_garbage_frames() {
         tail.extend_from_slice(&[0xde, 0xad]);
         assert!(matches!((s.reencode)(&tail), Err(DecodeError::Malformed { .. })), "{}: trailing garbage", s.name);
         let mut version = s.frame.clone();
-        version[0] = FORMAT_VERSION as u8 + 1;
+        version[0] = s.frame[0].wrapping_add(1);
         assert!(matches!((s.reencode)(&version), Err(DecodeError::VersionMismatch { .. })), "{}", s.name);
         assert!(matches!(decode_with_limit::<ErrorReply>(&s.frame, 3), Err(DecodeError::TooLarge { .. })));
     }

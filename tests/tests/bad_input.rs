@@ -229,7 +229,7 @@ fn every_queryable_refuses_bad_input_and_a_run_beside_it_finishes() {
     let many = EnvStepManyRequest { steps: vec![EnvStepRequest { handle: h ^ 1, action: F32s(vec![0.0; 3]) }] };
     check(&env_keys::step_many("envF"), accepting_decoded(variants(&many, &[], &mut rng)));
     check(&env_keys::close("envF"), variants(&EnvCloseRequest { handle: h ^ 7 }, &[UnknownHandle], &mut rng));
-    let other_version = [(codec::FORMAT_VERSION + 1).to_le_bytes().as_slice(), &[30, 0]].concat();
+    let other_version = [(codec::ENV_FORMAT_VERSION + 1).to_le_bytes().as_slice(), &[30, 0]].concat();
     check(
         &env_keys::status("envF"),
         vec![

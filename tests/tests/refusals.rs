@@ -113,7 +113,7 @@ fn a_trajectory_with_a_nan_reward_is_refused_and_the_run_trains_without_it() {
         answered: true,
         policy_version: 0,
         reward: f32::NAN,
-        knobs: Knobs { real_ratio: 0.05, policy_updates: 1, rollout_length: 1 },
+        knobs: Knobs::with(&[(Knob::Ratio, 0.05), (Knob::Policy, 1.0), (Knob::Rollout, 1.0)]),
         model_trained: true,
     };
     let forged = Trajectory {

@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 use autombpo_proto::config::{ObsBound, RunConfig, TerminationConfig, TerminationRule};
-use autombpo_proto::{ActReply, ActRequest, ControllerAction};
+use autombpo_proto::{ActReply, ActRequest, ControllerAction, Knob};
 use autombpo_worker::mbpo::agent::pool_capacity;
 use autombpo_worker::mbpo::Env;
 use autombpo_worker::mbpo::{
@@ -59,7 +59,7 @@ fn fixed_schedule_ramps_k_and_the_driver_resizes_the_pool() {
     let mut scheduler = FixedScheduler::new(&config.mbpo);
     let mut probe = agent(&config, 0);
     let mut knobs = scheduler.initial_knobs();
-    assert_eq!(knobs, Knobs { real_ratio: 0.5, policy_updates: 1, rollout_length: 1 });
+    assert_eq!(knobs, Knobs::with(&[(Knob::Ratio, 0.5), (Knob::Policy, 1.0), (Knob::Rollout, 1.0)]));
     let mut ks = Vec::new();
     let mut trainings = 0;
     for epoch in 0..6 {
@@ -195,7 +195,7 @@ fn bad_inputs_are_typed_errors() {
     let out = driver::run(&mut a, &mut env, &mut eval_set(), &mut scheduler, 1, &AtomicBool::new(false));
     assert!(matches!(out, Err(Error::NonFinite { what: "observation" })), "{out:?}");
 
-    let bad_knobs = Knobs { real_ratio: 1.5, policy_updates: 1, rollout_length: 1 };
+    let bad_knobs = Knobs::with(&[(Knob::Ratio, 1.5), (Knob::Policy, 1.0), (Knob::Rollout, 1.0)]);
     struct Bad(Knobs);
     impl Scheduler for Bad {
         fn initial_knobs(&self) -> Knobs {

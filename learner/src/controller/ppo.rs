@@ -320,7 +320,7 @@ mod tests {
             answered,
             policy_version: 0,
             reward,
-            knobs: Knobs { real_ratio: 0.05, policy_updates: 10, rollout_length: 1 },
+            knobs: Knobs::with(&[(Knob::Ratio, 0.05), (Knob::Policy, 10.0), (Knob::Rollout, 1.0)]),
             model_trained: false,
         }
     }

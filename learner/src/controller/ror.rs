@@ -223,7 +223,7 @@ mod tests {
                     answered: true,
                     policy_version: 0,
                     reward,
-                    knobs: Knobs { real_ratio: 0.05, policy_updates: 20, rollout_length: 1 },
+                    knobs: Knobs::with(&[(Knob::Ratio, 0.05), (Knob::Policy, 20.0), (Knob::Rollout, 1.0)]),
                     model_trained: false,
                 });
             }
@@ -270,7 +270,7 @@ mod tests {
             answered,
             policy_version: 0,
             reward,
-            knobs: Knobs { real_ratio: 0.1, policy_updates: 1, rollout_length: 1 },
+            knobs: Knobs::with(&[(Knob::Ratio, 0.1), (Knob::Policy, 1.0), (Knob::Rollout, 1.0)]),
             model_trained: false,
         };
         let t = trajectory(vec![step(true, 1.0, 0.0), step(false, 2.0, 1.0), step(true, 4.0, 2.0)]);

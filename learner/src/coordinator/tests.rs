@@ -2,7 +2,7 @@
 //! failed-episode bookkeeping that stops a run.
 
 use super::*;
-use autombpo_proto::{AssignReply, Knobs};
+use autombpo_proto::{AssignReply, Knob, Knobs};
 
 use crate::store::Issued;
 
@@ -273,8 +273,10 @@ fn reports_of_attempts_not_running_are_not_counted_and_lost_workers_count_nothin
 #[test]
 fn a_pbt_member_that_failed_runs_again_on_the_same_worker_and_stops_there() {
     let config = RunConfig::preset("smoke").unwrap();
-    let knobs =
-        PbtKnobs { knobs: Knobs { real_ratio: 0.05, policy_updates: 10, rollout_length: 1 }, model_train_every: 250 };
+    let knobs = PbtKnobs {
+        knobs: Knobs::with(&[(Knob::Ratio, 0.05), (Knob::Policy, 10.0), (Knob::Rollout, 1.0)]),
+        model_train_every: 250,
+    };
     let mut c = Coordinator::new("r", config, Plan::Pbt { initial: vec![knobs; 2] }, vec![], 0, 0);
     let up = alive(&["w1", "w2"]);
     let _other = take_among(&mut c, "w2/0", &up);
@@ -285,8 +287,10 @@ fn a_pbt_member_that_failed_runs_again_on_the_same_worker_and_stops_there() {
 
 #[test]
 fn pbt_members_run_the_given_seeds_or_the_seed_base_plus_their_index() {
-    let knobs =
-        PbtKnobs { knobs: Knobs { real_ratio: 0.05, policy_updates: 10, rollout_length: 1 }, model_train_every: 250 };
+    let knobs = PbtKnobs {
+        knobs: Knobs::with(&[(Knob::Ratio, 0.05), (Knob::Policy, 10.0), (Knob::Rollout, 1.0)]),
+        model_train_every: 250,
+    };
     let mut config = RunConfig::preset("smoke").unwrap();
     let c = Coordinator::new("r", config.clone(), Plan::Pbt { initial: vec![knobs; 3] }, vec![], 40, 0);
     assert_eq!((0..3).map(|m| c.seed_of(m)).collect::<Vec<_>>(), [Some(40), Some(41), Some(42)]);

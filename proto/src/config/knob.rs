@@ -49,6 +49,22 @@ impl Knob {
         self != Knob::Model
     }
 
+    /// The knob's field in [`Knobs`] (and on the wire, and in a PBT member's snapshot), for the
+    /// knobs with a value.
+    pub fn field(self) -> Option<&'static str> {
+        match self {
+            Knob::Model => None,
+            Knob::Ratio => Some("real_ratio"),
+            Knob::Policy => Some("policy_updates"),
+            Knob::Rollout => Some("rollout_length"),
+        }
+    }
+
+    /// Whether the knob's value is a count (written as an integer, at least 1) rather than a share.
+    pub fn counts(self) -> bool {
+        matches!(self, Knob::Policy | Knob::Rollout)
+    }
+
     /// Whether an action moves the knob only at an epoch's start: k, which MBPO reads there.
     pub fn per_epoch(self) -> bool {
         self == Knob::Rollout
@@ -95,6 +111,37 @@ impl Knob {
 }
 
 impl Knobs {
+    /// The value of `knob` (`None` for the model decision, which has none).
+    pub fn get(&self, knob: Knob) -> Option<f64> {
+        match knob {
+            Knob::Model => None,
+            Knob::Ratio => Some(self.real_ratio as f64),
+            Knob::Policy => Some(self.policy_updates as f64),
+            Knob::Rollout => Some(self.rollout_length as f64),
+        }
+    }
+
+    /// Sets `knob` to `value` (a count is truncated to an integer); the model decision has no
+    /// value to set.
+    pub fn set(&mut self, knob: Knob, value: f64) {
+        match knob {
+            Knob::Model => {}
+            Knob::Ratio => self.real_ratio = value as f32,
+            Knob::Policy => self.policy_updates = value as u32,
+            Knob::Rollout => self.rollout_length = value as u32,
+        }
+    }
+
+    /// Plain MBPO's values of the default schedule at its first epoch, but for the `values`
+    /// given: a fixture that names only the knobs it is about, so that a new knob leaves it be.
+    pub fn with(values: &[(Knob, f64)]) -> Knobs {
+        let mut knobs = Knobs::fixed(&FixedSchedule::default(), 0);
+        for &(knob, value) in values {
+            knobs.set(knob, value);
+        }
+        knobs
+    }
+
     /// The hyper-MDP's starting values (`hyper.initial_*`), those of the scheduled knobs at a
     /// run's start.
     pub fn initial(hyper: &HyperConfig) -> Knobs {
@@ -147,8 +194,13 @@ pub(crate) mod inline {
 
     use super::Knobs;
 
-    /// The knobs' field names, in wire order.
-    pub const FIELDS: [&str; 3] = ["real_ratio", "policy_updates", "rollout_length"];
+    /// Every layout the knobs have had on the wire, oldest first: each the fields in wire order.
+    /// A knob added to the table is a new layout appended here, which moves the run frames'
+    /// format version (`codec::RUN_FORMAT_VERSION`, 2 for the first).
+    pub const LAYOUTS: &[&[&str]] = &[&["real_ratio", "policy_updates", "rollout_length"]];
+
+    /// The knobs' field names, in wire order: the newest layout.
+    pub const FIELDS: &[&str] = LAYOUTS[LAYOUTS.len() - 1];
 
     /// A message's field names: `before`, the knobs', `after`.
     pub const fn fields<const N: usize>(before: &[&'static str], after: &[&'static str]) -> [&'static str; N] {
@@ -260,6 +312,21 @@ mod tests {
         knobs.hold(&mut held);
         assert_eq!(Knobs::fixed(&held, 0), knobs);
         assert_eq!(Knobs::fixed(&held, 300), knobs);
+    }
+
+    #[test]
+    fn the_wire_layout_is_the_tables_valued_knobs_in_order() {
+        let fields: Vec<&str> = Knob::ALL.into_iter().filter_map(Knob::field).collect();
+        assert_eq!(fields, inline::FIELDS);
+        assert_eq!(Knob::ALL.into_iter().filter(|k| k.valued()).count(), fields.len());
+        let mut knobs = Knobs::with(&[(Knob::Ratio, 0.25), (Knob::Policy, 7.0)]);
+        assert_eq!((knobs.real_ratio, knobs.policy_updates, knobs.rollout_length), (0.25, 7, 1));
+        for knob in Knob::ALL {
+            let value = knobs.get(knob);
+            assert_eq!(value.is_some(), knob.valued());
+            knobs.set(knob, value.unwrap_or(0.0));
+        }
+        assert_eq!(knobs, Knobs::with(&[(Knob::Ratio, 0.25), (Knob::Policy, 7.0)]));
     }
 
     #[test]

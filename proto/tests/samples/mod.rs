@@ -41,7 +41,7 @@ fn hyper_step(answered: bool) -> HyperStep {
         answered,
         policy_version: 4,
         reward: 0.05,
-        knobs: Knobs { real_ratio: 0.06, policy_updates: 11, rollout_length: 2 },
+        knobs: Knobs::with(&[(Knob::Ratio, 0.06), (Knob::Policy, 11.0), (Knob::Rollout, 2.0)]),
         model_trained: answered,
     }
 }
@@ -129,7 +129,7 @@ pub fn all() -> Vec<Sample> {
                 epoch: 4,
                 action: PbtAction::Exploit { from: 1 },
                 knobs: PbtKnobs {
-                    knobs: Knobs { real_ratio: 0.1, policy_updates: 12, rollout_length: 3 },
+                    knobs: Knobs::with(&[(Knob::Ratio, 0.1), (Knob::Policy, 12.0), (Knob::Rollout, 3.0)]),
                     model_train_every: 250,
                 },
             },

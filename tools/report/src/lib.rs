@@ -386,7 +386,7 @@ fn fifth_rows(parts: &[Curves]) -> Vec<serde_json::Value> {
 
 #[cfg(test)]
 mod tests {
-    use autombpo_proto::{codec, F32s, HyperStep, Knobs, SubmitRequest};
+    use autombpo_proto::{codec, F32s, HyperStep, Knob, Knobs, SubmitRequest};
 
     use autombpo_learner::store::StageRecord;
 
@@ -403,7 +403,7 @@ mod tests {
                 answered: true,
                 policy_version: 0,
                 reward: 0.0,
-                knobs: Knobs { real_ratio: beta, policy_updates: 5 + i, rollout_length: 1 },
+                knobs: Knobs::with(&[(Knob::Ratio, beta as f64), (Knob::Policy, (5 + i) as f64), (Knob::Rollout, 1.0)]),
                 model_trained: i % 2 == 0,
             })
             .collect();

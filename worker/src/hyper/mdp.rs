@@ -156,7 +156,7 @@ mod tests {
     use autombpo_proto::RunConfig;
 
     fn knobs() -> Knobs {
-        Knobs { real_ratio: 0.05, policy_updates: 10, rollout_length: 1 }
+        Knobs::with(&[(Knob::Ratio, 0.05), (Knob::Policy, 10.0), (Knob::Rollout, 1.0)])
     }
 
     fn action(heads: &[u32]) -> ControllerAction {
@@ -251,7 +251,7 @@ mod tests {
     #[test]
     fn actions_move_knobs_within_bounds() {
         let hyper = RunConfig::preset("paper-hopper").unwrap().hyper;
-        let mut k = Knobs { real_ratio: 0.9, policy_updates: 20, rollout_length: 15 };
+        let mut k = Knobs::with(&[(Knob::Ratio, 0.9), (Knob::Policy, 20.0), (Knob::Rollout, 15.0)]);
         apply_head(&hyper, Knob::Ratio, 2, &mut k, true);
         assert_eq!(k.real_ratio, 1.0);
         apply_head(&hyper, Knob::Ratio, 0, &mut k, true);
@@ -264,7 +264,7 @@ mod tests {
         assert_eq!(k.rollout_length, 15, "k changes only at an epoch's start");
         apply_head(&hyper, Knob::Rollout, 0, &mut k, true);
         assert_eq!(k.rollout_length, 14);
-        let mut low = Knobs { real_ratio: 0.05, policy_updates: 1, rollout_length: 1 };
+        let mut low = Knobs::with(&[(Knob::Ratio, 0.05), (Knob::Policy, 1.0), (Knob::Rollout, 1.0)]);
         apply_head(&hyper, Knob::Policy, 0, &mut low, true);
         apply_head(&hyper, Knob::Rollout, 0, &mut low, true);
         assert_eq!((low.policy_updates, low.rollout_length), (1, 1));

@@ -8,7 +8,7 @@
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use autombpo_proto::config::RunConfig;
+use autombpo_proto::config::{Knob, RunConfig};
 use autombpo_proto::{snapshot_checksum, Assignment, ErrorCode, PbtAction, PbtKnobs, PbtReply, PbtReport, SnapshotId};
 use tracing::{info, warn};
 
@@ -32,11 +32,18 @@ pub fn assigned_knobs(config: &RunConfig) -> PbtKnobs {
     }
 }
 
-/// Knobs stored inside a snapshot, so that a resumed member goes on with them.
+/// Knobs stored inside a snapshot, so that a resumed member goes on with them: each knob of
+/// the table under `pbt.<its field>`.
 pub fn put_knobs(state: &mut AgentState, knobs: &PbtKnobs) {
-    state.put_float("pbt.real_ratio".into(), knobs.knobs.real_ratio as f64);
-    state.put_int("pbt.policy_updates".into(), knobs.knobs.policy_updates as i64);
-    state.put_int("pbt.rollout_length".into(), knobs.knobs.rollout_length as i64);
+    for knob in Knob::ALL {
+        if let (Some(field), Some(value)) = (knob.field(), knobs.knobs.get(knob)) {
+            if knob.counts() {
+                state.put_int(format!("pbt.{field}"), value as i64);
+            } else {
+                state.put_float(format!("pbt.{field}"), value);
+            }
+        }
+    }
     state.put_int("pbt.model_train_every".into(), knobs.model_train_every as i64);
 }
 
@@ -48,14 +55,14 @@ pub fn knobs_of(state: &AgentState) -> mbpo::Result<PbtKnobs> {
             .filter(|&v| v >= 1)
             .ok_or_else(|| mbpo::Error::invalid(name, format!("{v} in the snapshot")))
     };
-    Ok(PbtKnobs {
-        knobs: Knobs {
-            real_ratio: state.float("pbt.real_ratio")? as f32,
-            policy_updates: small("pbt.policy_updates")?,
-            rollout_length: small("pbt.rollout_length")?,
-        },
-        model_train_every: small("pbt.model_train_every")?,
-    })
+    let mut knobs = Knobs::default();
+    for knob in Knob::ALL {
+        if let Some(field) = knob.field() {
+            let name = format!("pbt.{field}");
+            knobs.set(knob, if knob.counts() { small(&name)? as f64 } else { state.float(&name)? });
+        }
+    }
+    Ok(PbtKnobs { knobs, model_train_every: small("pbt.model_train_every")? })
 }
 
 /// What one member did over its run (for its trajectory and the logs).

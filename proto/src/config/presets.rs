@@ -1,6 +1,6 @@
 //! The named presets, one per published setting plus `smoke` and `study-pendulum`.
 
-use super::{ControllerInit, FixedSchedule, Knob, RunConfig};
+use super::{ControllerInit, Knob, RunConfig};
 use crate::error::{ConfigError, Result};
 
 /// Names accepted by [`RunConfig::preset`].
@@ -153,14 +153,12 @@ fn smoke(c: &mut RunConfig) {
     c.mbpo.rollout_every = 50;
     c.mbpo.rollout_batch_size = 256;
     c.mbpo.fixed_model_train_every = 100;
-    c.mbpo.fixed = FixedSchedule {
-        real_ratio: 0.5,
-        policy_updates: 2,
-        rollout_epoch_start: 0,
-        rollout_epoch_end: 2,
-        rollout_min: 1,
-        rollout_max: 3,
-    };
+    c.mbpo.fixed.real_ratio = 0.5;
+    c.mbpo.fixed.policy_updates = 2;
+    c.mbpo.fixed.rollout_epoch_start = 0;
+    c.mbpo.fixed.rollout_epoch_end = 2;
+    c.mbpo.fixed.rollout_min = 1;
+    c.mbpo.fixed.rollout_max = 3;
     c.hyper.hyper_step = 50;
     c.hyper.rollout_max = 3;
     c.hyper.initial_real_ratio = 0.5;

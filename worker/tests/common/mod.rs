@@ -2,7 +2,7 @@
 
 use std::f32::consts::PI;
 
-use autombpo_proto::config::{FixedSchedule, RunConfig};
+use autombpo_proto::config::RunConfig;
 use autombpo_worker::mbpo::{Env, EnvSpec, Error, Result, Transition};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -101,14 +101,12 @@ pub fn pendulum_config() -> RunConfig {
     c.mbpo.rollout_every = 50;
     c.mbpo.rollout_batch_size = 1000;
     c.mbpo.fixed_model_train_every = 200;
-    c.mbpo.fixed = FixedSchedule {
-        real_ratio: 0.5,
-        policy_updates: 10,
-        rollout_epoch_start: 0,
-        rollout_epoch_end: 1,
-        rollout_min: 1,
-        rollout_max: 1,
-    };
+    c.mbpo.fixed.real_ratio = 0.5;
+    c.mbpo.fixed.policy_updates = 10;
+    c.mbpo.fixed.rollout_epoch_start = 0;
+    c.mbpo.fixed.rollout_epoch_end = 1;
+    c.mbpo.fixed.rollout_min = 1;
+    c.mbpo.fixed.rollout_max = 1;
     c
 }
 
@@ -126,14 +124,12 @@ pub fn tiny_config() -> RunConfig {
     c.mbpo.rollout_every = 20;
     c.mbpo.rollout_batch_size = 50;
     c.mbpo.fixed_model_train_every = 40;
-    c.mbpo.fixed = FixedSchedule {
-        real_ratio: 0.5,
-        policy_updates: 1,
-        rollout_epoch_start: 1,
-        rollout_epoch_end: 4,
-        rollout_min: 1,
-        rollout_max: 4,
-    };
+    c.mbpo.fixed.real_ratio = 0.5;
+    c.mbpo.fixed.policy_updates = 1;
+    c.mbpo.fixed.rollout_epoch_start = 1;
+    c.mbpo.fixed.rollout_epoch_end = 4;
+    c.mbpo.fixed.rollout_min = 1;
+    c.mbpo.fixed.rollout_max = 4;
     c.hyper.value_loss_batch = 1000;
     c.hyper.policy_shift_window = 100;
     c

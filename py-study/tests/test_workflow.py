@@ -20,7 +20,12 @@ from autombpo_study.results import runs_of
 from autombpo_study.workflow import Study, load_protocol
 
 ROOT = Path(__file__).resolve().parents[2]
+PROTOCOL_3 = "workflow/protocols/protocol-3.yaml"
+# The study config runs protocol 3 too; the tests of a complete study are of protocols 1 and 2,
+# the ones complete, and protocol 3's tests set up its part themselves.
 CONFIG = yaml.safe_load((ROOT / "workflow" / "study.yaml").read_text())
+CONFIG["protocols"] = [p for p in CONFIG["protocols"] if p != PROTOCOL_3]
+ONLY_DONE = f"protocols=[{','.join(CONFIG['protocols'])}]"
 
 
 def study(**overrides) -> Study:
@@ -28,7 +33,12 @@ def study(**overrides) -> Study:
 
 
 def dry_run(*args: str) -> dict[str, int]:
-    """Rule -> jobs Snakemake would run."""
+    """Rule -> jobs Snakemake would run, on protocols 1 and 2 unless `args` names the protocols."""
+    args = list(args)
+    if not any(a.startswith("protocols=") for a in args):
+        # One --config takes every key=value after it (a second would replace the first).
+        args = [*args[:args.index("--config") + 1], ONLY_DONE, *args[args.index("--config") + 1:]] \
+            if "--config" in args else [*args, "--config", ONLY_DONE]
     out = subprocess.run([sys.executable, "-m", "snakemake", "-s", "workflow/Snakefile", "--cores", "2", "--dry-run",
                           *args], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
@@ -42,7 +52,7 @@ def dry_run(*args: str) -> dict[str, int]:
 def copy(tmp_path: Path) -> Path:
     """The committed study in a folder of its own, to remove files from, every file of the same
     time (a checkout's times are the order git wrote the files in)."""
-    shutil.copytree(ROOT / "docs" / "study", tmp_path / "study")
+    shutil.copytree(ROOT / "docs" / "study", tmp_path / "study", ignore=shutil.ignore_patterns("protocol-3"))
     for f in (tmp_path / "study").rglob("*"):
         os.utime(f, (1e9, 1e9))
     return tmp_path / "study"
@@ -51,8 +61,11 @@ def copy(tmp_path: Path) -> Path:
 def test_every_committed_result_is_a_unit_of_its_protocol_on_its_seeds() -> None:
     s = study()
     chunks = {(c.protocol, c.arm, c.k): c for c in s.chunks()}
-    committed = sorted((ROOT / "docs" / "study").glob("protocol-*/results/*/c*.json"))
+    committed = sorted((ROOT / "docs" / "study").glob("protocol-[12]/results/*/c*.json"))
     assert len(committed) == len(chunks) == 66
+    # Protocol 3's results, while it runs: each a chunk of it on its seeds.
+    chunks |= {(c.protocol, c.arm, c.k): c for c in study(protocols=WITH_3).chunks("protocol-3")}
+    committed += sorted((ROOT / "docs" / "study").glob("protocol-3/results/*/c*.json"))
     for path in committed:
         c = chunks[(path.parents[2].name, path.parent.name, int(path.stem[1:]))]
         assert sorted(runs_of(json.loads(path.read_text()))) == c.seeds, path
@@ -80,8 +93,9 @@ def test_a_missing_training_record_reruns_the_run_and_its_controllers_chunks(cop
     assert dry_run("--config", f"study={copy}") == {"train": 1, "chunk": 14, "tables": 2, "report": 1, "all": 1}
 
 
-def test_make_study_eval_reevaluates_the_shipped_controllers_committed_chunks() -> None:
-    assert dry_run("reeval") == {"reeval_chunk": 18, "reeval": 1}
+def test_make_study_eval_reevaluates_the_shipped_controllers_committed_chunks(tmp_path: Path) -> None:
+    # Into an output folder of its own: a re-evaluation already made in study-results is done.
+    assert dry_run("reeval", "--config", f"out={tmp_path}") == {"reeval_chunk": 18, "reeval": 1}
 
 
 def test_the_shared_tables_derive_from_the_units_records_as_committed(copy: Path) -> None:
@@ -116,13 +130,12 @@ def test_the_slurm_profile_runs_the_same_workflow(copy: Path) -> None:
     assert dry_run("--profile", "workflow/profiles/slurm", "--config", f"study={copy}") == {}
     (copy / "protocol-1" / "results" / "pbt" / "c2.json").unlink()
     out = subprocess.run([sys.executable, "-m", "snakemake", "-s", "workflow/Snakefile", "--profile",
-                          "workflow/profiles/slurm", "--dry-run", "--config", f"study={copy}"],
+                          "workflow/profiles/slurm", "--dry-run", "--config", f"study={copy}", ONLY_DONE],
                          cwd=ROOT, capture_output=True, text=True, check=True).stdout
     chunk = out[out.index("rule chunk:"):].split("\n\n")[0]
     assert "runtime=180" in chunk and "mem_mb_per_cpu=1024" in chunk and "exclusive" not in chunk
 
 
-PROTOCOL_3 = "workflow/protocols/protocol-3.yaml"
 WITH_3 = [*CONFIG["protocols"], PROTOCOL_3]
 PHASES = {"primary": ["mbpo", "best-fixed", *(f"autombpo-s{s}" for s in range(1, 6))],
           "ablation": [f"nobonus-s{s}" for s in (1, 2, 3)], "ror-3": ["ror-r1", "ror-r2", "ror-r3"],

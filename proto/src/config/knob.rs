@@ -175,11 +175,8 @@ impl Knobs {
     pub fn follow_fixed(&mut self, fixed: &FixedSchedule, epoch: u32, scheduled: impl Fn(Knob) -> bool) {
         let plain = Knobs::fixed(fixed, epoch);
         for knob in Knob::ALL.into_iter().filter(|k| !scheduled(*k)) {
-            match knob {
-                Knob::Model => {}
-                Knob::Ratio => self.real_ratio = plain.real_ratio,
-                Knob::Policy => self.policy_updates = plain.policy_updates,
-                Knob::Rollout => self.rollout_length = plain.rollout_length,
+            if let Some(value) = plain.get(knob) {
+                self.set(knob, value);
             }
         }
     }

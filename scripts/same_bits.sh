@@ -7,7 +7,8 @@
 # result less wall-clock times, attempt ids and perf/ timings, and each controller checkpoint's
 # tensors hashed by name. Run it before and after the change (the env server of the checkout
 # under test: PYTHONPATH=py-env-server) and compare the two digests with cmp. Bits depend on the
-# CPU: compare digests made on one machine. About 2 minutes on 2 cores.
+# CPU: compare digests made on one machine. About 2 minutes on 2 cores. KERNELS=own: the worker on
+# its own kernels (`--kernels own`, protocol 3's) instead of libtorch's, the default.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 BIN="$(cd "$1" && pwd)"
@@ -20,7 +21,7 @@ OUT="$(cd "$OUT" && pwd)"
 source "$ROOT/scripts/procs.sh"
 trap stop_all EXIT
 
-one=(--slots 1 --threads 1 --)
+one=(--slots 1 --threads 1 --kernels "${KERNELS:-libtorch}" --)
 local_run "$OUT/logs" baseline same-bits "${one[@]}" baseline --preset smoke --run-dir "$OUT/run"
 local_run "$OUT/logs" train same-bits "${one[@]}" train --preset smoke --run-dir "$OUT/run"
 # The eval's runs are as long as the baseline (2 epochs), which they are scored against.

@@ -139,7 +139,7 @@ impl Isa {
         *ISA.get_or_init(|| {
             #[cfg(target_arch = "x86_64")]
             {
-                if std::is_x86_feature_detected!("avx512f") {
+                if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl") {
                     return Isa::Avx512;
                 }
                 if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
@@ -234,50 +234,65 @@ mod x86 {
         gemm_plain(a, b, n, c)
     }
 
-    /// Column strips of 32 (the last one narrower, masked), in each strip tiles of 8 rows.
+    /// Column strips of 32 (the last one narrower, masked), in each strip tiles of 8 rows. A
+    /// strip's last 8 or fewer columns take a 256-bit vector: where 512-bit arithmetic is two
+    /// 256-bit halves (Zen 4), a half-empty 512-bit vector would cost a whole one. Each element
+    /// still sums one fused multiply-add a step, so the width changes no bit.
     ///
     /// # Safety
-    /// The CPU has AVX-512F; `a`, `b` and `c` hold the elements [`super::gemm`] checked.
-    #[target_feature(enable = "avx512f")]
+    /// The CPU has AVX-512F and AVX-512VL; `a`, `b` and `c` hold the elements [`super::gemm`]
+    /// checked.
+    #[target_feature(enable = "avx512f,avx512vl")]
     pub(super) unsafe fn gemm_avx512(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
         let (m, k) = (a.rows, a.cols);
         let (ap, bp, cp) = (a.data.as_ptr(), b.as_ptr(), c.as_mut_ptr());
         let strip = 2 * LANES;
         for j in (0..n).step_by(strip) {
             let width = (n - j).min(strip);
-            let mask = |v: usize| -> __mmask16 {
-                let live = width.saturating_sub(v * LANES).min(LANES);
-                ((1u32 << live) - 1) as __mmask16
+            // 512-bit vectors for all but the last 8 or fewer columns where those fill a half.
+            let (wide, half) = match width {
+                w if w > LANES + HALF => (2, 0),
+                w if w > LANES => (1, w - LANES),
+                w if w > HALF => (1, 0),
+                w => (0, w),
             };
-            let masks = [mask(0), mask(1)];
+            let lanes = |live: usize| ((1u32 << live) - 1) as __mmask16;
+            let covered = width - half;
+            let masks = [lanes(covered.min(LANES)), lanes(covered.saturating_sub(LANES))];
+            let half_mask = lanes(half) as __mmask8;
             let mut i = 0;
             while i < m {
                 let rows = (m - i).min(TILE_ROWS);
                 let t = Tile { a: ap.add(i * a.row_stride), rs: a.row_stride, cs: a.col_stride, b: bp.add(j), n, k };
                 let out = cp.add(i * n + j);
-                // One monomorph per tile height: the accumulators must be a fixed set of registers.
-                match (rows, width > LANES) {
-                    (8, true) => t.run::<8, 2>(out, masks),
-                    (8, false) => t.run::<8, 1>(out, [masks[0]]),
-                    (7, true) => t.run::<7, 2>(out, masks),
-                    (7, false) => t.run::<7, 1>(out, [masks[0]]),
-                    (6, true) => t.run::<6, 2>(out, masks),
-                    (6, false) => t.run::<6, 1>(out, [masks[0]]),
-                    (5, true) => t.run::<5, 2>(out, masks),
-                    (5, false) => t.run::<5, 1>(out, [masks[0]]),
-                    (4, true) => t.run::<4, 2>(out, masks),
-                    (4, false) => t.run::<4, 1>(out, [masks[0]]),
-                    (3, true) => t.run::<3, 2>(out, masks),
-                    (3, false) => t.run::<3, 1>(out, [masks[0]]),
-                    (2, true) => t.run::<2, 2>(out, masks),
-                    (2, false) => t.run::<2, 1>(out, [masks[0]]),
-                    (_, true) => t.run::<1, 2>(out, masks),
-                    (_, false) => t.run::<1, 1>(out, [masks[0]]),
+                // One monomorph per tile shape: the accumulators must be a fixed set of registers.
+                macro_rules! by_rows {
+                    ($v:literal, $h:literal, $masks:expr) => {
+                        match rows {
+                            8 => t.run::<8, $v, $h>(out, $masks, half_mask),
+                            7 => t.run::<7, $v, $h>(out, $masks, half_mask),
+                            6 => t.run::<6, $v, $h>(out, $masks, half_mask),
+                            5 => t.run::<5, $v, $h>(out, $masks, half_mask),
+                            4 => t.run::<4, $v, $h>(out, $masks, half_mask),
+                            3 => t.run::<3, $v, $h>(out, $masks, half_mask),
+                            2 => t.run::<2, $v, $h>(out, $masks, half_mask),
+                            _ => t.run::<1, $v, $h>(out, $masks, half_mask),
+                        }
+                    };
+                }
+                match (wide, half > 0) {
+                    (2, _) => by_rows!(2, 0, masks),
+                    (1, true) => by_rows!(1, 1, [masks[0]]),
+                    (1, false) => by_rows!(1, 0, [masks[0]]),
+                    _ => by_rows!(0, 1, []),
                 }
                 i += rows;
             }
         }
     }
+
+    /// Lanes of a 256-bit vector.
+    const HALF: usize = 8;
 
     /// One tile's operands: `A`'s first row of the tile, `B`'s first column of the strip.
     struct Tile {
@@ -290,29 +305,50 @@ mod x86 {
     }
 
     impl Tile {
-        /// `R` rows by `V` vectors of 16 columns (lanes off in `masks` neither read nor written).
+        /// `R` rows by `V` vectors of 16 columns and `H` (0 or 1) of 8 after them (lanes off in
+        /// `masks` and `half_mask` neither read nor written).
         ///
         /// # Safety
-        /// AVX-512F; every unmasked element of the tile is inside its slice.
-        #[target_feature(enable = "avx512f")]
+        /// AVX-512F and AVX-512VL; every unmasked element of the tile is inside its slice.
+        #[target_feature(enable = "avx512f,avx512vl")]
         #[inline]
-        unsafe fn run<const R: usize, const V: usize>(&self, out: *mut f32, masks: [__mmask16; V]) {
+        unsafe fn run<const R: usize, const V: usize, const H: usize>(
+            &self,
+            out: *mut f32,
+            masks: [__mmask16; V],
+            half_mask: __mmask8,
+        ) {
             let mut acc = [[_mm512_setzero_ps(); V]; R];
+            let mut acc_half = [[_mm256_setzero_ps(); H]; R];
+            let tail = V * LANES;
             for p in 0..self.k {
+                let row = self.b.add(p * self.n);
                 let mut bv = [_mm512_setzero_ps(); V];
                 for (v, x) in bv.iter_mut().enumerate() {
-                    *x = _mm512_maskz_loadu_ps(masks[v], self.b.add(p * self.n + v * LANES));
+                    *x = _mm512_maskz_loadu_ps(masks[v], row.add(v * LANES));
                 }
-                for (r, row) in acc.iter_mut().enumerate() {
-                    let s = _mm512_set1_ps(*self.a.add(r * self.rs + p * self.cs));
-                    for (x, &y) in row.iter_mut().zip(&bv) {
-                        *x = _mm512_fmadd_ps(s, y, *x);
+                let mut bh = [_mm256_setzero_ps(); H];
+                for x in bh.iter_mut() {
+                    *x = _mm256_maskz_loadu_ps(half_mask, row.add(tail));
+                }
+                for r in 0..R {
+                    let s = *self.a.add(r * self.rs + p * self.cs);
+                    let s16 = _mm512_set1_ps(s);
+                    for (x, &y) in acc[r].iter_mut().zip(&bv) {
+                        *x = _mm512_fmadd_ps(s16, y, *x);
+                    }
+                    let s8 = _mm256_set1_ps(s);
+                    for (x, &y) in acc_half[r].iter_mut().zip(&bh) {
+                        *x = _mm256_fmadd_ps(s8, y, *x);
                     }
                 }
             }
-            for (r, row) in acc.iter().enumerate() {
-                for (v, &x) in row.iter().enumerate() {
+            for r in 0..R {
+                for (v, &x) in acc[r].iter().enumerate() {
                     _mm512_mask_storeu_ps(out.add(r * self.n + v * LANES), masks[v], x);
+                }
+                for &x in &acc_half[r] {
+                    _mm256_mask_storeu_ps(out.add(r * self.n + tail), half_mask, x);
                 }
             }
         }
@@ -379,6 +415,11 @@ mod tests {
             (64, 256, 64),
             (256, 64, 33),
             (13, 5, 48),
+            (19, 7, 8),
+            (11, 6, 24),
+            (9, 5, 200),
+            (10, 3, 40),
+            (7, 4, 29),
         ];
         for &(m, k, n) in &shapes {
             let (ad, b) = (values(m * k, 1), values(k * n, 2));
@@ -403,8 +444,8 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         {
             let (mut c, mut d) = (vec![0.0; m * n], vec![0.0; m * 3]);
-            if std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has AVX-512F; the slices hold every element.
+            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl") {
+                // SAFETY: the CPU has AVX-512F and VL; the slices hold every element.
                 unsafe {
                     x86::gemm_avx512(a, &b, n, &mut c);
                     x86::dots_avx512(a, &bt, 3, &mut d);

@@ -321,8 +321,11 @@ mod x86 {
             let mut acc = [[_mm512_setzero_ps(); V]; R];
             let mut acc_half = [[_mm256_setzero_ps(); H]; R];
             let tail = V * LANES;
+            // The index arithmetic wraps: `gemm` bounded every index, and with the dev profile's
+            // overflow checks the compiler could not step pointers through this loop (a debug
+            // build's ensemble step and SAC update took 15 % longer; BENCHMARKS.md).
             for p in 0..self.k {
-                let row = self.b.add(p * self.n);
+                let row = self.b.add(p.wrapping_mul(self.n));
                 let mut bv = [_mm512_setzero_ps(); V];
                 for (v, x) in bv.iter_mut().enumerate() {
                     *x = _mm512_maskz_loadu_ps(masks[v], row.add(v * LANES));
@@ -332,7 +335,7 @@ mod x86 {
                     *x = _mm256_maskz_loadu_ps(half_mask, row.add(tail));
                 }
                 for r in 0..R {
-                    let s = *self.a.add(r * self.rs + p * self.cs);
+                    let s = *self.a.add(r.wrapping_mul(self.rs).wrapping_add(p.wrapping_mul(self.cs)));
                     let s16 = _mm512_set1_ps(s);
                     for (x, &y) in acc[r].iter_mut().zip(&bv) {
                         *x = _mm512_fmadd_ps(s16, y, *x);
@@ -345,10 +348,10 @@ mod x86 {
             }
             for r in 0..R {
                 for (v, &x) in acc[r].iter().enumerate() {
-                    _mm512_mask_storeu_ps(out.add(r * self.n + v * LANES), masks[v], x);
+                    _mm512_mask_storeu_ps(out.add(r.wrapping_mul(self.n).wrapping_add(v * LANES)), masks[v], x);
                 }
                 for &x in &acc_half[r] {
-                    _mm256_mask_storeu_ps(out.add(r * self.n + tail), half_mask, x);
+                    _mm256_mask_storeu_ps(out.add(r.wrapping_mul(self.n).wrapping_add(tail)), half_mask, x);
                 }
             }
         }

@@ -323,7 +323,7 @@ mod x86 {
             let tail = V * LANES;
             // The index arithmetic wraps: `gemm` bounded every index, and with the dev profile's
             // overflow checks the compiler could not step pointers through this loop (a debug
-            // build's ensemble step and SAC update took 15 % longer; BENCHMARKS.md).
+            // build's ensemble step took 15 % longer, its SAC update 11 %; BENCHMARKS.md).
             for p in 0..self.k {
                 let row = self.b.add(p.wrapping_mul(self.n));
                 let mut bv = [_mm512_setzero_ps(); V];

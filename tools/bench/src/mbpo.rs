@@ -1,6 +1,6 @@
 //! Timings of the MBPO core's hot loops (docs/ARCHITECTURE.md §8): one SAC update, one ensemble training
 //! step, one model rollout. Each figure warms up, then times `iters` operations and prints one
-//! JSON line `{"figure", "ms_per_op", "ops_per_sec", <shapes>, "threads", "device"}`.
+//! JSON line `{"figure", "ms_per_op", "ops_per_sec", <shapes>, "threads", "device", "own_kernels_isa"}`.
 //! Defaults are the Hopper shapes; `tools/bench/peer/mbrl_peer.py` times mbrl-lib at the
 //! same shapes. The SAC and ensemble figures time each choice of `--kernels` (libtorch's, the
 //! worker's own) in alternating rounds, and give each as a share of a 1-thread-per-`--threads`
@@ -15,7 +15,7 @@ use serde_json::{json, Value};
 use tch::{Device, Tensor};
 
 use autombpo_worker::mbpo::buffer::{sample_mixed, Layout, ReplayBuffer};
-use autombpo_worker::mbpo::compute::Kernels;
+use autombpo_worker::mbpo::compute::{own_kernels_isa, Kernels};
 use autombpo_worker::mbpo::model::TransitionModel;
 use autombpo_worker::mbpo::rng::Rng;
 use autombpo_worker::mbpo::sac::Sac;
@@ -134,6 +134,7 @@ fn print_line(args: &BenchArgs, figure: Figure, secs: f64, ops: usize, shapes: V
         "iters": ops,
         "threads": args.threads,
         "device": args.device,
+        "own_kernels_isa": own_kernels_isa(),
     });
     if let (Value::Object(line), Value::Object(shapes)) = (&mut line, shapes) {
         line.extend(shapes);

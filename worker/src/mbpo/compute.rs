@@ -52,6 +52,12 @@ impl FromStr for Kernels {
     }
 }
 
+/// The vector width the own kernels run at in this process, in libtorch's names (`avx512`,
+/// `avx2`, `default`): the CPU's widest, capped by `ATEN_CPU_CAPABILITY`.
+pub fn own_kernels_isa() -> &'static str {
+    super::simd::Isa::get().name()
+}
+
 /// Compute settings of one MBPO instance (configuration, not part of the run config, since the
 /// same run can go to a CPU worker or a GPU worker).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -14,6 +14,7 @@
 //! (the rest of an update may: libtorch picks its own kernels by instruction set).
 
 use super::error::{Error, Result};
+use super::simd::Isa;
 
 /// A read-only matrix with element `(i, p)` at `data[i·row_stride + p·col_stride]`: a row-major
 /// matrix (`col_stride` 1) or the transpose of one (`row_stride` 1).
@@ -100,54 +101,26 @@ pub(super) fn transpose_into(x: &[f32], rows: usize, cols: usize, out: &mut [f32
 
 /// The register-blocked product on this CPU's widest kernel.
 fn tiles(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
-    match Isa::detected() {
+    match Isa::get() {
         // SAFETY (both): the CPU has the kernel's features, and `gemm` checked that every index
         // the kernels read or write is inside its slice.
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => unsafe { x86::gemm_avx512(a, b, n, c) },
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe { x86::gemm_avx2(a, b, n, c) },
-        Isa::Plain => gemm_plain(a, b, n, c),
+        _ => gemm_plain(a, b, n, c),
     }
 }
 
 /// `c[i·n + j] = a(i, ·) · bt[j·k ..]` for `a` with contiguous rows, on this CPU's widest kernel.
 fn dots(a: Strided<'_>, bt: &[f32], n: usize, c: &mut [f32]) {
-    match Isa::detected() {
+    match Isa::get() {
         // SAFETY (both): the CPU has the kernel's features; the kernel itself is safe code.
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => unsafe { x86::dots_avx512(a, bt, n, c) },
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe { x86::dots_avx2(a, bt, n, c) },
-        Isa::Plain => dots_plain(a, bt, n, c),
-    }
-}
-
-/// The instruction set the products use, detected once.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Isa {
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    Plain,
-}
-
-impl Isa {
-    fn detected() -> Self {
-        static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
-        *ISA.get_or_init(|| {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl") {
-                    return Isa::Avx512;
-                }
-                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                    return Isa::Avx2;
-                }
-            }
-            Isa::Plain
-        })
+        _ => dots_plain(a, bt, n, c),
     }
 }
 
@@ -205,7 +178,7 @@ fn dot(x: &[f32], y: &[f32]) -> f32 {
 mod x86 {
     use std::arch::x86_64::*;
 
-    use super::{dots_plain, gemm_plain, Strided, LANES, TILE_ROWS};
+    use super::{dots_plain, Strided, LANES, TILE_ROWS};
 
     /// [`dots_plain`] with AVX-512F.
     ///
@@ -225,14 +198,58 @@ mod x86 {
         dots_plain(a, bt, n, c)
     }
 
-    /// [`gemm_plain`] with AVX2 and FMA (its `mul_add` one instruction, its loop 8 wide).
+    /// Column strips of 16 (two 256-bit vectors; the last one narrower, masked), in each strip
+    /// tiles of 6 rows: 12 accumulators, the strip's 2 vectors of `B` and a broadcast of `A`
+    /// fill 15 of AVX2's 16 registers (the shape of BLIS's Haswell kernel). Row by row, as
+    /// [`super::gemm_plain`] runs, every fused multiply-add loads and stores `C`, and the
+    /// ensemble step ran 2× slower than libtorch's at AVX2 (BENCHMARKS.md, "An AVX2-only CPU").
+    /// Each element still sums one fused multiply-add a step from zero, so the tiles change no
+    /// bit.
     ///
     /// # Safety
-    /// The CPU has AVX2 and FMA.
+    /// The CPU has AVX2 and FMA; `a`, `b` and `c` hold the elements [`super::gemm`] checked.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn gemm_avx2(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
-        gemm_plain(a, b, n, c)
+        let (m, k) = (a.rows, a.cols);
+        let (ap, bp, cp) = (a.data.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+        let strip = 2 * HALF;
+        for j in (0..n).step_by(strip) {
+            let width = (n - j).min(strip);
+            let lanes = |live: usize| {
+                let on: [i32; HALF] = std::array::from_fn(|l| if l < live { -1 } else { 0 });
+                _mm256_loadu_si256(on.as_ptr().cast())
+            };
+            let masks = [lanes(width.min(HALF)), lanes(width.saturating_sub(HALF))];
+            let mut i = 0;
+            while i < m {
+                let rows = (m - i).min(TILE_ROWS_AVX2);
+                let t = Tile { a: ap.add(i * a.row_stride), rs: a.row_stride, cs: a.col_stride, b: bp.add(j), n, k };
+                let out = cp.add(i * n + j);
+                // One monomorph per tile shape, as in `gemm_avx512`.
+                macro_rules! by_rows {
+                    ($v:literal, $masked:literal, $masks:expr) => {
+                        match rows {
+                            6 => t.run_avx2::<6, $v, $masked>(out, $masks),
+                            5 => t.run_avx2::<5, $v, $masked>(out, $masks),
+                            4 => t.run_avx2::<4, $v, $masked>(out, $masks),
+                            3 => t.run_avx2::<3, $v, $masked>(out, $masks),
+                            2 => t.run_avx2::<2, $v, $masked>(out, $masks),
+                            _ => t.run_avx2::<1, $v, $masked>(out, $masks),
+                        }
+                    };
+                }
+                match width {
+                    16 => by_rows!(2, false, masks),
+                    w if w > HALF => by_rows!(2, true, masks),
+                    _ => by_rows!(1, true, [masks[0]]),
+                }
+                i += rows;
+            }
+        }
     }
+
+    /// Rows of `C` an AVX2 tile holds (with 2 vectors a row: 12 accumulators).
+    const TILE_ROWS_AVX2: usize = 6;
 
     /// Column strips of 32 (the last one narrower, masked), in each strip tiles of 8 rows. A
     /// strip's last 8 or fewer columns take a 256-bit vector: where 512-bit arithmetic is two
@@ -305,6 +322,50 @@ mod x86 {
     }
 
     impl Tile {
+        /// `R` rows by `V` vectors of 8 columns; with `MASKED`, the lanes off in `masks` are
+        /// neither read nor written.
+        ///
+        /// # Safety
+        /// AVX2 and FMA; every element of the tile (every unmasked one, with `MASKED`) is inside
+        /// its slice.
+        #[target_feature(enable = "avx2,fma")]
+        #[inline]
+        unsafe fn run_avx2<const R: usize, const V: usize, const MASKED: bool>(
+            &self,
+            out: *mut f32,
+            masks: [__m256i; V],
+        ) {
+            let mut acc = [[_mm256_setzero_ps(); V]; R];
+            // The index arithmetic wraps, as in `run`.
+            for p in 0..self.k {
+                let row = self.b.add(p.wrapping_mul(self.n));
+                let mut bv = [_mm256_setzero_ps(); V];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    *x = if MASKED {
+                        _mm256_maskload_ps(row.add(v * HALF), masks[v])
+                    } else {
+                        _mm256_loadu_ps(row.add(v * HALF))
+                    };
+                }
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let s = _mm256_set1_ps(*self.a.add(r.wrapping_mul(self.rs).wrapping_add(p.wrapping_mul(self.cs))));
+                    for (x, &y) in acc.iter_mut().zip(&bv) {
+                        *x = _mm256_fmadd_ps(s, y, *x);
+                    }
+                }
+            }
+            for (r, acc) in acc.iter().enumerate() {
+                for (v, &x) in acc.iter().enumerate() {
+                    let at = out.add(r.wrapping_mul(self.n).wrapping_add(v * HALF));
+                    if MASKED {
+                        _mm256_maskstore_ps(at, masks[v], x);
+                    } else {
+                        _mm256_storeu_ps(at, x);
+                    }
+                }
+            }
+        }
+
         /// `R` rows by `V` vectors of 16 columns and `H` (0 or 1) of 8 after them (lanes off in
         /// `masks` and `half_mask` neither read nor written).
         ///
@@ -435,33 +496,51 @@ mod tests {
         }
     }
 
+    /// Each kernel against the plain loop, on every tile height and strip width of both vector
+    /// widths (masked tails included) and both layouts of `A`.
     #[test]
     fn every_kernel_gives_the_same_bits() {
-        let (m, k, n) = (37, 29, 45);
-        let (ad, b) = (values(m * k, 4), values(k * n, 5));
+        for &(m, k, n) in
+            &[(37, 29, 45), (13, 5, 48), (19, 7, 8), (11, 6, 24), (9, 5, 200), (7, 4, 29), (6, 3, 16), (5, 2, 3)]
+        {
+            let (ad, at, b) = (values(m * k, 4), values(m * k, 7), values(k * n, 5));
+            for a in [Strided::rows(&ad, m, k), Strided::transposed(&at, m, k)] {
+                let mut plain = vec![0.0; m * n];
+                gemm_plain(a, &b, n, &mut plain);
+                #[cfg(target_arch = "x86_64")]
+                {
+                    let mut c = vec![f32::NAN; m * n];
+                    if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl") {
+                        // SAFETY: the CPU has AVX-512F and VL; the slices hold every element.
+                        unsafe { x86::gemm_avx512(a, &b, n, &mut c) };
+                        assert_eq!(c, plain, "avx512 {m}×{k}×{n}");
+                    }
+                    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                        c.fill(f32::NAN);
+                        // SAFETY: the CPU has AVX2 and FMA; the slices hold every element.
+                        unsafe { x86::gemm_avx2(a, &b, n, &mut c) };
+                        assert_eq!(c, plain, "avx2 {m}×{k}×{n}");
+                    }
+                }
+            }
+        }
+        let (m, k) = (37, 29);
+        let (ad, bt) = (values(m * k, 4), values(3 * k, 6));
         let a = Strided::rows(&ad, m, k);
-        let bt = values(3 * k, 6);
-        let (mut plain, mut plain_dots) = (vec![0.0; m * n], vec![0.0; m * 3]);
-        gemm_plain(a, &b, n, &mut plain);
+        let mut plain_dots = vec![0.0; m * 3];
         dots_plain(a, &bt, 3, &mut plain_dots);
         #[cfg(target_arch = "x86_64")]
         {
-            let (mut c, mut d) = (vec![0.0; m * n], vec![0.0; m * 3]);
-            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl") {
-                // SAFETY: the CPU has AVX-512F and VL; the slices hold every element.
-                unsafe {
-                    x86::gemm_avx512(a, &b, n, &mut c);
-                    x86::dots_avx512(a, &bt, 3, &mut d);
-                }
-                assert_eq!((&c, &d), (&plain, &plain_dots));
+            let mut d = vec![0.0; m * 3];
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F; the slices hold every element.
+                unsafe { x86::dots_avx512(a, &bt, 3, &mut d) };
+                assert_eq!(d, plain_dots);
             }
             if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
                 // SAFETY: the CPU has AVX2 and FMA; the slices hold every element.
-                unsafe {
-                    x86::gemm_avx2(a, &b, n, &mut c);
-                    x86::dots_avx2(a, &bt, 3, &mut d);
-                }
-                assert_eq!((&c, &d), (&plain, &plain_dots));
+                unsafe { x86::dots_avx2(a, &bt, 3, &mut d) };
+                assert_eq!(d, plain_dots);
             }
         }
     }

@@ -22,6 +22,7 @@ mod params;
 pub mod rng;
 pub mod sac;
 mod sac_fused;
+mod simd;
 pub mod snapshot;
 mod swish;
 mod tensor;

@@ -10,6 +10,7 @@ use tch::{Device, Tensor};
 
 use super::error::{Error, Result};
 use super::rng::Rng;
+use super::simd::Isa;
 use super::snapshot::AgentState;
 use super::tensor::KIND;
 
@@ -280,13 +281,14 @@ fn fused_update(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, wd: f64, s: Adam
         )
     };
     let _flush = s.flush_subnormals.then(SubnormalsAsZero::set);
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F (checked just above).
-        unsafe { adam_avx512(p, g, m, v, wd, s) };
-        return true;
+    match Isa::get() {
+        // SAFETY (both): the CPU has the features (`Isa::get` is never wider than the CPU).
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { adam_avx512(p, g, m, v, wd, s) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { adam_avx2(p, g, m, v, wd, s) },
+        _ => adam_loop(p, g, m, v, wd, s),
     }
-    adam_loop(p, g, m, v, wd, s);
     true
 }
 
@@ -337,6 +339,13 @@ impl Drop for SubnormalsAsZero {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn adam_avx512(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], wd: f64, s: AdamStep) {
+    adam_loop(p, g, m, v, wd, s);
+}
+
+/// The same loop compiled for AVX2 (8 lanes; identical results, as above).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn adam_avx2(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], wd: f64, s: AdamStep) {
     adam_loop(p, g, m, v, wd, s);
 }
 
@@ -449,5 +458,30 @@ mod tests {
         assert_eq!((m_flush[1], v_flush[1]), (m_exact[1], v_exact[1]));
         // The thread's mode is restored: subnormal arithmetic works again.
         assert!(std::hint::black_box(tiny) * 0.5 > 0.0);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_vector_passes_give_the_plain_loops_bits() {
+        let mut rng = Rng::new(4);
+        let n = 16 * 9 + 5;
+        let (p, g, m) = (rng.normal(n), rng.normal(n), rng.normal(n));
+        let v: Vec<f32> = rng.normal(n).iter().map(|x| x * x).collect();
+        let s =
+            AdamStep { beta1: 0.9, beta2: 0.999, eps: 1e-8, step_size: 3e-4, bias2_sqrt: 0.3, flush_subnormals: true };
+        let mut plain = (p.clone(), m.clone(), v.clone());
+        adam_loop(&mut plain.0, &g, &mut plain.1, &mut plain.2, 1e-2, s);
+        let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        type Pass = unsafe fn(&mut [f32], &[f32], &mut [f32], &mut [f32], f64, AdamStep);
+        let passes: [(bool, Pass); 2] = [
+            (std::arch::is_x86_feature_detected!("avx512f"), adam_avx512),
+            (std::arch::is_x86_feature_detected!("avx2"), adam_avx2),
+        ];
+        for (_, pass) in passes.into_iter().filter(|(has, _)| *has) {
+            let mut wide = (p.clone(), m.clone(), v.clone());
+            // SAFETY: the CPU has the pass's features (filtered above).
+            unsafe { pass(&mut wide.0, &g, &mut wide.1, &mut wide.2, 1e-2, s) };
+            assert_eq!((bits(&wide.0), bits(&wide.1), bits(&wide.2)), (bits(&plain.0), bits(&plain.1), bits(&plain.2)));
+        }
     }
 }

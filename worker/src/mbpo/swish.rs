@@ -7,14 +7,16 @@
 //! activations, 1.4 MB each, do not stay in a core's L2 together), so each reads and writes
 //! every buffer once.
 //!
-//! The passes run where the CPU has AVX-512F or AVX2 with FMA (the same element operations at
-//! either width, so both give identical results) and otherwise report themselves unavailable,
+//! The passes run where the CPU has AVX-512 or AVX2 with FMA, and `ATEN_CPU_CAPABILITY` leaves
+//! them in use (`simd`; the same element operations at either width, so both give identical
+//! results), and otherwise report themselves unavailable,
 //! and the caller keeps libtorch's ops. `exp` is a Cephes-style polynomial (within 2 ulp of
 //! the exact value, tested), written so that the compiler vectorises it.
 
 use tch::{Device, Tensor};
 
 use super::error::{Error, Result};
+use super::simd::Isa;
 use super::tensor::KIND;
 
 /// Whether the fused passes run for tensors on `device`.
@@ -84,24 +86,22 @@ enum Simd {
     Avx2,
 }
 
-/// The widest width of the passes this CPU has.
+/// The width of the passes in this process ([`Isa::get`]); none where it is the plain code's.
 fn widest() -> Option<Simd> {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return Some(Simd::Avx512);
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            return Some(Simd::Avx2);
-        }
+    match Isa::get() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => Some(Simd::Avx512),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => Some(Simd::Avx2),
+        _ => None,
     }
-    None
 }
 
 /// Runs `pass` at the widest width the CPU has; an error where [`available`] is false.
 fn dispatch(pass: impl FnOnce(Simd)) -> Result<()> {
-    let simd =
-        widest().ok_or_else(|| Error::invalid("swish pass", "this CPU has neither AVX-512F nor AVX2 with FMA"))?;
+    let simd = widest().ok_or_else(|| {
+        Error::invalid("swish pass", "neither AVX-512 nor AVX2 with FMA in use (the CPU's or ATEN_CPU_CAPABILITY)")
+    })?;
     pass(simd);
     Ok(())
 }

@@ -210,8 +210,6 @@ mod x86 {
     /// The CPU has AVX2 and FMA; `a`, `b` and `c` hold the elements [`super::gemm`] checked.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn gemm_avx2(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
-        let (m, k) = (a.rows, a.cols);
-        let (ap, bp, cp) = (a.data.as_ptr(), b.as_ptr(), c.as_mut_ptr());
         let strip = 2 * HALF;
         for j in (0..n).step_by(strip) {
             let width = (n - j).min(strip);
@@ -220,11 +218,7 @@ mod x86 {
                 _mm256_loadu_si256(on.as_ptr().cast())
             };
             let masks = [lanes(width.min(HALF)), lanes(width.saturating_sub(HALF))];
-            let mut i = 0;
-            while i < m {
-                let rows = (m - i).min(TILE_ROWS_AVX2);
-                let t = Tile { a: ap.add(i * a.row_stride), rs: a.row_stride, cs: a.col_stride, b: bp.add(j), n, k };
-                let out = cp.add(i * n + j);
+            strip_tiles(a, b, n, c, j, TILE_ROWS_AVX2, |t, rows, out| {
                 // One monomorph per tile shape, as in `gemm_avx512`.
                 macro_rules! by_rows {
                     ($v:literal, $masked:literal, $masks:expr) => {
@@ -243,8 +237,7 @@ mod x86 {
                     w if w > HALF => by_rows!(2, true, masks),
                     _ => by_rows!(1, true, [masks[0]]),
                 }
-                i += rows;
-            }
+            });
         }
     }
 
@@ -261,8 +254,6 @@ mod x86 {
     /// checked.
     #[target_feature(enable = "avx512f,avx512vl")]
     pub(super) unsafe fn gemm_avx512(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
-        let (m, k) = (a.rows, a.cols);
-        let (ap, bp, cp) = (a.data.as_ptr(), b.as_ptr(), c.as_mut_ptr());
         let strip = 2 * LANES;
         for j in (0..n).step_by(strip) {
             let width = (n - j).min(strip);
@@ -277,11 +268,7 @@ mod x86 {
             let covered = width - half;
             let masks = [lanes(covered.min(LANES)), lanes(covered.saturating_sub(LANES))];
             let half_mask = lanes(half) as __mmask8;
-            let mut i = 0;
-            while i < m {
-                let rows = (m - i).min(TILE_ROWS);
-                let t = Tile { a: ap.add(i * a.row_stride), rs: a.row_stride, cs: a.col_stride, b: bp.add(j), n, k };
-                let out = cp.add(i * n + j);
+            strip_tiles(a, b, n, c, j, TILE_ROWS, |t, rows, out| {
                 // One monomorph per tile shape: the accumulators must be a fixed set of registers.
                 macro_rules! by_rows {
                     ($v:literal, $h:literal, $masks:expr) => {
@@ -303,8 +290,38 @@ mod x86 {
                     (1, false) => by_rows!(1, 0, [masks[0]]),
                     _ => by_rows!(0, 1, []),
                 }
-                i += rows;
-            }
+            });
+        }
+    }
+
+    /// The tiles of `C`'s strip from column `j`, `tile_rows` rows each (the last one fewer):
+    /// `run` gets each tile's operands, its row count and its first element of `C`.
+    ///
+    /// # Safety
+    /// `a`, `b` and `c` hold the elements [`super::gemm`] checked, and `j < n`.
+    #[inline(always)]
+    unsafe fn strip_tiles(
+        a: Strided<'_>,
+        b: &[f32],
+        n: usize,
+        c: &mut [f32],
+        j: usize,
+        tile_rows: usize,
+        mut run: impl FnMut(&Tile, usize, *mut f32),
+    ) {
+        let mut i = 0;
+        while i < a.rows {
+            let rows = (a.rows - i).min(tile_rows);
+            let tile = Tile {
+                a: a.data.as_ptr().add(i * a.row_stride),
+                rs: a.row_stride,
+                cs: a.col_stride,
+                b: b.as_ptr().add(j),
+                n,
+                k: a.cols,
+            };
+            run(&tile, rows, c.as_mut_ptr().add(i * n + j));
+            i += rows;
         }
     }
 

@@ -8,17 +8,23 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 export LIBTORCH_USE_PYTORCH=1 PATH="$ROOT/.venv/bin:$PATH"
 THREADS="${BENCH_THREADS:-1}"
-cargo build --release --quiet -p autombpo-worker -p autombpo-learner
+cargo build --release --quiet -p autombpo-worker -p autombpo-learner -p autombpo-bench
 stamp="$(date +%Y%m%d-%H%M%S)"
 out="bench-results/$stamp.jsonl"
 mkdir -p bench-results
-machine="$(nproc) cores, $(awk '/MemTotal/ {printf "%.0f GiB", $2 / 1048576}' /proc/meminfo), load $(cut -d' ' -f1 /proc/loadavg) at start"
+# The CPU kind by name: the hot loops' ratios differ between kinds (BENCHMARKS.md, issue 46).
+cpu="$(awk -F': ' '/^vendor_id/ {v=$2} /^cpu family/ {f=$2} /^model\t/ {m=$2} /^flags/ {x=($2 ~ /avx512f/) ? "AVX-512" : ($2 ~ /avx2/) ? "AVX2" : "no AVX2"; exit} END {printf "%s family %s model %s, %s", v, f, m, x}' /proc/cpuinfo)"
+machine="$(nproc) cores ($cpu), $(awk '/MemTotal/ {printf "%.0f GiB", $2 / 1048576}' /proc/meminfo), load $(cut -d' ' -f1 /proc/loadavg) at start"
 started=$(date +%s)
 
 # The mbrl-lib peer lives in its own venv, made when missing.
 scripts/bench_peer_venv.sh
-echo "bench: MBPO hot loops against mbrl-lib"
-python3 tools/bench/peer/compare.py --threads "$THREADS" --rounds 3 | tee -a "$out"
+# Each choice of the worker's kernels: libtorch's (the committed study results' bits) and its own.
+for kernels in libtorch own; do
+    echo "bench: MBPO hot loops against mbrl-lib, $kernels kernels"
+    python3 tools/bench/peer/compare.py --threads "$THREADS" --rounds 3 --kernels "$kernels" \
+        --rust-binary target/release/autombpo-bench | tee -a "$out"
+done
 
 echo "bench: one paper-hopper MBPO epoch end to end (this project, through Zenoh and the env server)"
 scripts/bench_epoch.sh "$THREADS" 7471 "bench-results/$stamp-epoch" | tee -a "$out"

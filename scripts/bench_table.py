@@ -32,9 +32,10 @@ def main():
     for r in lines:
         fig = r.get("figure")
         if fig in HOT_LOOPS:
-            rows.append((HOT_LOOPS[fig], f"{r['rust_ms']:.2f} ms", f"{r['mbrl_ms']:.2f} ms (mbrl-lib)",
+            kernels = r.get("kernels", "libtorch")
+            rows.append((f"{HOT_LOOPS[fig]}, {kernels} kernels", f"{r['rust_ms']:.2f} ms", f"{r['mbrl_ms']:.2f} ms (mbrl-lib)",
                          fmt_ratio(r["rust_speedup"], 1.5), "≥ 1.5×",
-                         f"`compare.py --threads {r['threads']} --rounds {r['rounds']}`"))
+                         f"`compare.py --threads {r['threads']} --rounds {r['rounds']} --kernels {kernels}`"))
     epoch = {r["side"]: r for r in lines if r.get("figure") == "mbpo_epoch"}
     if "rust" in epoch:
         ours = epoch["rust"]

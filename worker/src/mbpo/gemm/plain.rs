@@ -48,7 +48,7 @@ pub(super) fn gemm_plain(a: Strided<'_>, b: &[f32], n: usize, c: &mut [f32]) {
     }
 }
 
-/// [`dots`]: per row of `a` and row of `bt`, 16 interleaved partial sums, then a fixed tree.
+/// [`super::dots`]: per row of `a` and row of `bt`, 16 interleaved partial sums, then a fixed tree.
 #[inline(always)]
 pub(super) fn dots_plain(a: Strided<'_>, bt: &[f32], n: usize, c: &mut [f32]) {
     let k = a.cols;
@@ -61,7 +61,7 @@ pub(super) fn dots_plain(a: Strided<'_>, bt: &[f32], n: usize, c: &mut [f32]) {
 }
 
 #[inline(always)]
-pub(super) fn dot(x: &[f32], y: &[f32]) -> f32 {
+fn dot(x: &[f32], y: &[f32]) -> f32 {
     let mut acc = [0.0f32; LANES];
     let (xs, ys) = (x.chunks_exact(LANES), y.chunks_exact(LANES));
     let (xr, yr) = (xs.remainder(), ys.remainder());
